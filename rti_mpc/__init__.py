@@ -1,0 +1,64 @@
+"""rti_mpc: real-time-iteration MPC re-planning and tracking for AUVs.
+
+One warm-started OSQP QP per layer per 0.05 s sample: an MPC re-planner bends a
+global reference around obstacles (Hu, Zhu, Cui, Sun, eq. 12) and an MPC tracker
+follows the re-planned trajectory under speed limits (eqs. 6-10).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .controller import Controller, ControllerInfo
+from .errors import RtiMpcError, RtiMpcWarning, ScenarioError
+from .geometry import (
+    CircleObstacle,
+    CircleReference,
+    PointObstacle,
+    SegmentObstacle,
+    WaypointReference,
+    pack_obstacles,
+)
+from .replanner import Replanner
+from .rti import RtiCore, SolverStatus, StepInfo
+from .scenario import Scenario, list_builtin_scenarios, load_scenario, scenario_from_dict
+from .settings import (
+    BacksteppingSettings,
+    Limits,
+    ReplannerSettings,
+    SolverSettings,
+    TrackerSettings,
+)
+from .tracker import Tracker
+
+try:
+    __version__ = version("rti_mpc")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "BacksteppingSettings",
+    "CircleObstacle",
+    "CircleReference",
+    "Controller",
+    "ControllerInfo",
+    "Limits",
+    "PointObstacle",
+    "Replanner",
+    "ReplannerSettings",
+    "RtiCore",
+    "RtiMpcError",
+    "RtiMpcWarning",
+    "Scenario",
+    "ScenarioError",
+    "SegmentObstacle",
+    "SolverSettings",
+    "SolverStatus",
+    "StepInfo",
+    "Tracker",
+    "TrackerSettings",
+    "WaypointReference",
+    "__version__",
+    "list_builtin_scenarios",
+    "load_scenario",
+    "pack_obstacles",
+    "scenario_from_dict",
+]

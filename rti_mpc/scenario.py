@@ -1,0 +1,433 @@
+"""Scenario files: load and validate the TOML format of ``scenario-format.md``.
+
+A scenario is everything one closed-loop run needs. The file format is a
+contract with users, so the loader is strict: an unknown key, a wrong type, a
+missing required key, a non-finite number or an out-of-range value raises
+:class:`~rti_mpc.errors.ScenarioError` naming the file and the dotted key
+(``limits.u``, ``obstacles[1].radius``), never a traceback from deep inside
+and never a silent default for a required key.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import os
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
+
+from rti_mpc.errors import ScenarioError
+from rti_mpc.geometry import (
+    CircleObstacle,
+    CircleReference,
+    Obstacle,
+    PointObstacle,
+    SegmentObstacle,
+    WaypointReference,
+)
+from rti_mpc.settings import BacksteppingSettings, Limits, ReplannerSettings, TrackerSettings
+
+__all__ = ["Scenario", "load_scenario", "scenario_from_dict", "list_builtin_scenarios"]
+
+_BUILTIN_PREFIX = "builtin:"
+_REQUIRED = object()  # sentinel: no default, the key must be present
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop run: reference, obstacles, vehicle and both MPC layers.
+
+    Parameters
+    ----------
+    name : str
+        Scenario name.
+    dt : float
+        Sample time T [s], > 0.
+    steps : int
+        Closed-loop steps, >= 1 (duration ``steps * dt`` [s]).
+    reference : CircleReference or WaypointReference
+        Global reference trajectory [m, rad]; its ``goal`` [m, m, rad] is the
+        optional ``[reference] goal`` of the file.
+    initial_state : tuple of 3 float
+        Start pose [x, y, psi] [m, m, rad].
+    vehicle_radius : float
+        Hull radius [m] by which obstacles are inflated, >= 0.
+    limits : Limits
+        Input bounds [m/s, m/s, rad/s] and optional rate bounds.
+    obstacles : tuple of Obstacle
+        Point, segment and circle obstacles [m]. A zero-length segment
+        (``start == end``) is kept as a :class:`SegmentObstacle` and acts as a
+        point obstacle.
+    replanner : ReplannerSettings
+        The MPC re-planner, with ``dt`` and ``limits`` of this scenario.
+    tracker : TrackerSettings
+        The MPC tracker, with ``dt`` and ``limits`` of this scenario.
+    backstepping : BacksteppingSettings
+        Gains [1/s] of the backstepping comparison controller.
+    source : str
+        The file path it was loaded from, or ``"builtin:<name>"``.
+    """
+
+    name: str
+    dt: float
+    steps: int
+    reference: CircleReference | WaypointReference
+    initial_state: tuple[float, float, float]
+    vehicle_radius: float
+    limits: Limits
+    obstacles: tuple[Obstacle, ...]
+    replanner: ReplannerSettings
+    tracker: TrackerSettings
+    backstepping: BacksteppingSettings
+    source: str
+
+
+# --------------------------------------------------------------------------- values
+
+
+def _show(value: object) -> str:
+    # Show values as the user wrote them in TOML, not as Python spells them.
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, Mapping):
+        return "a table"
+    return repr(value)
+
+
+def _number_problem(value: object, low: float | None, strict: bool) -> str | None:
+    """Why ``value`` is not a finite number ``> low`` (strict) or ``>= low``; None if it is."""
+    # bool is an int in Python: ``dt = true`` must not read as 1.
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return f"expected a number, got {_show(value)}"
+    if not math.isfinite(value):
+        return f"expected a finite number, got {_show(value)}"
+    if low is not None and (value <= low if strict else value < low):
+        return f"expected a number {'>' if strict else '>='} {low:g}, got {_show(value)}"
+    return None
+
+
+def _number(src: str, key: str, value: object, *, low: float | None = None,
+            strict: bool = False) -> float:
+    """``value`` as a finite float within its bound, else refuse."""
+    problem = _number_problem(value, low, strict)
+    if problem:
+        raise ScenarioError(src, key, problem)
+    return float(value)  # type: ignore[arg-type]
+
+
+def _integer(src: str, key: str, value: object, low: int, high: int | None = None) -> int:
+    """``value`` as an int in ``[low, high]``; floats such as ``9.5`` or ``9.0`` are refused."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ScenarioError(src, key, f"expected an integer, got {_show(value)}")
+    if value < low or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ScenarioError(src, key, f"expected an integer {bound}, got {value}")
+    return int(value)
+
+
+def _is_array(value: object) -> bool:
+    return isinstance(value, Sequence) and not isinstance(value, (str, bytes))
+
+
+def _vector(src: str, key: str, value: object, n: int, low: float | None = None) -> tuple:
+    """``value`` as a tuple of ``n`` finite floats, each ``>= low``."""
+    if not _is_array(value):
+        raise ScenarioError(src, key, f"expected an array of {n} numbers, got {_show(value)}")
+    if len(value) != n:  # type: ignore[arg-type]
+        raise ScenarioError(src, key, f"expected an array of {n} numbers, got {len(value)}")
+    for i, item in enumerate(value):  # type: ignore[arg-type]
+        problem = _number_problem(item, low, False)
+        if problem:
+            # Keep the array's key (``replanner.Q``) and say which element failed.
+            raise ScenarioError(src, key, f"element {i}: {problem}")
+    return tuple(float(v) for v in value)  # type: ignore[arg-type]
+
+
+class _Table:
+    """One TOML table being read: knows its dotted key and refuses unknown keys."""
+
+    def __init__(self, src: str, prefix: str, data: object, allowed: Sequence[str],
+                 what: str = "") -> None:
+        if not isinstance(data, Mapping):
+            raise ScenarioError(src, prefix, f"expected a table, got {_show(data)}")
+        self.src, self.prefix, self.data = src, prefix, data
+        for name in data:
+            if name not in allowed:
+                raise self.error(name, f"unknown key{what} (expected one of: "
+                                       f"{', '.join(allowed)})")
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def error(self, name: str, message: str) -> ScenarioError:
+        return ScenarioError(self.src, self.key(name), message)
+
+    def get(self, name: str, default: Any = _REQUIRED, expected: str = "a value") -> Any:
+        if name in self.data:
+            return self.data[name]
+        if default is _REQUIRED:
+            raise self.error(name, f"missing required key (expected {expected})")
+        return default
+
+    # Optional keys return their default as is: defaults are trusted, values are not.
+    def number(self, name: str, default: Any = _REQUIRED, **check: Any) -> Any:
+        value = self.get(name, default, "a number")
+        return value if name not in self.data else _number(self.src, self.key(name), value, **check)
+
+    def integer(self, name: str, low: int, high: int | None = None) -> int:
+        return _integer(self.src, self.key(name), self.get(name, expected="an integer"), low, high)
+
+    def vector(self, name: str, n: int, default: Any = _REQUIRED, low: float | None = None) -> Any:
+        value = self.get(name, default, f"an array of {n} numbers")
+        return value if name not in self.data else _vector(self.src, self.key(name), value, n, low)
+
+    def string(self, name: str, choices: Sequence[str] | None = None,
+               default: Any = _REQUIRED) -> str:
+        value = self.get(name, default, "a string" if choices is None
+                         else "one of " + ", ".join(map(repr, choices)))
+        if not isinstance(value, str):
+            raise self.error(name, f"expected a string, got {_show(value)}")
+        if choices is not None and value not in choices:
+            raise self.error(name, f"expected one of {', '.join(map(repr, choices))}, "
+                                   f"got {value!r}")
+        return value
+
+    def boolean(self, name: str, default: bool) -> bool:
+        value = self.get(name, default)
+        if not isinstance(value, bool):
+            raise self.error(name, f"expected true or false, got {_show(value)}")
+        return value
+
+    def table(self, name: str, allowed: Sequence[str], default: Any = _REQUIRED) -> _Table | None:
+        value = self.get(name, default, "a table")
+        return None if value is None else _Table(self.src, self.key(name), value, allowed)
+
+
+def _construct(table: _Table, cls: type, **kwargs: Any) -> Any:
+    """Build ``cls(**kwargs)``, mapping its ValueError onto the table's dotted key."""
+    # The loader validates first; this only catches what it does not know about,
+    # e.g. rules added to the settings later. Their messages start "Owner.field: ".
+    try:
+        return cls(**kwargs)
+    except ValueError as err:
+        field, _, message = str(err).partition(": ")
+        name = field.rpartition(".")[2].split("[")[0]
+        key = table.key(name) if name in kwargs else table.prefix
+        raise ScenarioError(table.src, key, message or str(err)) from None
+
+
+# --------------------------------------------------------------------------- sections
+
+_TOP = ("name", "dt", "steps", "reference", "vehicle", "limits", "obstacles",
+        "replanner", "tracker", "backstepping")
+_REFERENCE = {
+    "circle": ("type", "radius", "omega", "center", "psi0", "goal"),
+    "waypoints": ("type", "points", "times", "goal"),
+}
+_OBSTACLE = {
+    "point": ("type", "position"),
+    "segment": ("type", "start", "end"),
+    "circle": ("type", "center", "radius"),
+}
+_LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta")
+_REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
+                       "clearance_margin")
+_TRACKER = _LAYER + ("Q_terminal",)
+
+
+def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
+           what: str) -> tuple[str, _Table]:
+    """Read a table whose known keys depend on its ``type`` key."""
+    # Read the type before refusing unknown keys, so "unknown" means unknown for that type.
+    probe = _Table(src, prefix, raw, tuple(raw) if isinstance(raw, Mapping) else ())
+    kind = probe.string("type", tuple(kinds))
+    return kind, _Table(src, prefix, raw, kinds[kind], what.format(kind))
+
+
+def _reference(top: _Table) -> CircleReference | WaypointReference:
+    kind, ref = _typed(top.src, "reference", top.get("reference", expected="a table"),
+                       _REFERENCE, ' for type = "{}"')
+    goal = ref.vector("goal", 3, default=None)
+    if kind == "circle":
+        omega = ref.number("omega")
+        if omega == 0:
+            raise ref.error("omega", "expected a non-zero number, got 0")
+        return _construct(ref, CircleReference, radius=ref.number("radius", low=0, strict=True),
+                          omega=omega, center=ref.vector("center", 2, default=(0.0, 0.0)),
+                          psi0=ref.number("psi0", default=0.0), goal=goal)
+    points = ref.get("points", expected="an array of [x, y]")
+    if not _is_array(points) or len(points) < 2:
+        raise ref.error("points", f"expected an array of at least two [x, y], got {_show(points)}")
+    pts = tuple(_vector(ref.src, f"{ref.key('points')}[{i}]", p, 2) for i, p in enumerate(points))
+    for i in range(1, len(pts)):
+        if pts[i] == pts[i - 1]:
+            raise ref.error(f"points[{i}]", f"expected a point different from points[{i - 1}]")
+    times = ref.get("times", expected="an array of times")
+    if _is_array(times) and len(times) != len(pts):
+        raise ref.error("times", f"expected {len(pts)} times (one per point), got {len(times)}")
+    times = ref.vector("times", len(pts))
+    if any(b <= a for a, b in zip(times, times[1:])):
+        raise ref.error("times", f"expected strictly increasing times, got {list(times)}")
+    return _construct(ref, WaypointReference, points=pts, times=times, goal=goal)
+
+
+def _obstacle(src: str, index: int, raw: object) -> Obstacle:
+    kind, obs = _typed(src, f"obstacles[{index}]", raw, _OBSTACLE, " for a {} obstacle")
+    if kind == "point":
+        return _construct(obs, PointObstacle, position=obs.vector("position", 2))
+    if kind == "segment":
+        # start == end is allowed: the packed segment then has a == b, i.e. a point.
+        return _construct(obs, SegmentObstacle, start=obs.vector("start", 2),
+                          end=obs.vector("end", 2))
+    return _construct(obs, CircleObstacle, center=obs.vector("center", 2),
+                      radius=obs.number("radius", low=0, strict=True))
+
+
+def _layer(table: _Table) -> dict[str, Any]:
+    """Read and validate the keys both MPC layers share."""
+    horizon = table.integer("horizon", 1)
+    return dict(
+        horizon=horizon,
+        control_horizon=table.integer("control_horizon", 1, horizon),
+        Q=table.vector("Q", 3, low=0),
+        R=table.vector("R", 3, low=0),
+        R_delta=table.vector("R_delta", 3, default=(0.0, 0.0, 0.0), low=0),
+    )
+
+
+def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
+    """Validate a parsed scenario (the TOML file as nested dicts) and build it.
+
+    Parameters
+    ----------
+    data : mapping
+        Tables as mappings, arrays as lists or tuples, as :mod:`tomllib` returns.
+    source : str
+        Where the data came from; every error message names it.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``source`` and the dotted key at fault. Optional keys take the
+        defaults of the format; an optional ``[backstepping]`` table, when
+        present, must give both gains.
+    """
+    top = _Table(source, "", data, _TOP)
+    name = top.string("name")
+    dt = top.number("dt", low=0, strict=True)
+    steps = top.integer("steps", 1)
+    reference = _reference(top)
+
+    vehicle = top.table("vehicle", ("initial_state", "radius"))
+    initial_state = vehicle.vector("initial_state", 3)
+    vehicle_radius = vehicle.number("radius", default=0.0, low=0)
+
+    lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr"))
+    limits = _construct(lim, Limits, **{
+        k: lim.number(k, default=None if k.startswith("d") else _REQUIRED, low=0, strict=True)
+        for k in ("u", "v", "r", "du", "dv", "dr")
+    })
+
+    raw_obstacles = top.get("obstacles", [])
+    if not _is_array(raw_obstacles):
+        raise top.error("obstacles", f"expected an array of tables ([[obstacles]]), "
+                                     f"got {_show(raw_obstacles)}")
+    obstacles = tuple(_obstacle(source, i, raw) for i, raw in enumerate(raw_obstacles))
+
+    rep = top.table("replanner", _REPLANNER)
+    replanner = _construct(
+        rep, ReplannerSettings, dt=dt, limits=limits, **_layer(rep),
+        S_obs=rep.number("S_obs", low=0),
+        zeta=rep.number("zeta", low=0, strict=True),
+        obstacle_range=rep.number("obstacle_range", default=math.inf, low=0, strict=True),
+        reference=rep.string("reference", ("time", "path"), default="time"),
+        hard_clearance=rep.boolean("hard_clearance", default=True),
+        clearance_margin=rep.number("clearance_margin", default=0.1, low=0),
+    )
+    if replanner.reference == "path" and reference.goal is None:
+        raise ScenarioError(source, "reference.goal", 'replanner.reference = "path" needs a '
+                                                      "goal: expected [x, y, psi] in [reference]")
+
+    trk = top.table("tracker", _TRACKER)
+    tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits, **_layer(trk),
+                         Q_terminal=trk.vector("Q_terminal", 3, low=0))
+
+    bs = top.table("backstepping", ("k1", "k2"), default=None)
+    backstepping = BacksteppingSettings() if bs is None else _construct(
+        bs, BacksteppingSettings, k1=bs.number("k1", low=0, strict=True),
+        k2=bs.number("k2", low=0, strict=True))
+
+    return Scenario(name=name, dt=dt, steps=steps, reference=reference,
+                    initial_state=initial_state, vehicle_radius=vehicle_radius, limits=limits,
+                    obstacles=obstacles, replanner=replanner, tracker=tracker,
+                    backstepping=backstepping, source=source)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _builtin_dir() -> Any:
+    return resources.files(__package__) / "scenarios"
+
+
+def _is_name(path_or_name: object) -> bool:
+    """Whether ``path_or_name`` is written as a built-in's name rather than as a path."""
+    return (isinstance(path_or_name, str) and not path_or_name.endswith(".toml")
+            and not any(sep and sep in path_or_name for sep in ("/", os.sep, os.altsep)))
+
+
+def list_builtin_scenarios() -> tuple[str, ...]:
+    """Names of the scenarios shipped with the package, e.g. ``("circle", "polyline")``."""
+    return tuple(sorted(p.name[:-5] for p in _builtin_dir().iterdir() if p.name.endswith(".toml")))
+
+
+def load_scenario(path_or_name: str | os.PathLike[str]) -> Scenario:
+    """Load a scenario file, or a built-in scenario by name.
+
+    Parameters
+    ----------
+    path_or_name : str or os.PathLike
+        A plain string without a path separator and without a ``.toml`` suffix
+        that names a built-in (see :func:`list_builtin_scenarios`) loads that
+        scenario; anything else is a path to a TOML file.
+
+    Returns
+    -------
+    Scenario
+        With ``source`` the path as given, or ``"builtin:<name>"``.
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read or parsed (key ``""``) or any key is refused.
+    """
+    if _is_name(path_or_name) and path_or_name in list_builtin_scenarios():
+        source = _BUILTIN_PREFIX + path_or_name
+        raw = (_builtin_dir() / f"{path_or_name}.toml").read_bytes()
+    else:
+        source = os.fspath(path_or_name)
+        try:
+            with open(source, "rb") as f:
+                raw = f.read()
+        except FileNotFoundError:
+            # A bare word was probably meant as a built-in: say which ones exist.
+            hint = (f" (nor a built-in scenario: {', '.join(list_builtin_scenarios())})"
+                    if _is_name(source) else "")
+            raise ScenarioError(source, "", f"file not found{hint}") from None
+        except OSError as err:
+            reason = err.strerror or str(err)
+            raise ScenarioError(source, "", f"cannot read the file: {reason}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ScenarioError(source, "", "invalid TOML: the file is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(source, "", f"invalid TOML: {err}") from None
+    return scenario_from_dict(data, source)

@@ -1,0 +1,340 @@
+"""Frozen, validated settings of every layer.
+
+Each dataclass checks its fields in ``__post_init__`` and raises ``ValueError``
+naming the field, so a typo or an out-of-range value fails at construction and
+never deep inside a solve.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "Limits",
+    "SolverSettings",
+    "TrackerSettings",
+    "ReplannerSettings",
+    "BacksteppingSettings",
+]
+
+Triple = tuple[float, float, float]
+
+
+def _triple(owner: str, name: str, value: object, *, positive: bool = False) -> Triple:
+    """Return ``value`` as a tuple of three finite non-negative floats or raise."""
+    try:
+        items = tuple(float(v) for v in value)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name}: expected three numbers, got {value!r}") from None
+    if len(items) != 3:
+        raise ValueError(f"{owner}.{name}: expected three numbers, got {len(items)}")
+    for v in items:
+        if not math.isfinite(v):
+            raise ValueError(f"{owner}.{name}: expected finite numbers, got {value!r}")
+        if v < 0 or (positive and v == 0):
+            word = "positive" if positive else "non-negative"
+            raise ValueError(f"{owner}.{name}: expected {word} numbers, got {value!r}")
+    return items  # type: ignore[return-value]
+
+
+def _positive(owner: str, name: str, value: float, *, allow_inf: bool = False) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}") from None
+    if math.isnan(value) or value <= 0 or (math.isinf(value) and not allow_inf):
+        raise ValueError(f"{owner}.{name}: expected a positive finite number, got {value!r}")
+    return value
+
+
+def _non_negative(owner: str, name: str, value: float) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{owner}.{name}: expected a non-negative finite number, got {value!r}")
+    return value
+
+
+def _count(owner: str, name: str, value: int, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{owner}.{name}: expected an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{owner}.{name}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Box bounds on the body-frame velocity input nu = [u, v, r].
+
+    Parameters
+    ----------
+    u, v : float
+        Surge and sway speed bounds [m/s]: ``|u| <= u``, ``|v| <= v``.
+    r : float
+        Yaw-rate bound [rad/s].
+    du, dv : float or None
+        Optional bounds on the surge and sway rate of change [m/s^2].
+    dr : float or None
+        Optional bound on the yaw-rate rate of change [rad/s^2].
+    """
+
+    u: float
+    v: float
+    r: float
+    du: float | None = None
+    dv: float | None = None
+    dr: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("u", "v", "r"):
+            object.__setattr__(self, name, _positive("Limits", name, getattr(self, name)))
+        for name in ("du", "dv", "dr"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _positive("Limits", name, value))
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Input upper bounds [u, v, r], shape (3,) [m/s, m/s, rad/s]."""
+        return np.array([self.u, self.v, self.r])
+
+    @property
+    def has_rate_limits(self) -> bool:
+        """Whether any rate bound is set."""
+        return any(x is not None for x in (self.du, self.dv, self.dr))
+
+    @property
+    def rate_upper(self) -> np.ndarray:
+        """Rate bounds [du, dv, dr], shape (3,); ``inf`` where unset."""
+        return np.array([math.inf if x is None else x for x in (self.du, self.dv, self.dr)])
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """How the one QP per sample is solved.
+
+    Parameters
+    ----------
+    sqp_iterations : int
+        Linearise-and-solve repetitions per sample. 1 is the real-time iteration;
+        more converge toward the full NLP solution (used by tests and baselines).
+    first_step_iterations : int
+        Repetitions at the very first sample, when there is no previous solution to
+        shift: a cold first step otherwise makes the first speed jump.
+    eps_abs, eps_rel : float
+        OSQP's absolute and relative tolerances.
+    max_iter : int
+        OSQP's iteration cap per QP.
+    time_limit : float or None
+        Per-QP wall-time budget [s] passed to OSQP; ``None`` for no limit.
+    polishing : bool
+        OSQP solution polishing (slower, more accurate active set).
+    rho : float
+        OSQP's initial ADMM step size.
+    input_regularization : float
+        Levenberg-Marquardt weight on the change of the free inputs from their
+        linearisation point; it vanishes at a converged solution, so it damps the
+        step without moving the answer.
+    slack_weight, slack_weight_linear : float
+        Quadratic and linear (exact-penalty) weights on the clearance slacks.
+    max_consecutive_failures : int
+        After this many failed QPs in a row the core drops its warm start and
+        restarts cold.
+    warm_start : bool
+        Warm-start OSQP's primal and dual from the shifted previous solution;
+        ``False`` starts every QP from zero (for comparisons).
+    """
+
+    sqp_iterations: int = 1
+    first_step_iterations: int = 10
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 400
+    time_limit: float | None = None
+    polishing: bool = False
+    rho: float = 0.1
+    input_regularization: float = 0.0
+    slack_weight: float = 1e4
+    slack_weight_linear: float = 1e3
+    max_consecutive_failures: int = 5
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        owner = "SolverSettings"
+        if not isinstance(self.warm_start, bool):
+            raise ValueError(f"{owner}.warm_start: expected a bool, got {self.warm_start!r}")
+        _count(owner, "sqp_iterations", self.sqp_iterations, 1)
+        _count(owner, "first_step_iterations", self.first_step_iterations, 1)
+        _count(owner, "max_iter", self.max_iter, 1)
+        _count(owner, "max_consecutive_failures", self.max_consecutive_failures, 1)
+        for name in ("eps_abs", "eps_rel"):
+            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
+        if self.eps_abs == 0 and self.eps_rel == 0:
+            raise ValueError(f"{owner}.eps_abs: eps_abs and eps_rel cannot both be 0")
+        if self.time_limit is not None:
+            object.__setattr__(self, "time_limit", _positive(owner, "time_limit", self.time_limit))
+        if not isinstance(self.polishing, bool):
+            raise ValueError(f"{owner}.polishing: expected a bool, got {self.polishing!r}")
+        object.__setattr__(self, "rho", _positive(owner, "rho", self.rho))
+        for name in ("input_regularization", "slack_weight", "slack_weight_linear"):
+            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
+        if self.slack_weight == 0 and self.slack_weight_linear == 0:
+            raise ValueError(f"{owner}.slack_weight: a slack needs a positive weight")
+
+
+@dataclass(frozen=True)
+class _LayerSettings:
+    horizon: int = 9
+    control_horizon: int = 2
+    dt: float = 0.05
+    limits: Limits = field(default_factory=lambda: Limits(8.0, 8.0, 1.0))
+    R: Triple = (0.01, 0.01, 0.01)
+    R_delta: Triple = (0.0, 0.0, 0.0)
+    solver: SolverSettings = field(default_factory=SolverSettings)
+
+    def _validate_common(self, owner: str) -> None:
+        _count(owner, "horizon", self.horizon, 1)
+        _count(owner, "control_horizon", self.control_horizon, 1)
+        if self.control_horizon > self.horizon:
+            raise ValueError(
+                f"{owner}.control_horizon: expected 1 <= control_horizon <= horizon "
+                f"({self.horizon}), got {self.control_horizon}"
+            )
+        object.__setattr__(self, "dt", _positive(owner, "dt", self.dt))
+        if not isinstance(self.limits, Limits):
+            raise ValueError(f"{owner}.limits: expected a Limits, got {type(self.limits).__name__}")
+        if not isinstance(self.solver, SolverSettings):
+            raise ValueError(
+                f"{owner}.solver: expected a SolverSettings, got {type(self.solver).__name__}"
+            )
+        object.__setattr__(self, "R", _triple(owner, "R", self.R))
+        object.__setattr__(self, "R_delta", _triple(owner, "R_delta", self.R_delta))
+
+
+@dataclass(frozen=True)
+class TrackerSettings(_LayerSettings):
+    """The MPC tracker (paper eqs. 6-10).
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction horizon Np (stages).
+    control_horizon : int
+        Free inputs Nc; inputs after Nc are held at the last free one.
+    dt : float
+        Sample time T [s].
+    limits : Limits
+        Input bounds (and optional rate bounds).
+    Q : tuple of 3 float
+        Running weights on [x, y, psi] errors [1/m^2, 1/m^2, 1/rad^2].
+    Q_terminal : tuple of 3 float
+        Terminal weights Q0 on the last stage's error.
+    R : tuple of 3 float
+        Input weights on [u, v, r].
+    R_delta : tuple of 3 float
+        Weights on input increments (including from the last applied input).
+    solver : SolverSettings
+        QP and iteration settings.
+    """
+
+    Q: Triple = (10.0, 10.0, 1.0)
+    Q_terminal: Triple = (10.0, 10.0, 1.0)
+
+    def __post_init__(self) -> None:
+        self._validate_common("TrackerSettings")
+        object.__setattr__(self, "Q", _triple("TrackerSettings", "Q", self.Q))
+        object.__setattr__(
+            self, "Q_terminal", _triple("TrackerSettings", "Q_terminal", self.Q_terminal)
+        )
+
+
+@dataclass(frozen=True)
+class ReplannerSettings(_LayerSettings):
+    """The MPC re-planner (paper eq. 12) and its obstacle terms.
+
+    Parameters
+    ----------
+    horizon, control_horizon, dt, limits, R, R_delta, solver
+        As in :class:`TrackerSettings`.
+    Q : tuple of 3 float
+        Weights on the plan's deviation from the global reference.
+    S_obs : float
+        Obstacle potential weight (eq. 11), >= 0; 0 switches the potential off.
+    zeta : float
+        Positive regulariser in eq. 11's denominator [m^2].
+    obstacle_range : float
+        Range [m]: an obstacle farther (inflated distance) from a predicted position
+        contributes no potential there. ``inf`` is the paper's literal potential.
+        The potential is shifted so it falls continuously to zero at the range.
+    reference : {"time", "path"}
+        ``"time"`` (default) plans against eta_ref(t + i dt), the reference every
+        metric is measured against; ``"path"`` uses the paper's section 3.3.1 rule
+        (axis-parallel cuts through the vehicle, the cut nearest the goal), advanced
+        at the path's nominal speed.
+    hard_clearance : bool
+        Linearised clearance constraints with penalised slack (beyond the paper);
+        ``False`` is the paper's pure potential.
+    clearance_margin : float
+        Extra distance [m] the clearance constraint keeps beyond the inflated radius.
+    symmetry_angle : float
+        When an obstacle lies dead ahead (its normal within this angle [rad] of the
+        direction of travel), the constraint normal is tilted to this angle toward
+        the side the vehicle already leans to (left when exactly centred), so the
+        plan passes on one side instead of stalling in front of it.
+    """
+
+    Q: Triple = (10.0, 10.0, 0.1)
+    S_obs: float = 200.0
+    zeta: float = 1.0
+    obstacle_range: float = 0.5
+    reference: Literal["time", "path"] = "time"
+    hard_clearance: bool = True
+    clearance_margin: float = 0.1
+    symmetry_angle: float = 0.35
+
+    def __post_init__(self) -> None:
+        owner = "ReplannerSettings"
+        self._validate_common(owner)
+        object.__setattr__(self, "Q", _triple(owner, "Q", self.Q))
+        object.__setattr__(self, "S_obs", _non_negative(owner, "S_obs", self.S_obs))
+        object.__setattr__(self, "zeta", _positive(owner, "zeta", self.zeta))
+        object.__setattr__(
+            self, "obstacle_range",
+            _positive(owner, "obstacle_range", self.obstacle_range, allow_inf=True),
+        )
+        if self.reference not in ("time", "path"):
+            raise ValueError(f"{owner}.reference: expected 'time' or 'path', got {self.reference!r}")
+        if not isinstance(self.hard_clearance, bool):
+            raise ValueError(f"{owner}.hard_clearance: expected a bool, got {self.hard_clearance!r}")
+        object.__setattr__(
+            self, "clearance_margin", _non_negative(owner, "clearance_margin", self.clearance_margin)
+        )
+        angle = _non_negative(owner, "symmetry_angle", self.symmetry_angle)
+        if angle >= math.pi / 2:
+            raise ValueError(f"{owner}.symmetry_angle: expected an angle in [0, pi/2), got {angle}")
+        object.__setattr__(self, "symmetry_angle", angle)
+
+
+@dataclass(frozen=True)
+class BacksteppingSettings:
+    """Gains of the kinematic backstepping baseline.
+
+    Parameters
+    ----------
+    k1, k2 : float
+        Positive gains [1/s] (12 and 12 in the paper).
+    """
+
+    k1: float = 12.0
+    k2: float = 12.0
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2"):
+            object.__setattr__(self, name, _positive("BacksteppingSettings", name, getattr(self, name)))
