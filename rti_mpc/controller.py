@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from .geometry import Obstacle, Reference
+from .model import read_state
 from .replanner import Replanner
 from .rti import StepInfo
 from .settings import ReplannerSettings, TrackerSettings
@@ -174,21 +175,7 @@ class Controller:
         return self._nu_view
 
     def _check(self, eta: Sequence[float] | np.ndarray, t: float) -> None:
-        try:
-            if len(eta) != 3:
-                raise ValueError(f"eta: expected shape (3,), got {np.shape(eta)}")
-            self._eta[0] = eta[0]
-            self._eta[1] = eta[1]
-            self._eta[2] = eta[2]
-        except (TypeError, ValueError) as error:
-            if isinstance(error, ValueError) and str(error).startswith("eta:"):
-                raise
-            raise ValueError(f"eta: expected three numbers [x, y, psi], got {eta!r}") from None
-        if isinstance(eta, np.ndarray) and eta.ndim != 1:
-            raise ValueError(f"eta: expected shape (3,), got {eta.shape}")
-        if not (math.isfinite(self._eta[0]) and math.isfinite(self._eta[1])
-                and math.isfinite(self._eta[2])):
-            raise ValueError(f"eta: expected finite numbers, got {list(self._eta)}")
+        read_state(eta, self._eta)
         try:
             t = float(t)
         except (TypeError, ValueError):

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["rotation", "eta_dot", "euler_step", "euler_jacobians", "wrap_angle"]
+__all__ = ["rotation", "eta_dot", "euler_step", "euler_jacobians", "wrap_angle", "read_state"]
 
 
 def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
@@ -54,3 +54,27 @@ def euler_jacobians(eta: np.ndarray, nu: np.ndarray, h: float) -> tuple[np.ndarr
     A[0, 2] = h * (-s * u - c * v)
     A[1, 2] = h * (c * u - s * v)
     return A, h * rotation(psi)
+
+
+def read_state(eta: object, out: np.ndarray, name: str = "eta") -> np.ndarray:
+    """Copy a state [x, y, psi] into ``out`` (3,) after checking it; return ``out``.
+
+    Cheap enough for the hot path: no array is created for a float64 ndarray input.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name``, if the value is not three finite numbers of shape (3,).
+    """
+    shape = np.shape(eta) if not isinstance(eta, np.ndarray) else eta.shape
+    if shape != (3,):
+        raise ValueError(f"{name}: expected shape (3,) [x, y, psi], got shape {shape}")
+    try:
+        out[0] = eta[0]  # type: ignore[index]
+        out[1] = eta[1]  # type: ignore[index]
+        out[2] = eta[2]  # type: ignore[index]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected three numbers [x, y, psi], got {eta!r}") from None
+    if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
+        raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
+    return out

@@ -9,6 +9,7 @@ import numpy as np
 
 from . import _kernels as K
 from .geometry import Obstacle, Reference, pack_obstacles
+from .model import read_state
 from .rti import RtiCore, StepInfo
 from .settings import ReplannerSettings
 
@@ -123,6 +124,7 @@ class Replanner:
             settings.horizon, settings.control_horizon, settings.dt, settings.limits,
             settings.solver, settings.R_delta, self.cost.n_halfspaces,
         )
+        self._eta = np.zeros(3)
         self._plan = np.zeros((settings.horizon + 1, 3))
         self._plan_view = self._plan.view()
         self._plan_view.flags.writeable = False
@@ -170,7 +172,8 @@ class Replanner:
         ndarray, shape (N+1, 3)
             eta_plan, row 0 equal to ``eta``; read-only, overwritten by the next call.
         """
-        self.cost.set_reference(eta, t)
-        self.core.step(eta, nu_prev, self.cost)
+        read_state(eta, self._eta)
+        self.cost.set_reference(self._eta, t)
+        self.core.step(self._eta, nu_prev, self.cost)
         self._plan[:] = self.core.x_solution
         return self._plan_view

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from . import _kernels as K
+from .model import read_state
 from .rti import RtiCore, StepInfo
 from .settings import TrackerSettings
 
@@ -71,6 +72,7 @@ class Tracker:
             settings.horizon, settings.control_horizon, settings.dt, settings.limits,
             settings.solver, settings.R_delta,
         )
+        self._eta = np.zeros(3)
         self._output = np.zeros(3)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
@@ -110,11 +112,12 @@ class Tracker:
             [u, v, r] [m/s, m/s, rad/s], inside the bounds. A read-only view of a
             buffer the next call overwrites: copy it to keep it.
         """
+        read_state(eta, self._eta)
         if np.shape(eta_plan) != self.cost.reference.shape:
             raise ValueError(
                 f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
             )
         self.cost.reference[:] = eta_plan
-        self.core.step(eta, self._output if nu_prev is None else nu_prev, self.cost)
+        self.core.step(self._eta, self._output if nu_prev is None else nu_prev, self.cost)
         np.clip(self.core.w_lin[0], self.core.input_lower, self.core.input_upper, out=self._output)
         return self._output_view
