@@ -7,6 +7,8 @@ follows the re-planned trajectory under speed limits (eqs. 6-10).
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import metrics
+from .backstepping import Backstepping
 from .controller import Controller, ControllerInfo
 from .errors import RtiMpcError, RtiMpcWarning, ScenarioError
 from .geometry import (
@@ -27,6 +29,7 @@ from .settings import (
     SolverSettings,
     TrackerSettings,
 )
+from .simulate import Disturbances, SimResult, simulate
 from .tracker import Tracker
 
 try:
@@ -35,10 +38,12 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 __all__ = [
+    "Backstepping",
     "BacksteppingSettings",
     "CircleObstacle",
     "CircleReference",
     "Controller",
+    "Disturbances",
     "ControllerInfo",
     "Limits",
     "PointObstacle",
@@ -50,6 +55,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "SegmentObstacle",
+    "SimResult",
     "SolverSettings",
     "SolverStatus",
     "StepInfo",
@@ -59,6 +65,8 @@ __all__ = [
     "__version__",
     "list_builtin_scenarios",
     "load_scenario",
+    "metrics",
     "pack_obstacles",
     "scenario_from_dict",
+    "simulate",
 ]

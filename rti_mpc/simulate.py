@@ -1,0 +1,307 @@
+"""Closed-loop simulation of a scenario, with optional disturbances."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass, field, fields
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+
+from .backstepping import Backstepping
+from .controller import Controller
+from .geometry import WaypointReference, pack_obstacles
+from .model import euler_step, eta_dot
+from .scenario import Scenario
+
+__all__ = ["Disturbances", "SimResult", "simulate"]
+
+
+def _vector3(name: str, value: Sequence[float]) -> tuple[float, float, float]:
+    items = tuple(float(v) for v in value)
+    if len(items) != 3 or not all(math.isfinite(v) and v >= 0 for v in items):
+        raise ValueError(f"Disturbances.{name}: expected three finite numbers >= 0, got {value!r}")
+    return items  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """What the simulated world does that the controller's model does not know.
+
+    Parameters
+    ----------
+    noise_std : tuple of 3 float
+        Standard deviation of white measurement noise on [x, y, psi] [m, m, rad].
+    seed : int
+        Seed of the noise generator (runs are reproducible).
+    current : tuple of 2 float
+        A constant water current [m/s] in the inertial frame, added to the plant.
+    plant : {"euler", "rk4"}
+        The plant's integrator: the controller's own Euler step, or RK4 with
+        ``substeps`` sub-steps per sample (a model mismatch).
+    substeps : int
+        RK4 sub-steps per sample.
+    obstacle_appear_times : tuple of float or None
+        Per obstacle, the time [s] from which the controller knows it (``0`` or
+        ``None`` for known from the start); before that it is switched off.
+    """
+
+    noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 0
+    current: tuple[float, float] = (0.0, 0.0)
+    plant: Literal["euler", "rk4"] = "euler"
+    substeps: int = 4
+    obstacle_appear_times: tuple[float | None, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "noise_std", _vector3("noise_std", self.noise_std))
+        current = tuple(float(v) for v in self.current)
+        if len(current) != 2 or not all(math.isfinite(v) for v in current):
+            raise ValueError(f"Disturbances.current: expected [vx, vy], got {self.current!r}")
+        object.__setattr__(self, "current", current)
+        if self.plant not in ("euler", "rk4"):
+            raise ValueError(f"Disturbances.plant: expected 'euler' or 'rk4', got {self.plant!r}")
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"Disturbances.substeps: expected an integer >= 1, got {self.substeps!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"Disturbances.seed: expected an integer, got {self.seed!r}")
+        if self.obstacle_appear_times is not None:
+            times = tuple(None if v is None else float(v) for v in self.obstacle_appear_times)
+            if not all(v is None or (math.isfinite(v) and v >= 0) for v in times):
+                raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 or None")
+            object.__setattr__(self, "obstacle_appear_times", times)
+
+
+@dataclass
+class SimResult:
+    """Everything a closed-loop run recorded; n samples.
+
+    Attributes
+    ----------
+    scenario, controller : str
+        Scenario name and ``"mpc"`` or ``"backstepping"``.
+    dt : float
+        Sample time [s].
+    time : ndarray, shape (n+1,)
+        Sample times [s].
+    states : ndarray, shape (n+1, 3)
+        True plant states [x, y, psi].
+    measurements : ndarray, shape (n, 3)
+        What the controller was given (states plus noise).
+    inputs : ndarray, shape (n, 3)
+        Applied inputs [u, v, r].
+    references : ndarray, shape (n+1, 3)
+        Global reference eta_ref(t).
+    plans : ndarray, shape (n, Np+1, 3)
+        Re-planned trajectory of every step.
+    step_time, replanner_time, tracker_time : ndarray, shape (n,)
+        Seconds per step, whole and per layer (tracker time 0 for backstepping).
+    replanner_status, tracker_status : ndarray of int, shape (n,)
+        :class:`~rti_mpc.SolverStatus` codes (tracker 0 for backstepping).
+    iterations : ndarray of int, shape (n, 2)
+        OSQP iterations of the re-planner and the tracker.
+    fallback : ndarray of bool, shape (n,)
+        Whether any layer fell back.
+    clearance : ndarray, shape (n+1, n_obs)
+        Clearance of the true state to each inflated obstacle [m] (< 0 inside).
+    limits : ndarray, shape (3,)
+        Input bounds [u, v, r].
+    turning_times : ndarray, shape (m,)
+        Times of the reference's interior waypoints (empty for a circle).
+    obstacle_a, obstacle_b : ndarray, shape (n_obs, 2)
+        Obstacle cores (segments; a point has a == b) [m].
+    obstacle_radius, obstacle_own_radius : ndarray, shape (n_obs,)
+        Inflated radius and the obstacle's own radius (0 for points and segments).
+    """
+
+    scenario: str
+    controller: str
+    dt: float
+    time: np.ndarray
+    states: np.ndarray
+    measurements: np.ndarray
+    inputs: np.ndarray
+    references: np.ndarray
+    plans: np.ndarray
+    step_time: np.ndarray
+    replanner_time: np.ndarray
+    tracker_time: np.ndarray
+    replanner_status: np.ndarray
+    tracker_status: np.ndarray
+    iterations: np.ndarray
+    fallback: np.ndarray
+    clearance: np.ndarray
+    limits: np.ndarray
+    turning_times: np.ndarray
+    obstacle_a: np.ndarray
+    obstacle_b: np.ndarray
+    obstacle_radius: np.ndarray
+    obstacle_own_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def steps(self) -> int:
+        """Number of samples n."""
+        return int(self.inputs.shape[0])
+
+    def save_npz(self, path: str | os.PathLike) -> None:
+        """Write every field to a compressed ``.npz`` file."""
+        arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+        np.savez_compressed(path, **arrays)
+
+    @classmethod
+    def load_npz(cls, path: str | os.PathLike) -> "SimResult":
+        """Read a file written by :meth:`save_npz`."""
+        with np.load(path, allow_pickle=False) as data:
+            values = {f.name: data[f.name] for f in fields(cls)}
+        for name in ("scenario", "controller"):
+            values[name] = str(values[name])
+        values["dt"] = float(values["dt"])
+        return cls(**values)
+
+    def save_csv(self, path: str | os.PathLike) -> None:
+        """Write one row per sample: time, state, input, reference, timing, status."""
+        header = ["t", "x", "y", "psi", "u", "v", "r", "x_ref", "y_ref", "psi_ref",
+                  "step_time_s", "replanner_status", "tracker_status", "fallback"]
+        header += [f"clearance_{i}" for i in range(self.clearance.shape[1])]
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(header)
+            for n in range(self.steps):
+                writer.writerow(
+                    [f"{self.time[n]:.6g}", *self.states[n], *self.inputs[n], *self.references[n],
+                     self.step_time[n], int(self.replanner_status[n]),
+                     int(self.tracker_status[n]), int(self.fallback[n]), *self.clearance[n]]
+                )
+
+
+def _rk4(eta: np.ndarray, nu: np.ndarray, dt: float, substeps: int,
+         current: np.ndarray) -> np.ndarray:
+    def f(state: np.ndarray) -> np.ndarray:
+        d = eta_dot(state, nu)
+        d[:2] += current
+        return d
+
+    h = dt / substeps
+    x = np.array(eta, dtype=float)
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def simulate(
+    scenario: Scenario,
+    controller: Literal["mpc", "backstepping"] = "mpc",
+    *,
+    steps: int | None = None,
+    disturbances: Disturbances | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimResult:
+    """Run the closed loop of ``scenario`` and record it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to run (see :func:`~rti_mpc.load_scenario`).
+    controller : {"mpc", "backstepping"}
+        The two-layer MPC :class:`~rti_mpc.Controller` or the backstepping baseline.
+    steps : int, optional
+        Samples to run; defaults to ``scenario.steps``. Past the reference's end
+        the reference holds its last point.
+    disturbances : Disturbances, optional
+        Measurement noise, current, plant mismatch, late obstacles.
+    progress : callable, optional
+        Called as ``progress(done, total)`` after every step.
+
+    Returns
+    -------
+    SimResult
+    """
+    if controller not in ("mpc", "backstepping"):
+        raise ValueError(f"controller: expected 'mpc' or 'backstepping', got {controller!r}")
+    n = scenario.steps if steps is None else int(steps)
+    if n < 1:
+        raise ValueError(f"steps: expected an integer >= 1, got {steps!r}")
+    world = Disturbances() if disturbances is None else disturbances
+    dt = scenario.dt
+    if controller == "mpc":
+        ctrl: Controller | Backstepping = Controller.from_scenario(scenario)
+    else:
+        ctrl = Backstepping.from_scenario(scenario)
+    layered = isinstance(ctrl, Controller)
+    appear = world.obstacle_appear_times
+    if appear is not None and len(appear) != len(scenario.obstacles):
+        raise ValueError(
+            f"Disturbances.obstacle_appear_times: expected {len(scenario.obstacles)} entries, "
+            f"got {len(appear)}"
+        )
+    packed = pack_obstacles(scenario.obstacles, scenario.vehicle_radius)
+    rng = np.random.default_rng(world.seed)
+    noise = np.asarray(world.noise_std)
+    current = np.asarray(world.current)
+    n_plan = scenario.replanner.horizon + 1
+
+    time_s = dt * np.arange(n + 1)
+    states = np.zeros((n + 1, 3))
+    measurements = np.zeros((n, 3))
+    inputs = np.zeros((n, 3))
+    plans = np.zeros((n, n_plan, 3))
+    timing = np.zeros((n, 3))
+    status = np.zeros((n, 2), dtype=np.int64)
+    iterations = np.zeros((n, 2), dtype=np.int64)
+    fallback = np.zeros(n, dtype=bool)
+    clearance = np.zeros((n + 1, packed.count))
+    states[0] = scenario.initial_state
+    if packed.count:
+        clearance[0] = packed.nearest(states[0])[1]
+
+    for k in range(n):
+        t = time_s[k]
+        if appear is not None:
+            for i, t_on in enumerate(appear):
+                ctrl.replanner.set_obstacle_active(i, t_on is None or t >= t_on)
+        measured = states[k] + (rng.normal(0.0, 1.0, 3) * noise if noise.any() else 0.0)
+        measurements[k] = measured
+        nu = ctrl.step(measured, t)
+        inputs[k] = nu
+        plans[k] = ctrl.plan
+        rp = ctrl.replanner.info
+        if layered:
+            tk = ctrl.info.tracker
+            timing[k] = (ctrl.info.total_time, rp.total_time, tk.total_time)
+            status[k] = (int(rp.status), int(tk.status))
+            iterations[k] = (rp.iterations, tk.iterations)
+            fallback[k] = rp.fallback or tk.fallback
+        else:
+            timing[k] = (rp.total_time, rp.total_time, 0.0)
+            status[k] = (int(rp.status), 0)
+            iterations[k] = (rp.iterations, 0)
+            fallback[k] = rp.fallback
+        if world.plant == "rk4":
+            states[k + 1] = _rk4(states[k], inputs[k], dt, world.substeps, current)
+        else:
+            states[k + 1] = euler_step(states[k], inputs[k], dt)
+            states[k + 1, :2] += dt * current
+        if packed.count:
+            clearance[k + 1] = packed.nearest(states[k + 1])[1]
+        if progress is not None:
+            progress(k + 1, n)
+
+    reference = scenario.reference
+    turning = (np.asarray(reference.times[1:-1], dtype=float)
+               if isinstance(reference, WaypointReference) else np.zeros(0))
+    own = np.array([getattr(o, "radius", 0.0) for o in scenario.obstacles], dtype=float)
+    return SimResult(
+        scenario=scenario.name, controller=controller, dt=dt, time=time_s, states=states,
+        measurements=measurements, inputs=inputs, references=reference.evaluate(time_s),
+        plans=plans, step_time=timing[:, 0], replanner_time=timing[:, 1],
+        tracker_time=timing[:, 2], replanner_status=status[:, 0], tracker_status=status[:, 1],
+        iterations=iterations, fallback=fallback, clearance=clearance,
+        limits=scenario.limits.upper, turning_times=turning, obstacle_a=packed.a,
+        obstacle_b=packed.b, obstacle_radius=packed.radius, obstacle_own_radius=own,
+    )
