@@ -1,14 +1,57 @@
-"""Command-line front end: ``rti-mpc``."""
+"""Command-line front end: ``rti-mpc run SCENARIO``, ``rti-mpc list``, ``rti-mpc check``."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
+from pathlib import Path
+from typing import Sequence, TextIO
 
-from . import __version__, list_builtin_scenarios, load_scenario
+from . import __version__, list_builtin_scenarios, load_scenario, metrics
 from .errors import ScenarioError
+from .simulate import SimResult, simulate
 
 __all__ = ["main"]
+
+_COLUMNS = (
+    ("controller", "controller", "{}"),
+    ("rms_error_m", "RMS err [m]", "{:.4f}"),
+    ("final_error_m", "final err [m]", "{:.4f}"),
+    ("min_clearance_m", "min clear [m]", "{:.3f}"),
+    ("max_abs_normalised_input", "max |nu|/bound", "{:.2f}"),
+    ("max_abs_normalised_jump", "max |jump|/bound", "{:.2f}"),
+    ("step_median_us", "step median [us]", "{:.0f}"),
+    ("step_p99_us", "step p99 [us]", "{:.0f}"),
+    ("fallbacks", "fallbacks", "{}"),
+)
+
+
+class _Progress:
+    """A one-line progress bar on a terminal, shown once a run takes more than a moment."""
+
+    def __init__(self, label: str, stream: TextIO, enabled: bool, delay: float = 0.5) -> None:
+        self.label, self.stream, self.enabled, self.delay = label, stream, enabled, delay
+        self.start = time.monotonic()
+        self.last = 0.0
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self.start < self.delay or (now - self.last < 0.1 and done < total):
+            return
+        self.last = now
+        width = 30
+        filled = int(width * done / total)
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{done}/{total}")
+        self.shown = True
+        if done == total:
+            self.stream.write("\n")
+        self.stream.flush()
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -18,26 +61,109 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"rti-mpc {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    check = commands.add_parser(
-        "check", help="load a scenario (built-in name or TOML path) and report what it holds"
+    names = ", ".join(list_builtin_scenarios())
+    run = commands.add_parser(
+        "run", help="run a scenario in closed loop, print a summary, write data and plots",
+        description="Run SCENARIO in closed loop on an Euler plant, print a summary table "
+                    "and write the recorded data (.npz, .csv), a summary.json and the "
+                    "paper's figures (PNG) into the output directory.",
     )
-    check.add_argument("scenario", help=f"built-in ({', '.join(list_builtin_scenarios())}) or path")
+    run.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
+    run.add_argument("--controller", choices=("mpc", "backstepping", "both"), default="both",
+                     help="which controller to run (default: both, for comparison)")
+    run.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="output directory (default: ./out/<scenario name>)")
+    run.add_argument("--no-plots", action="store_true", help="write data only, no figures")
+    run.add_argument("--steps", type=int, default=None,
+                     help="closed-loop samples (default: the scenario's steps)")
+    run.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                     help="show a progress bar (default: on a terminal)")
+    commands.add_parser("list", help="list the built-in scenarios")
+    check = commands.add_parser("check", help="load a scenario and say what it holds")
+    check.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
     return parser
+
+
+def _fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def _table(rows: Sequence[dict]) -> str:
+    header = [title for _, title, _ in _COLUMNS]
+    body = [[fmt.format(row[key]) for key, _, fmt in _COLUMNS] for row in rows]
+    widths = [max(len(cell) for cell in column) for column in zip(header, *body)]
+    lines = ["  ".join(cell.rjust(w) for cell, w in zip(header, widths))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(cell.rjust(w) for cell, w in zip(line, widths)) for line in body]
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.steps is not None and args.steps < 1:
+        return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as error:
+        return _fail(str(error))
+    if not args.no_plots:
+        try:
+            from . import plotting
+        except ImportError as error:
+            return _fail(f"{error} (or pass --no-plots)")
+    out = Path("out") / scenario.name if args.out is None else args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return _fail(f"--out: cannot create {out}: {error.strerror}")
+    controllers = ("mpc", "backstepping") if args.controller == "both" else (args.controller,)
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    results: list[SimResult] = []
+    rows = []
+    written: list[Path] = []
+    for name in controllers:
+        bar = _Progress(f"{scenario.name} {name}", sys.stderr, show)
+        result = simulate(scenario, name, steps=args.steps, progress=bar)
+        results.append(result)
+        rows.append({"controller": name, **metrics.summary(result)})
+        for suffix, save in ((".npz", result.save_npz), (".csv", result.save_csv)):
+            path = out / f"{scenario.name}_{name}{suffix}"
+            save(path)
+            written.append(path)
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps({"scenario": scenario.name, "source": scenario.source,
+                                        "runs": rows}, indent=2))
+    written.append(summary_path)
+    if not args.no_plots:
+        written += plotting.save_all(results, out, scenario.name)
+    print(f"{scenario.name}: {results[0].steps} samples of {scenario.dt} s, "
+          f"{len(scenario.obstacles)} obstacles ({scenario.source})")
+    print(_table(rows))
+    print(f"wrote {len(written)} files to {out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 success, 2 bad input)."""
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
+    if args.command == "run":
+        return _run(args)
+    if args.command == "list":
+        print("\n".join(list_builtin_scenarios()))
         return 0
-    try:
-        scenario = load_scenario(args.scenario)
-    except ScenarioError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(f"{scenario.name}: {scenario.steps} steps of {scenario.dt} s, "
-          f"{len(scenario.obstacles)} obstacles, re-planner Np={scenario.replanner.horizon}, "
-          f"tracker Np={scenario.tracker.horizon}")
+    if args.command == "check":
+        try:
+            scenario = load_scenario(args.scenario)
+        except ScenarioError as error:
+            return _fail(str(error))
+        print(f"{scenario.name}: {scenario.steps} steps of {scenario.dt} s, "
+              f"{len(scenario.obstacles)} obstacles, re-planner Np={scenario.replanner.horizon}, "
+              f"tracker Np={scenario.tracker.horizon}")
+        return 0
+    parser.print_help()
     return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
