@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 OSQP_INF = 1e30
@@ -181,6 +180,20 @@ def obstacle_clearances(px, py, obs_a, obs_b, obs_radius, nearest_out, clearance
         nearest_out[o, 0] = cx
         nearest_out[o, 1] = cy
         clearance_out[o] = math.hypot(px - cx, py - cy) - obs_radius[o]
+
+
+@njit(cache=True)
+def min_active_clearance(px, py, obs_a, obs_b, obs_radius, obs_active):
+    """Smallest clearance [m] from (px, py) to the active obstacles (inf if none)."""
+    best = math.inf
+    for o in range(obs_radius.shape[0]):
+        if not obs_active[o]:
+            continue
+        cx, cy, _ = nearest_on_segment(
+            px, py, obs_a[o, 0], obs_a[o, 1], obs_b[o, 0], obs_b[o, 1]
+        )
+        best = min(best, math.hypot(px - cx, py - cy) - obs_radius[o])
+    return best
 
 
 @njit(cache=True, inline="always")

@@ -34,12 +34,22 @@ class ControllerInfo:
         Seconds spent in the last :meth:`Controller.step`.
     steps : int
         Steps since construction or reset.
+    clearance : float
+        Clearance [m] of the last measured state to the nearest active inflated
+        obstacle: negative when the vehicle is inside one (the clearance
+        constraints then push it out); ``inf`` without obstacles.
     """
 
     replanner: StepInfo
     tracker: StepInfo
     total_time: float = 0.0
     steps: int = 0
+    clearance: float = math.inf
+
+    @property
+    def inside_obstacle(self) -> bool:
+        """Whether the last measured state was inside an inflated obstacle."""
+        return self.clearance < 0.0
 
     @property
     def fallback(self) -> bool:
@@ -170,6 +180,7 @@ class Controller:
         nu = self.tracker.step(self._eta, self._tracker_target, self._nu)
         self._nu[:] = nu
         self._last_t = t
+        self.info.clearance = self.replanner.clearance
         self.info.steps += 1
         self.info.total_time = (time.perf_counter_ns() - t_start) * 1e-9
         return self._nu_view

@@ -125,6 +125,9 @@ class Replanner:
             settings.solver, settings.R_delta, self.cost.n_halfspaces,
         )
         self._eta = np.zeros(3)
+        self.clearance = math.inf
+        """Clearance [m] of the last measured state to the nearest active inflated obstacle
+        (negative inside one; ``inf`` without obstacles)."""
         self._plan = np.zeros((settings.horizon + 1, 3))
         self._plan_view = self._plan.view()
         self._plan_view.flags.writeable = False
@@ -173,6 +176,10 @@ class Replanner:
             eta_plan, row 0 equal to ``eta``; read-only, overwritten by the next call.
         """
         read_state(eta, self._eta)
+        obs = self.cost.obstacles
+        self.clearance = K.min_active_clearance(
+            self._eta[0], self._eta[1], obs.a, obs.b, obs.radius, self.cost.obstacle_active
+        )
         self.cost.set_reference(self._eta, t)
         self.core.step(self._eta, nu_prev, self.cost)
         self._plan[:] = self.core.x_solution

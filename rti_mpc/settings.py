@@ -124,7 +124,10 @@ class SolverSettings:
     ----------
     sqp_iterations : int
         Linearise-and-solve repetitions per sample. 1 is the real-time iteration;
-        more converge toward the full NLP solution (used by tests and baselines).
+        more converge toward the full NLP solution (used by tests and baselines)
+        where full Gauss-Newton steps converge. With large residuals (a reference
+        the bounds cannot follow) undamped steps can cycle between two points:
+        ``input_regularization`` > 0 damps them (tests show both).
     first_step_iterations : int
         Repetitions at the very first sample, when there is no previous solution to
         shift: a cold first step otherwise makes the first speed jump.

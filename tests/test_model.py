@@ -1,0 +1,185 @@
+"""The kinematic model: numpy model vs numba kernels vs finite differences and direct formulas."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rti_mpc import _kernels as K
+from rti_mpc import model
+
+FD_STEP = 1e-6
+FD_TOL = 1e-6  # central differences of smooth trig terms with |h nu| <~ 10
+SEEDS = range(10)
+
+finite = st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
+state = st.tuples(finite, finite, st.floats(-40.0, 40.0)).map(np.array)
+speed = st.tuples(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0), st.floats(-2.0, 2.0)).map(np.array)
+step = st.floats(1e-3, 0.5)
+
+
+def random_point(seed):
+    rng = np.random.default_rng(seed)
+    eta = np.array([*rng.normal(size=2) * 10.0, rng.uniform(-20.0, 20.0)])
+    nu = rng.normal(size=3) * [4.0, 4.0, 1.0]
+    return eta, nu, float(rng.uniform(0.01, 0.5))
+
+
+def central_differences(eta, nu, h):
+    """d euler_step / d eta and d euler_step / d nu by central differences."""
+    A = np.zeros((3, 3))
+    B = np.zeros((3, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = FD_STEP
+        A[:, i] = model.euler_step(eta + e, nu, h) - model.euler_step(eta - e, nu, h)
+        B[:, i] = model.euler_step(eta, nu + e, h) - model.euler_step(eta, nu - e, h)
+    A /= 2 * FD_STEP
+    B /= 2 * FD_STEP
+    return A, B
+
+
+def kernel_jacobians(eta, nu, h):
+    A = np.full((3, 3), np.nan)
+    B = np.full((3, 3), np.nan)
+    K.euler_jacobians(eta, nu, h, A, B)
+    return A, B
+
+
+def direct_euler(eta, nu, h):
+    """Euler step written out from eta_{k+1} = eta_k + h J(psi) nu."""
+    x, y, psi = eta
+    u, v, r = nu
+    return np.array([x + h * (u * math.cos(psi) - v * math.sin(psi)),
+                     y + h * (u * math.sin(psi) + v * math.cos(psi)),
+                     psi + h * r])
+
+
+# ------------------------------------------------------------------- Jacobians vs FD
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_model_jacobians_match_finite_differences(seed):
+    eta, nu, h = random_point(seed)
+    A, B = model.euler_jacobians(eta, nu, h)
+    A_fd, B_fd = central_differences(eta, nu, h)
+    np.testing.assert_allclose(A, A_fd, rtol=0, atol=FD_TOL)
+    np.testing.assert_allclose(B, B_fd, rtol=0, atol=FD_TOL)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_kernel_jacobians_match_finite_differences(seed):
+    eta, nu, h = random_point(seed)
+    A, B = kernel_jacobians(eta, nu, h)
+    A_fd, B_fd = central_differences(eta, nu, h)
+    np.testing.assert_allclose(A, A_fd, rtol=0, atol=FD_TOL)
+    np.testing.assert_allclose(B, B_fd, rtol=0, atol=FD_TOL)
+
+
+@settings(max_examples=200, deadline=None)
+@given(eta=state, nu=speed, h=step)
+def test_jacobians_hypothesis(eta, nu, h):
+    A_fd, B_fd = central_differences(eta, nu, h)
+    A_m, B_m = model.euler_jacobians(eta, nu, h)
+    A_k, B_k = kernel_jacobians(eta, nu, h)
+    # FD error is O(FD_STEP^2 h |nu|) plus round-off O(eps |eta| / FD_STEP) ~ 1e-8
+    for got in (A_m, A_k):
+        np.testing.assert_allclose(got, A_fd, rtol=0, atol=FD_TOL)
+    for got in (B_m, B_k):
+        np.testing.assert_allclose(got, B_fd, rtol=0, atol=FD_TOL)
+    # the kernel writes every entry (it must not rely on pre-zeroed buffers)
+    np.testing.assert_allclose(A_k, A_m, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(B_k, B_m, rtol=0, atol=1e-14)
+
+
+# ---------------------------------------------------------------- steps and rollouts
+
+
+@settings(max_examples=200, deadline=None)
+@given(eta=state, nu=speed, h=step)
+def test_euler_step_kernel_matches_model(eta, nu, h):
+    expected = direct_euler(eta, nu, h)
+    out = np.full(3, np.nan)
+    K.euler_step(eta, nu, h, out)
+    np.testing.assert_allclose(out, expected, rtol=1e-14, atol=1e-13)
+    np.testing.assert_allclose(model.euler_step(eta, nu, h), expected, rtol=1e-14, atol=1e-13)
+    np.testing.assert_allclose(model.eta_dot(eta, nu) * h + eta, expected, rtol=1e-14, atol=1e-13)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("N, Nc", [(1, 1), (9, 1), (9, 2), (9, 9), (25, 4)])
+def test_rollout_kernel_matches_model(seed, N, Nc):
+    rng = np.random.default_rng(seed)
+    x0 = np.array([*rng.normal(size=2) * 5.0, rng.uniform(-10.0, 10.0)])
+    w = rng.normal(size=(Nc, 3)) * [3.0, 3.0, 1.0]
+    h = float(rng.uniform(0.01, 0.2))
+    expected = np.zeros((N + 1, 3))
+    expected[0] = x0
+    for k in range(N):
+        expected[k + 1] = model.euler_step(expected[k], w[min(k, Nc - 1)], h)
+    out = np.full((N + 1, 3), np.nan)
+    K.rollout(x0, w, h, out)
+    np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-12)
+
+
+# ------------------------------------------------------------------------ wrap_angle
+
+
+WRAP_CASES = [
+    (math.pi, 0), (-math.pi, 0), (0.0, 0), (1.0, 0), (-1.0, 0), (3.0, 0), (-3.0, 0),
+    (math.pi, 1), (math.pi, -1), (math.pi, 7), (math.pi, -7), (0.5, 3), (-2.5, -4),
+    (2.0, 20), (-0.1, -50), (math.pi - 1e-9, 3), (-math.pi + 1e-9, -3), (0.0, 100),
+]
+
+
+@pytest.mark.parametrize("base, turns", WRAP_CASES)
+def test_wrap_angle_many_turns(base, turns):
+    angle = base + 2 * math.pi * turns
+    # angle - base is computed with round-off ~ |angle| eps
+    tol = 4 * np.finfo(float).eps * max(1.0, abs(angle))
+    # base is the wrap of base + 2 pi turns by construction; -pi maps to +pi
+    want = math.pi if base == -math.pi else base
+    for got in (K.wrap_angle(angle), model.wrap_angle(angle)):
+        assert -math.pi < got <= math.pi
+        if abs(abs(want) - math.pi) < tol:
+            # at the branch cut round-off may land on either side; both mean pi
+            assert abs(abs(got) - math.pi) <= tol
+        else:
+            assert abs(got - want) <= tol, (angle, got, want)
+
+
+def test_wrap_angle_exact_pi():
+    for angle in (math.pi, -math.pi):
+        assert K.wrap_angle(angle) == math.pi
+        assert model.wrap_angle(angle) == math.pi
+
+
+def direct_wrap(angle):
+    """(-pi, pi] by the formula a - 2 pi ceil((a - pi) / 2 pi)."""
+    return angle - 2 * math.pi * math.ceil((angle - math.pi) / (2 * math.pi))
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.floats(-1e3, 1e3, allow_nan=False))
+def test_wrap_angle_hypothesis(angle):
+    want = direct_wrap(angle)
+    tol = 8 * np.finfo(float).eps * max(1.0, abs(angle))
+    for got in (K.wrap_angle(angle), float(model.wrap_angle(angle))):
+        assert -math.pi < got <= math.pi
+        # same angle modulo 2 pi
+        assert abs(math.remainder(got - angle, 2 * math.pi)) <= tol
+        diff = abs(got - want)
+        assert diff <= tol or abs(diff - 2 * math.pi) <= tol  # both near the cut
+
+
+def test_model_wrap_angle_vectorised():
+    rng = np.random.default_rng(0)
+    angles = rng.uniform(-100.0, 100.0, 1000)
+    got = model.wrap_angle(angles)
+    want = np.array([direct_wrap(a) for a in angles])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got, [K.wrap_angle(a) for a in angles], rtol=0, atol=1e-12)

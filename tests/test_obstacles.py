@@ -1,0 +1,516 @@
+"""Obstacle geometry, the potential's shape and reference evaluation against brute force.
+
+Every kernel of ``rti_mpc._kernels`` that the re-planner uses for geometry is
+checked against an independent computation: nearest points and clearances
+against dense sampling of each obstacle (refined to ~1e-12 around the best
+sample), the potential against finite differences, and the reference kernels
+against the plain-numpy classes of ``rti_mpc.geometry``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rti_mpc import _kernels as K
+from rti_mpc.geometry import (
+    CircleObstacle,
+    CircleReference,
+    PointObstacle,
+    SegmentObstacle,
+    WaypointReference,
+    pack_obstacles,
+    path_reference_time,
+)
+
+SAMPLES = 20001
+TOL = 1e-6
+
+# ---------------------------------------------------------------------------
+# brute force
+# ---------------------------------------------------------------------------
+
+
+def _refine(slope, lo, hi, iterations=200):
+    """Minimiser on [lo, hi] of a function with increasing derivative ``slope``.
+
+    Bisection on the derivative's sign: the distance is flat near its minimum, so
+    comparing distances (golden section) would stall at ~sqrt(rounding) * distance.
+    """
+    if slope(lo) >= 0.0:
+        return lo
+    if slope(hi) <= 0.0:
+        return hi
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if slope(mid) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+def brute_segment(p, a, b):
+    """Nearest point of segment a-b to p and its distance, by sampling and refinement."""
+    p, a, b = (np.asarray(v, dtype=float) for v in (p, a, b))
+    s = np.linspace(0.0, 1.0, SAMPLES)
+    pts = a + s[:, None] * (b - a)
+    dist = np.hypot(*(pts - p).T)
+    i = int(np.argmin(dist))
+
+    d = b - a
+
+    def slope(u):  # d/du of |a + u d - p|^2 / 2
+        return float(np.dot(a + u * d - p, d))
+
+    u = _refine(slope, s[max(i - 1, 0)], s[min(i + 1, SAMPLES - 1)])
+    q = a + u * d
+    return q, math.hypot(p[0] - q[0], p[1] - q[1])
+
+
+def brute_circle(p, c, radius):
+    """Nearest boundary point of the circle and the signed distance to the disc."""
+    p, c = np.asarray(p, dtype=float), np.asarray(c, dtype=float)
+    theta = np.linspace(-math.pi, math.pi, SAMPLES)
+    pts = c + radius * np.column_stack([np.cos(theta), np.sin(theta)])
+    dist = np.hypot(*(pts - p).T)
+    i = int(np.argmin(dist))
+
+    rel = p - c
+
+    def slope(th):  # d/dth of |c + R (cos th, sin th) - p|^2 / 2
+        return float(radius * (rel[0] * math.sin(th) - rel[1] * math.cos(th)))
+
+    th = _refine(slope, theta[max(i - 1, 0)], theta[min(i + 1, SAMPLES - 1)])
+    q = c + radius * np.array([math.cos(th), math.sin(th)])
+    dist = math.hypot(p[0] - q[0], p[1] - q[1])
+    inside = math.hypot(*rel) < radius
+    return q, (-dist if inside else dist)
+
+
+def kernel_nearest(packed, p):
+    nearest = np.full((packed.count, 2), np.nan)
+    clearance = np.full(packed.count, np.nan)
+    K.obstacle_clearances(float(p[0]), float(p[1]), packed.a, packed.b, packed.radius,
+                          nearest, clearance)
+    return nearest, clearance
+
+
+# ---------------------------------------------------------------------------
+# obstacles
+# ---------------------------------------------------------------------------
+
+SEGMENTS = {
+    "oblique": ((-9.406, -0.92), (-10.579, 0.168)),
+    "horizontal": ((1.0, 2.0), (4.0, 2.0)),
+    "vertical": ((0.5, -1.0), (0.5, 3.0)),
+    "long": ((-20.0, -5.0), (30.0, 12.0)),
+    "short": ((2.0, 2.0), (2.0 + 3e-4, 2.0 - 2e-4)),
+    "zero-length": ((1.5, -0.5), (1.5, -0.5)),
+}
+CIRCLES = {
+    "unit": ((0.0, 0.0), 1.0),
+    "offset": ((7.781, 6.282), 0.35),
+    "large": ((-3.0, 4.0), 5.0),
+}
+POINTS = {"origin": (0.0, 0.0), "paper": (9.256, -5.943), "far": (-2.0, -3.0)}
+
+
+def _segment_queries(a, b, rng):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = b - a
+    length = math.hypot(*d)
+    n = np.array([-d[1], d[0]]) / length if length > 0 else np.array([0.0, 1.0])
+    scale = max(length, 1.0)
+    mid = (a + b) / 2
+    special = [
+        a, b, mid,  # on the segment
+        a + 0.3 * d, a + 0.3 * d + 0.7 * n, a + 0.8 * d - 2.0 * n,  # perpendicular feet
+        a - 0.5 * d, b + 0.5 * d,  # on the extension beyond each end
+        a - 0.5 * d + 0.2 * n, b + 0.25 * d - 0.3 * n,  # beyond the ends, off the line
+        a + 1e-9 * n, b - 1e-9 * d,  # nearly on it
+    ]
+    random = mid + scale * rng.uniform(-2.0, 2.0, size=(40, 2))
+    return np.vstack([special, random])
+
+
+def _circle_queries(c, radius, rng):
+    c = np.asarray(c, float)
+    special = [
+        c + [radius, 0.0], c + [0.0, -radius], c + radius * np.array([0.6, 0.8]),  # boundary
+        c + [0.5 * radius, 0.0], c + [0.0, 0.1 * radius], c + [-0.3 * radius, 0.2 * radius],
+        c + [2.0 * radius, 0.0], c + [-0.5 * radius, 3.0 * radius],
+    ]
+    random = c + radius * rng.uniform(-3.0, 3.0, size=(40, 2))
+    return np.vstack([special, random])
+
+
+@pytest.mark.parametrize("hull", [0.0, 0.3])
+@pytest.mark.parametrize("name", list(SEGMENTS))
+def test_segment_nearest_and_clearance_match_brute_force(name, hull):
+    a, b = SEGMENTS[name]
+    packed = pack_obstacles([SegmentObstacle(a, b)], hull)
+    rng = np.random.default_rng(1 + len(name))
+    for p in _segment_queries(a, b, rng):
+        q, dist = brute_segment(p, a, b)
+        nearest, clearance = packed.nearest(p)
+        k_nearest, k_clearance = kernel_nearest(packed, p)
+        np.testing.assert_allclose(nearest[0], q, rtol=0, atol=TOL, err_msg=f"p={p}")
+        np.testing.assert_allclose(clearance[0], dist - hull, rtol=0, atol=TOL, err_msg=f"p={p}")
+        np.testing.assert_allclose(k_nearest[0], q, rtol=0, atol=TOL, err_msg=f"p={p}")
+        np.testing.assert_allclose(k_clearance[0], dist - hull, rtol=0, atol=TOL,
+                                   err_msg=f"p={p}")
+        # the two implementations agree to rounding
+        np.testing.assert_allclose(k_nearest, nearest, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(k_clearance, clearance, rtol=0, atol=1e-12)
+
+
+def test_zero_length_segment_acts_as_point():
+    a = (1.5, -0.5)
+    seg = pack_obstacles([SegmentObstacle(a, a)], 0.2)
+    point = pack_obstacles([PointObstacle(a)], 0.2)
+    rng = np.random.default_rng(7)
+    for p in np.vstack([[a], rng.uniform(-5, 5, size=(50, 2))]):
+        ns, cs = seg.nearest(p)
+        np_, cp = point.nearest(p)
+        ks, kcs = kernel_nearest(seg, p)
+        assert np.all(np.isfinite(ns)) and np.all(np.isfinite(cs)) and np.all(np.isfinite(kcs))
+        np.testing.assert_array_equal(ns[0], a)
+        np.testing.assert_array_equal(ks[0], a)
+        expected = math.hypot(p[0] - a[0], p[1] - a[1]) - 0.2
+        np.testing.assert_allclose(cs[0], expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(kcs[0], expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(cp[0], expected, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(np_, ns)
+
+
+@pytest.mark.parametrize("hull", [0.0, 0.2])
+@pytest.mark.parametrize("name", list(POINTS))
+def test_point_nearest_and_clearance(name, hull):
+    c = POINTS[name]
+    packed = pack_obstacles([PointObstacle(c)], hull)
+    rng = np.random.default_rng(11)
+    queries = np.vstack([[c], np.asarray(c) + rng.uniform(-4, 4, size=(50, 2))])
+    for p in queries:
+        expected = math.hypot(p[0] - c[0], p[1] - c[1]) - hull
+        nearest, clearance = packed.nearest(p)
+        k_nearest, k_clearance = kernel_nearest(packed, p)
+        np.testing.assert_array_equal(nearest[0], c)
+        np.testing.assert_array_equal(k_nearest[0], c)
+        np.testing.assert_allclose(clearance[0], expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(k_clearance[0], expected, rtol=0, atol=1e-12)
+    # at the point itself the clearance is minus the hull radius
+    assert packed.nearest(c)[1][0] == pytest.approx(-hull, abs=1e-15)
+
+
+@pytest.mark.parametrize("hull", [0.0, 0.3])
+@pytest.mark.parametrize("name", list(CIRCLES))
+def test_circle_clearance_matches_brute_force(name, hull):
+    c, radius = CIRCLES[name]
+    packed = pack_obstacles([CircleObstacle(c, radius)], hull)
+    assert packed.radius[0] == pytest.approx(radius + hull)
+    rng = np.random.default_rng(3 + len(name))
+    for p in _circle_queries(c, radius, rng):
+        q, signed = brute_circle(p, c, radius)
+        nearest, clearance = packed.nearest(p)
+        k_nearest, k_clearance = kernel_nearest(packed, p)
+        # the core of a circle is its centre; the clearance is to the inflated disc
+        np.testing.assert_array_equal(nearest[0], c)
+        np.testing.assert_array_equal(k_nearest[0], c)
+        np.testing.assert_allclose(clearance[0], signed - hull, rtol=0, atol=TOL,
+                                   err_msg=f"p={p}")
+        np.testing.assert_allclose(k_clearance[0], signed - hull, rtol=0, atol=TOL,
+                                   err_msg=f"p={p}")
+        # the nearest boundary point lies on the ray from the core's nearest point
+        offset = np.asarray(p) - nearest[0]
+        dist = math.hypot(*offset)
+        if dist > 1e-3:
+            np.testing.assert_allclose(nearest[0] + radius * offset / dist, q, rtol=0, atol=TOL,
+                                       err_msg=f"p={p}")
+    # at the centre: minus the inflated radius
+    assert packed.nearest(c)[1][0] == pytest.approx(-(radius + hull), abs=1e-12)
+    assert kernel_nearest(packed, c)[1][0] == pytest.approx(-(radius + hull), abs=1e-12)
+
+
+def test_mixed_obstacles_pack_in_order_and_match_brute_force():
+    obstacles = [
+        PointObstacle(POINTS["paper"]),
+        SegmentObstacle(*SEGMENTS["oblique"]),
+        CircleObstacle(*CIRCLES["offset"]),
+        SegmentObstacle(*SEGMENTS["zero-length"]),
+        SegmentObstacle(*SEGMENTS["horizontal"]),
+    ]
+    hull = 0.25
+    packed = pack_obstacles(obstacles, hull)
+    assert packed.count == len(obstacles)
+    rng = np.random.default_rng(2024)
+    for p in rng.uniform(-12.0, 12.0, size=(60, 2)):
+        expected_near = []
+        expected_clear = []
+        for obstacle in obstacles:
+            if isinstance(obstacle, CircleObstacle):
+                _, signed = brute_circle(p, obstacle.center, obstacle.radius)
+                expected_near.append(obstacle.center)
+                expected_clear.append(signed - hull)
+            else:
+                a, b, _ = obstacle.core()
+                q, dist = brute_segment(p, a, b)
+                expected_near.append(q)
+                expected_clear.append(dist - hull)
+        nearest, clearance = packed.nearest(p)
+        k_nearest, k_clearance = kernel_nearest(packed, p)
+        for got_near, got_clear in ((nearest, clearance), (k_nearest, k_clearance)):
+            np.testing.assert_allclose(got_near, expected_near, rtol=0, atol=TOL)
+            np.testing.assert_allclose(got_clear, expected_clear, rtol=0, atol=TOL)
+
+
+def test_nearest_on_segment_parameter():
+    cases = [
+        ((0.0, 0.0), (0.0, 0.0), (4.0, 0.0), 0.0),
+        ((2.0, 5.0), (0.0, 0.0), (4.0, 0.0), 0.5),
+        ((9.0, -1.0), (0.0, 0.0), (4.0, 0.0), 1.0),
+        ((-3.0, 1.0), (0.0, 0.0), (4.0, 0.0), 0.0),
+        ((1.0, 1.0), (2.0, 2.0), (2.0, 2.0), 0.0),  # zero length: s = 0, the point itself
+    ]
+    for p, a, b, s_expected in cases:
+        x, y, s = K.nearest_on_segment(*p, *a, *b)
+        assert s == pytest.approx(s_expected, abs=1e-15)
+        q, _ = brute_segment(p, a, b)
+        assert (x, y) == pytest.approx(tuple(q), abs=TOL)
+
+
+# ---------------------------------------------------------------------------
+# the potential's shape
+# ---------------------------------------------------------------------------
+
+POTENTIALS = [(1.0, 0.5), (0.1, 2.0), (1e-3, 0.3), (4.0, 10.0)]
+
+
+@pytest.mark.parametrize("zeta, rng_", POTENTIALS)
+def test_potential_shape_is_continuous_at_the_range(zeta, rng_):
+    slope = rng_ / (rng_ * rng_ + zeta) ** 1.5  # |dg/dd| just below the range
+    previous = math.inf
+    for eps in (1e-1, 1e-2, 1e-3, 1e-6, 1e-9, 1e-12):
+        d = rng_ - eps * rng_
+        g, dg = K.potential_shape(d, zeta, rng_)
+        assert 0.0 < g < previous and dg < 0.0, (eps, g, dg)
+        previous = g
+        if eps <= 1e-3:
+            # g falls linearly to zero with the slope at the range ...
+            assert g == pytest.approx(slope * eps * rng_, rel=1e-2, abs=1e-14), eps
+            # ... so the squared residual S v^2 g^2 reaches zero with zero slope
+            assert g * g / (eps * rng_) <= 1.1 * slope * slope * eps * rng_ + 1e-14
+    # exactly zero at and beyond the range, value and derivative
+    for d in (rng_, math.nextafter(rng_, math.inf), rng_ + 1e-12, rng_ + 1.0, 1e6, math.inf):
+        g, dg = K.potential_shape(d, zeta, rng_)
+        assert g == 0.0 and dg == 0.0, (d, g, dg)
+    # the largest float below the range gives a value at rounding level
+    g, _ = K.potential_shape(math.nextafter(rng_, -math.inf), zeta, rng_)
+    assert 0.0 <= g < 1e-12
+
+
+@pytest.mark.parametrize("zeta, rng_", POTENTIALS + [(1.0, math.inf), (0.2, math.inf)])
+def test_potential_shape_derivative_matches_finite_differences(zeta, rng_):
+    def g_of(d):
+        return K.potential_shape(d, zeta, rng_)[0]
+
+    offset = 0.0 if math.isinf(rng_) else 1.0 / math.sqrt(rng_ * rng_ + zeta)
+    top = 5.0 if math.isinf(rng_) else rng_
+    h = 1e-6
+    for d in np.linspace(0.0, top, 41)[1:-1]:
+        g, dg = K.potential_shape(d, zeta, rng_)
+        assert g == pytest.approx(1.0 / math.sqrt(d * d + zeta) - offset, rel=1e-14, abs=1e-15)
+        fd = (g_of(d + h) - g_of(d - h)) / (2.0 * h)
+        assert dg == pytest.approx(fd, rel=1e-6, abs=1e-8), d
+    # inside the obstacle the clearance is clipped at 0: constant value, zero derivative
+    for d in (-1.0, -1e-3, -1e-12, 0.0):
+        g, dg = K.potential_shape(d, zeta, rng_)
+        assert g == pytest.approx(1.0 / math.sqrt(zeta) - offset, rel=1e-14)
+        assert dg == 0.0
+    if not math.isinf(rng_):
+        for d in (rng_ + 1e-3, rng_ + 0.5, 3 * rng_):
+            fd = (g_of(d + h) - g_of(d - h)) / (2.0 * h)
+            assert fd == 0.0 and K.potential_shape(d, zeta, rng_)[1] == 0.0
+
+
+def test_potential_shape_infinite_range_is_the_paper_potential():
+    for d in (0.0, 0.1, 1.0, 10.0, 1e3):
+        g, _ = K.potential_shape(d, 0.5, math.inf)
+        assert g == pytest.approx(1.0 / math.sqrt(d * d + 0.5), rel=1e-15)
+        assert g > 0.0
+
+
+# ---------------------------------------------------------------------------
+# reference evaluation
+# ---------------------------------------------------------------------------
+
+PAPER_POLYLINE = WaypointReference(
+    points=((3.0, 0.0), (7.0, 4.0), (11.0, 4.0), (15.0, 8.0)),
+    times=(0.0, 5.0, 10.0, 15.0),
+    goal=(15.0, 8.0, math.pi / 4),
+)
+
+CIRCLE_REFS = [
+    CircleReference(radius=10.0, omega=0.5),
+    CircleReference(radius=3.0, omega=-1.2, center=(2.0, -1.0), psi0=0.7),
+    CircleReference(radius=0.5, omega=4.0, center=(-5.0, 5.0), psi0=-3.0),
+]
+WAYPOINT_REFS = [
+    PAPER_POLYLINE,
+    WaypointReference(points=((0.0, 0.0), (20.0, 0.0)), times=(0.0, 20.0)),
+    WaypointReference(points=((1.0, 1.0), (1.0, 5.0), (-2.0, 5.0), (4.0, -3.0), (4.0, 0.0)),
+                      times=(2.0, 2.5, 7.0, 7.1, 12.0)),
+]
+
+
+def _kernel_point(reference, t):
+    packed = reference.pack()
+    out = np.full(3, np.nan)
+    K.reference_point(packed.kind, packed.circle, packed.points, packed.times, float(t), out)
+    return out
+
+
+def _waypoint_times(reference):
+    times = np.asarray(reference.times)
+    first, last = times[0], times[-1]
+    mids = (times[1:] + times[:-1]) / 2
+    near = np.concatenate([times - 1e-9, times + 1e-9,
+                           [math.nextafter(t, -math.inf) for t in times],
+                           [math.nextafter(t, math.inf) for t in times]])
+    rng = np.random.default_rng(5)
+    return np.concatenate([
+        [first - 100.0, first - 1.0, first - 1e-12],  # before the first time
+        times,  # exactly at every waypoint time
+        mids, near,
+        rng.uniform(first, last, 50),
+        [last + 1e-12, last + 0.5, last + 1e3],  # after the last time
+    ])
+
+
+@pytest.mark.parametrize("index", range(len(CIRCLE_REFS)))
+def test_kernel_reference_point_matches_circle_reference(index):
+    reference = CIRCLE_REFS[index]
+    ts = np.concatenate([[-3.0, 0.0, 1e-9, 100.0, 12345.678],
+                         np.random.default_rng(9).uniform(-20, 40, 60)])
+    for t in ts:
+        np.testing.assert_allclose(_kernel_point(reference, t), reference.evaluate(t),
+                                   rtol=1e-14, atol=1e-12, err_msg=f"t={t}")
+    np.testing.assert_allclose(np.array([_kernel_point(reference, t) for t in ts]),
+                               reference.evaluate(ts), rtol=1e-14, atol=1e-12)
+
+
+@pytest.mark.parametrize("index", range(len(WAYPOINT_REFS)))
+def test_kernel_reference_point_matches_waypoint_reference(index):
+    reference = WAYPOINT_REFS[index]
+    ts = _waypoint_times(reference)
+    for t in ts:
+        np.testing.assert_allclose(_kernel_point(reference, t), reference.evaluate(t),
+                                   rtol=0, atol=1e-12, err_msg=f"t={t}")
+    np.testing.assert_allclose(np.array([_kernel_point(reference, t) for t in ts]),
+                               reference.evaluate(ts), rtol=0, atol=1e-12)
+
+
+def test_waypoint_reference_semantics_at_the_ends_and_waypoints():
+    ref = PAPER_POLYLINE
+    headings = [math.atan2(4, 4), 0.0, math.atan2(4, 4)]
+    for source in (ref.evaluate, lambda t: _kernel_point(ref, t)):
+        # before the first time: the first point, with the first heading
+        np.testing.assert_allclose(source(-5.0), [3.0, 0.0, headings[0]], atol=1e-15)
+        # at each waypoint time: the waypoint, with the heading of the segment it starts
+        np.testing.assert_allclose(source(5.0), [7.0, 4.0, headings[1]], atol=1e-15)
+        np.testing.assert_allclose(source(10.0), [11.0, 4.0, headings[2]], atol=1e-15)
+        # at and after the last time: the last point, with the last heading
+        np.testing.assert_allclose(source(15.0), [15.0, 8.0, headings[2]], atol=1e-15)
+        np.testing.assert_allclose(source(99.0), [15.0, 8.0, headings[2]], atol=1e-15)
+        np.testing.assert_allclose(source(7.5), [9.0, 4.0, 0.0], atol=1e-15)
+
+
+@pytest.mark.parametrize("reference", CIRCLE_REFS[:2] + WAYPOINT_REFS,
+                         ids=lambda r: type(r).__name__)
+def test_kernel_reference_fill_matches_evaluate(reference):
+    packed = reference.pack()
+    out = np.zeros((12, 3))
+    for t0 in (-1.0, 0.0, 4.8, 9.95, 14.9, 30.0):
+        K.reference_fill(packed.kind, packed.circle, packed.points, packed.times, t0, 0.05, out)
+        np.testing.assert_allclose(out, reference.evaluate(t0 + 0.05 * np.arange(12)),
+                                   rtol=1e-14, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# the path-reference rule (section 3.3.1)
+# ---------------------------------------------------------------------------
+
+
+def _kernel_path_time(reference, position, t):
+    packed = reference.pack()
+    goal = reference.goal
+    return K.path_reference_time(packed.kind, packed.circle, packed.points, packed.times,
+                                 float(position[0]), float(position[1]),
+                                 float(goal[0]), float(goal[1]), float(t))
+
+
+PATH_REFS = {
+    "polyline": PAPER_POLYLINE,
+    "circle": CircleReference(radius=10.0, omega=0.5, goal=(10.0, 0.0, math.pi / 2)),
+    "circle-cw": CircleReference(radius=4.0, omega=-0.8, center=(1.0, 2.0), psi0=0.3,
+                                 goal=(-3.0, 2.0, 0.0)),
+    "zigzag": WaypointReference(
+        points=((0.0, 0.0), (4.0, 3.0), (8.0, 0.0), (8.0, 6.0), (2.0, 6.0)),
+        times=(0.0, 3.0, 6.0, 9.0, 15.0), goal=(2.0, 6.0, math.pi)),
+}
+
+
+@pytest.mark.parametrize("name", list(PATH_REFS))
+def test_kernel_path_reference_time_matches_geometry(name):
+    reference = PATH_REFS[name]
+    rng = np.random.default_rng(17)
+    positions = rng.uniform(-14.0, 16.0, size=(400, 2))
+    times = rng.uniform(0.0, 30.0, size=400)
+    if isinstance(reference, WaypointReference):
+        # on waypoint coordinates: cuts through waypoints, ties between segments
+        pts = np.asarray(reference.points)
+        positions = np.vstack([positions, pts, pts[:, ::-1], pts + [0.5, 0.0], pts + [0.0, 0.5]])
+        times = np.concatenate([times, rng.uniform(0.0, 30.0, len(positions) - len(times))])
+    for p, t in zip(positions, times):
+        expected = path_reference_time(reference, p, t)
+        got = _kernel_path_time(reference, p, t)
+        assert got == pytest.approx(expected, rel=1e-13, abs=1e-12), (p, t)
+
+
+def test_path_reference_time_picks_the_cut_nearest_the_goal():
+    ref = PAPER_POLYLINE
+    # From (8, 4.5): the vertical line x = 8 cuts the middle leg at (8, 4) (0.5 m away,
+    # time 5 + 0.25 * 5 = 6.25); the horizontal line y = 4.5 cuts the last leg at
+    # (11.5, 4.5) (3.5 m away, time 10 + 0.125 * 5 = 10.625). The rule takes the cut
+    # nearest the goal (15, 8): 24.5 m^2 against 65 m^2, i.e. the far cut.
+    for rule in (path_reference_time, _kernel_path_time):
+        assert rule(ref, (8.0, 4.5), 0.0) == pytest.approx(10.625, abs=1e-12)
+        # From (5, 3): x = 5 cuts the first leg at (5, 2) (t 2.5, 136 m^2 from the goal),
+        # y = 3 at (6, 3) (t 3.75, 106 m^2): the latter.
+        assert rule(ref, (5.0, 3.0), 7.0) == pytest.approx(3.75, abs=1e-12)
+        # From the waypoint (7, 4): y = 4 also cuts the last leg's start (11, 4) at t = 10.
+        assert rule(ref, (7.0, 4.0), 1.0) == pytest.approx(10.0, abs=1e-12)
+        # No line through (0, -5) meets the path: the time itself.
+        assert rule(ref, (0.0, -5.0), 1.234) == 1.234
+    # the reference pose there is the cut point
+    np.testing.assert_allclose(ref.evaluate(10.625)[:2], [11.5, 4.5], atol=1e-12)
+
+
+def test_path_reference_time_on_a_circle_takes_the_lap_nearest_t():
+    ref = PATH_REFS["circle"]  # R 10, w 0.5, goal (10, 0): the point reached at t = pi
+    period = 2 * math.pi / 0.5
+    # from (5, 0): the cuts of y = 0 are (+-10, 0); (10, 0) is the goal itself
+    for t in (0.0, 3.0, period + 1.0, 5 * period - 2.0):
+        for rule in (path_reference_time, _kernel_path_time):
+            tau = rule(ref, (5.0, 0.0), t)
+            np.testing.assert_allclose(ref.evaluate(tau)[:2], [10.0, 0.0], atol=1e-9)
+            assert abs(tau - t) <= period / 2 + 1e-9
+
+
+def test_path_reference_time_needs_a_goal():
+    with pytest.raises(ValueError, match="goal"):
+        path_reference_time(CircleReference(radius=1.0, omega=1.0), (0.0, 0.0), 0.0)

@@ -1,0 +1,427 @@
+"""The numba-filled QP (``RtiCore.qp_matrices``) against a dense numpy assembly.
+
+``dense_qp`` builds P, q, A, l, u and the constant from the problem statement
+(residuals and their Jacobians); the library's fixed-pattern QP must equal it to
+1e-10 relative to each array's magnitude, at random linearisation points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from dense_qp import DenseQp, nearest_point, replanner_qp, tracker_qp
+from reference_nlp import ReplannerProblem, TrackerProblem, replanner_cost, tracker_cost
+from reference_nlp import rollout as ref_rollout
+
+from rti_mpc import (
+    CircleObstacle,
+    CircleReference,
+    Limits,
+    PointObstacle,
+    Replanner,
+    ReplannerSettings,
+    SegmentObstacle,
+    SolverSettings,
+    Tracker,
+    TrackerSettings,
+)
+
+RTOL = 1e-10
+SEEDS = (0, 1, 2)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def full_symmetric(P) -> np.ndarray:
+    """The full Hessian from its upper triangle."""
+    U = P.toarray()
+    assert np.all(np.tril(U, -1) == 0.0), "P must hold the upper triangle only"
+    return U + U.T - np.diag(np.diag(U))
+
+
+def assert_close(name: str, actual: np.ndarray, expected: np.ndarray, rtol: float = RTOL) -> None:
+    """|actual - expected| <= rtol * max(1, max|expected|); +-1e30 entries must match exactly."""
+    actual, expected = np.asarray(actual, float), np.asarray(expected, float)
+    assert actual.shape == expected.shape, f"{name}: shape {actual.shape} != {expected.shape}"
+    huge = np.abs(expected) >= 1e29
+    assert np.array_equal(actual[huge], expected[huge]), f"{name}: infinite bounds differ"
+    assert np.all(np.abs(actual[~huge]) < 1e29), f"{name}: unexpected infinite entries"
+    finite_e = expected[~huge]
+    scale = max(1.0, float(np.max(np.abs(finite_e), initial=0.0)))
+    err = float(np.max(np.abs(actual[~huge] - finite_e), initial=0.0))
+    assert err <= rtol * scale, f"{name}: max error {err:.3e} > {rtol:.0e} * {scale:.3e}"
+
+
+def compare_qp(core, cost, dense: DenseQp, x0, nu_prev, rng) -> tuple:
+    P, q, A, lower, upper, constant = core.qp_matrices(cost, x0, nu_prev)
+    H = full_symmetric(P)
+    assert_close("P", H, dense.H)
+    assert_close("q", q, dense.q)
+    assert_close("A", A.toarray(), dense.A)
+    assert_close("l", lower, dense.l)
+    assert_close("u", upper, dense.u)
+    zbar = dense.zbar
+    # the constant: the QP objective plus the constant is the NLP cost at zbar ...
+    scale = max(1.0, abs(dense.cost_at_zbar))
+    model_at_zbar = constant + 0.5 * zbar @ H @ zbar + q @ zbar
+    assert abs(model_at_zbar - dense.cost_at_zbar) <= RTOL * scale * 10
+    assert abs(constant - dense.constant) <= RTOL * max(1.0, abs(dense.constant)) * 10
+    # ... and the Gauss-Newton model ||r + Jr (z - zbar)||^2 + slack cost away from it
+    for _ in range(3):
+        z = zbar + rng.normal(size=zbar.size)
+        lin = dense.residual + dense.jacobian @ (z - zbar)
+        expected = float(lin @ lin)
+        slack = z[core.layout.slack_offset:]
+        solver = core.solver_settings
+        expected += float(solver.slack_weight * slack @ slack)
+        expected += float(solver.slack_weight_linear * slack.sum())
+        got = constant + 0.5 * z @ H @ z + q @ z
+        assert abs(got - expected) <= 1e-9 * max(1.0, abs(expected))
+    return P, A
+
+
+def random_headings(rng, n, turns=3):
+    return rng.uniform(-math.pi, math.pi, n) + 2 * math.pi * rng.integers(-turns, turns + 1, n)
+
+
+# --------------------------------------------------------------------------- tracker
+
+TRACKER_CASES = [
+    # N, Nc, limits, R_delta, input_regularization
+    pytest.param(9, 2, Limits(8, 8, 1), (0.0, 0.0, 0.0), 0.0, id="paper"),
+    pytest.param(9, 1, Limits(2, 1, 0.5, du=3.0, dr=2.0), (0.1, 0.2, 0.3), 0.0,
+                 id="Nc1-partial-rates"),
+    pytest.param(6, 6, Limits(1, 1, 1, du=1, dv=2, dr=3), (0.3, 0.3, 3.0), 0.5, id="NcNp-rates-lm"),
+    pytest.param(1, 1, Limits(3, 2, 1, dv=5.0), (1.0, 0.0, 0.5), 1e-3, id="N1"),
+    pytest.param(12, 12, Limits(8, 8, 1), (0.05, 0.05, 0.05), 2.0, id="N12-lm"),
+    pytest.param(5, 3, Limits(0.5, 0.5, 0.2), (0.0, 0.0, 0.0), 0.1, id="tight-box"),
+]
+
+
+def make_tracker(N, Nc, limits, r_delta, lm, rng):
+    settings = TrackerSettings(
+        horizon=N, control_horizon=Nc, dt=float(rng.choice([0.05, 0.1])), limits=limits,
+        Q=tuple(rng.uniform(0.5, 20.0, 3)), Q_terminal=tuple(rng.uniform(0.5, 20.0, 3)),
+        R=tuple(rng.uniform(0.001, 0.5, 3)), R_delta=r_delta,
+        solver=SolverSettings(input_regularization=lm),
+    )
+    return settings, Tracker(settings)
+
+
+def random_tracker_point(rng, N, Nc):
+    ref = rng.normal(size=(N + 1, 3)) * 2.0
+    ref[:, 2] = random_headings(rng, N + 1)
+    x_lin = ref + rng.normal(size=(N + 1, 3))
+    x_lin[:, 2] = random_headings(rng, N + 1)  # several turns away from the reference
+    w_lin = rng.normal(size=(Nc, 3)) * 2.0
+    x0 = rng.normal(size=3)
+    x0[2] = random_headings(rng, 1)[0]
+    nu_prev = rng.normal(size=3)
+    return ref, x_lin, w_lin, x0, nu_prev
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("N, Nc, limits, r_delta, lm", TRACKER_CASES)
+def test_tracker_qp_matches_dense(seed, N, Nc, limits, r_delta, lm):
+    rng = np.random.default_rng(100 + seed)
+    settings, tracker = make_tracker(N, Nc, limits, r_delta, lm, rng)
+    ref, x_lin, w_lin, x0, nu_prev = random_tracker_point(rng, N, Nc)
+    tracker.cost.reference[:] = ref
+    tracker.core.x_lin[:] = x_lin
+    tracker.core.w_lin[:] = w_lin
+    dense = tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
+    n_rate = 3 * Nc if limits.has_rate_limits else 0
+    assert dense.A.shape == (3 + 3 * N + 3 * Nc + n_rate, 3 * (N + 1) + 3 * Nc)
+    compare_qp(tracker.core, tracker.cost, dense, x0, nu_prev, rng)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_tracker_cost_at_rollout_matches_reference_nlp(seed):
+    """On a rolled-out linearisation point, the model's value is the reference NLP cost."""
+    rng = np.random.default_rng(200 + seed)
+    N, Nc = 8, 3
+    settings, tracker = make_tracker(N, Nc, Limits(8, 8, 1), (0.2, 0.1, 0.4), 0.0, rng)
+    ref, _, w_lin, x0, nu_prev = random_tracker_point(rng, N, Nc)
+    x_lin = ref_rollout(x0, w_lin, N, settings.dt)
+    problem = TrackerProblem(
+        eta0=x0, ref=ref, N=N, Nc=Nc, dt=settings.dt, Q=settings.Q, Q0=settings.Q_terminal,
+        R=settings.R, Rd=settings.R_delta, nu_prev=nu_prev, ubound=settings.limits.upper,
+    )
+    expected = tracker_cost(w_lin, problem)
+    tracker.cost.reference[:] = ref
+    tracker.core.x_lin[:] = x_lin
+    tracker.core.w_lin[:] = w_lin
+    P, q, _, _, _, constant = tracker.core.qp_matrices(tracker.cost, x0, nu_prev)
+    H = full_symmetric(P)
+    z = np.concatenate([x_lin.ravel(), w_lin.ravel()])
+    got = constant + 0.5 * z @ H @ z + q @ z
+    assert abs(got - expected) <= 1e-10 * max(1.0, abs(expected))
+
+
+# ------------------------------------------------------------------------- re-planner
+
+HULL = 0.1
+OBSTACLE_SETS = {
+    "none": [],
+    "point": [PointObstacle((0.4, 0.3))],
+    "mixed": [
+        PointObstacle((0.4, 0.3)),
+        SegmentObstacle((-1.0, 0.6), (1.2, 0.9)),
+        CircleObstacle((0.6, -0.5), 0.3),
+        SegmentObstacle((-0.8, -1.2), (-0.8, -0.4)),
+        PointObstacle((6.0, 6.0)),  # never in range
+    ],
+}
+
+
+def pack(obstacles, hull):
+    """(a, b, inflated radius, active) written independently of ``pack_obstacles``."""
+    a, b, radius = [], [], []
+    for obstacle in obstacles:
+        if isinstance(obstacle, PointObstacle):
+            a.append(obstacle.position), b.append(obstacle.position), radius.append(hull)
+        elif isinstance(obstacle, SegmentObstacle):
+            a.append(obstacle.start), b.append(obstacle.end), radius.append(hull)
+        else:
+            a.append(obstacle.center), b.append(obstacle.center)
+            radius.append(obstacle.radius + hull)
+    n = len(obstacles)
+    return (np.array(a, float).reshape(n, 2), np.array(b, float).reshape(n, 2),
+            np.array(radius, float), np.ones(n, dtype=bool))
+
+
+def clearances(x_lin, packed):
+    a, b, radius, _ = packed
+    return np.array([[np.hypot(*(p - nearest_point(p, a[o], b[o]))) - radius[o]
+                      for o in range(len(radius))] for p in x_lin[1:, :2]])
+
+
+REPLANNER_CASES = [
+    # obstacle set, hard clearance, obstacle range, N, Nc, limits, R_delta, lm
+    pytest.param("none", True, 0.5, 9, 2, Limits(8, 8, 1), (0.0, 0.0, 0.0), 0.0, id="none"),
+    pytest.param("point", False, 0.5, 9, 2, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.0, id="point-soft"),
+    pytest.param("point", True, math.inf, 7, 7, Limits(2, 2, 1, du=4), (0.1, 0.0, 0.1), 0.3,
+                 id="point-hard-inf"),
+    pytest.param("mixed", False, 0.5, 9, 1, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.0, id="mixed-soft"),
+    pytest.param("mixed", True, 0.5, 9, 2, Limits(8, 8, 1, dr=10), (0.3, 0.3, 3.0), 1e-2,
+                 id="mixed-hard"),
+    pytest.param("mixed", True, math.inf, 10, 10, Limits(3, 2, 1), (0.0, 0.0, 0.0), 0.0,
+                 id="mixed-hard-inf-NcNp"),
+    pytest.param("mixed", True, 1.5, 4, 1, Limits(3, 2, 1, du=1, dv=1, dr=1), (1.0, 1.0, 1.0), 1.0,
+                 id="mixed-hard-range1.5-Nc1"),
+]
+
+
+def make_replanner(obstacle_set, hard, obstacle_range, N, Nc, limits, r_delta, lm, rng,
+                   symmetry_angle=0.0):
+    settings = ReplannerSettings(
+        horizon=N, control_horizon=Nc, dt=float(rng.choice([0.05, 0.1])), limits=limits,
+        Q=tuple(rng.uniform(0.1, 20.0, 3)), R=tuple(rng.uniform(0.001, 0.5, 3)), R_delta=r_delta,
+        S_obs=float(rng.uniform(50.0, 300.0)), zeta=float(rng.uniform(0.2, 2.0)),
+        obstacle_range=obstacle_range, hard_clearance=hard,
+        clearance_margin=float(rng.uniform(0.0, 0.3)), symmetry_angle=symmetry_angle,
+        solver=SolverSettings(input_regularization=lm, slack_weight=float(rng.uniform(1e2, 1e4)),
+                              slack_weight_linear=float(rng.uniform(0.0, 1e3))),
+    )
+    obstacles = OBSTACLE_SETS[obstacle_set]
+    replanner = Replanner(settings, CircleReference(10.0, 0.5), obstacles, HULL)
+    return settings, replanner, pack(obstacles, HULL)
+
+
+def random_replanner_point(rng, N, Nc):
+    ref = rng.normal(size=(N + 1, 3)) * 0.8
+    ref[:, 2] = random_headings(rng, N + 1)
+    x_lin = rng.normal(size=(N + 1, 3)) * 0.8  # around the obstacles: some in range, some not
+    x_lin[:, 2] = random_headings(rng, N + 1)
+    w_lin = rng.normal(size=(Nc, 3)) * 2.0
+    x0 = rng.normal(size=3)
+    nu_prev = rng.normal(size=3)
+    return ref, x_lin, w_lin, x0, nu_prev
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("obstacle_set, hard, obstacle_range, N, Nc, limits, r_delta, lm",
+                         REPLANNER_CASES)
+def test_replanner_qp_matches_dense(seed, obstacle_set, hard, obstacle_range, N, Nc, limits,
+                                    r_delta, lm):
+    rng = np.random.default_rng(300 + seed)
+    settings, replanner, packed = make_replanner(
+        obstacle_set, hard, obstacle_range, N, Nc, limits, r_delta, lm, rng)
+    ref, x_lin, w_lin, x0, nu_prev = random_replanner_point(rng, N, Nc)
+    if obstacle_set == "mixed":
+        # the configuration exercises the potential inside, within and beyond range
+        d = clearances(x_lin, packed)
+        assert np.any((d > 0) & (d < obstacle_range)) and np.any(d >= min(obstacle_range, 5.0))
+    replanner.cost.reference[:] = ref
+    replanner.core.x_lin[:] = x_lin
+    replanner.core.w_lin[:] = w_lin
+    dense = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
+    n_obs = len(packed[2])
+    n_hs = n_obs if hard else 0
+    assert replanner.core.layout.n_halfspaces == n_hs
+    assert dense.H.shape[0] == 3 * (N + 1) + 3 * Nc + N * n_hs
+    compare_qp(replanner.core, replanner.cost, dense, x0, nu_prev, rng)
+
+
+def test_replanner_potential_cases_are_exercised():
+    """Across the seeds, the mixed set has stages inside an obstacle, in range and out of range."""
+    seen = np.zeros(3, dtype=bool)
+    for seed in SEEDS:
+        rng = np.random.default_rng(300 + seed)
+        _, _, packed = make_replanner("mixed", True, 0.5, 9, 2, Limits(8, 8, 1), (0, 0, 0), 0.0,
+                                      rng)
+        _, x_lin, *_ = random_replanner_point(rng, 9, 2)
+        d = clearances(x_lin, packed)
+        seen |= [np.any(d <= 0), np.any((d > 0) & (d < 0.5)), np.any(d >= 0.5)]
+    assert seen.all(), seen
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_replanner_inactive_obstacle_matches_dense(seed):
+    rng = np.random.default_rng(400 + seed)
+    settings, replanner, packed = make_replanner(
+        "mixed", True, 0.5, 9, 2, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.0, rng)
+    ref, x_lin, w_lin, x0, nu_prev = random_replanner_point(rng, 9, 2)
+    for o in (0, 2):
+        replanner.set_obstacle_active(o, False)
+        packed[3][o] = False
+    replanner.cost.reference[:] = ref
+    replanner.core.x_lin[:] = x_lin
+    replanner.core.w_lin[:] = w_lin
+    dense = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
+    compare_qp(replanner.core, replanner.cost, dense, x0, nu_prev, rng)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_replanner_beside_path_with_default_tilt_angle(seed):
+    """Obstacles beside a straight reference: the default symmetry angle must not tilt."""
+    rng = np.random.default_rng(500 + seed)
+    N, Nc = 9, 2
+    settings = ReplannerSettings(horizon=N, control_horizon=Nc, R_delta=(0.3, 0.3, 3.0))
+    assert settings.symmetry_angle > 0.0
+    obstacles = [PointObstacle((0.2, 0.55)), CircleObstacle((0.3, -0.7), 0.2),
+                 SegmentObstacle((-0.2, 0.9), (0.6, 0.8))]
+    replanner = Replanner(settings, CircleReference(10.0, 0.5), obstacles, HULL)
+    packed = pack(obstacles, HULL)
+    ref = np.zeros((N + 1, 3))
+    ref[:, 0] = np.linspace(-0.2, 0.6, N + 1)
+    x_lin = ref + rng.normal(size=(N + 1, 3)) * [0.05, 0.05, 0.1]
+    w_lin = np.array([[1.0, 0.0, 0.0]] * Nc) + rng.normal(size=(Nc, 3)) * 0.1
+    x0, nu_prev = x_lin[0].copy(), w_lin[0].copy()
+    # precondition: no normal within the symmetry angle of the reverse travel direction
+    sin_tilt = math.sin(settings.symmetry_angle)
+    for k in range(1, N + 1):
+        for o in range(len(obstacles)):
+            p = x_lin[k, :2]
+            n = p - nearest_point(p, packed[0][o], packed[1][o])
+            n /= np.hypot(*n)
+            assert not (n[0] < 0.0 and abs(n[1]) < sin_tilt)
+    assert np.any(clearances(x_lin, packed) < settings.obstacle_range)
+    replanner.cost.reference[:] = ref
+    replanner.core.x_lin[:] = x_lin
+    replanner.core.w_lin[:] = w_lin
+    dense = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
+    compare_qp(replanner.core, replanner.cost, dense, x0, nu_prev, rng)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("obstacle_range", [0.5, math.inf])
+def test_replanner_cost_at_rollout_matches_reference_nlp(seed, obstacle_range):
+    rng = np.random.default_rng(600 + seed)
+    N, Nc = 9, 2
+    settings, replanner, packed = make_replanner(
+        "mixed", False, obstacle_range, N, Nc, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.0, rng)
+    ref, _, w_lin, x0, nu_prev = random_replanner_point(rng, N, Nc)
+    x0[:2] = [0.0, 0.0]
+    x_lin = ref_rollout(x0, w_lin, N, settings.dt)
+    a, b, rho, _ = packed
+    problem = ReplannerProblem(
+        eta0=x0, ref=ref, N=N, Nc=Nc, dt=settings.dt, Q=settings.Q, R=settings.R,
+        Rd=settings.R_delta, nu_prev=nu_prev, ubound=settings.limits.upper, S=settings.S_obs,
+        zeta=settings.zeta, rng=obstacle_range, a=a, b=b, rho=rho,
+    )
+    expected = replanner_cost(w_lin, problem)
+    replanner.cost.reference[:] = ref
+    replanner.core.x_lin[:] = x_lin
+    replanner.core.w_lin[:] = w_lin
+    P, q, _, _, _, constant = replanner.core.qp_matrices(replanner.cost, x0, nu_prev)
+    H = full_symmetric(P)
+    z = np.concatenate([x_lin.ravel(), w_lin.ravel()])
+    got = constant + 0.5 * z @ H @ z + q @ z
+    assert abs(got - expected) <= 1e-10 * max(1.0, abs(expected))
+
+
+# -------------------------------------------------------------- dense self-consistency
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_dense_jacobian_matches_finite_differences(seed):
+    """The dense assembly's residual Jacobian against central differences of its residuals."""
+    rng = np.random.default_rng(700 + seed)
+    N, Nc = 5, 2
+    settings, _, packed = make_replanner(
+        "mixed", True, 1.0, N, Nc, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.2, rng)
+    ref, x_lin, w_lin, x0, nu_prev = random_replanner_point(rng, N, Nc)
+    base = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
+    zbar = np.concatenate([x_lin.ravel(), w_lin.ravel()])
+    h = 1e-6
+
+    def residual(z):
+        out = replanner_qp(settings, ref, packed, z[: 3 * (N + 1)], z[3 * (N + 1):], x0, nu_prev)
+        # the Levenberg-Marquardt residual is sqrt(lm)(w - wbar) around the fixed wbar
+        lm = settings.solver.input_regularization
+        r = out.residual.copy()
+        r[-3 * Nc:] = math.sqrt(lm) * (z[3 * (N + 1):] - w_lin.ravel())
+        return r
+
+    fd = np.zeros((base.residual.size, zbar.size))
+    for i in range(zbar.size):
+        e = np.zeros_like(zbar)
+        e[i] = h
+        fd[:, i] = (residual(zbar + e) - residual(zbar - e)) / (2 * h)
+    assert np.max(np.abs(fd - base.jacobian[:, : zbar.size])) <= 1e-6 * max(1.0, np.abs(fd).max())
+
+
+# ----------------------------------------------------------------------- fixed pattern
+
+
+def _pattern(matrix):
+    return matrix.indices.copy(), matrix.indptr.copy()
+
+
+@pytest.mark.parametrize("layer", ["tracker", "replanner"])
+def test_sparsity_pattern_is_fixed(layer):
+    rng = np.random.default_rng(800)
+    if layer == "tracker":
+        N, Nc = 9, 3
+        _, obj = make_tracker(N, Nc, Limits(2, 1, 1, du=1), (0.1, 0.1, 0.1), 0.1, rng)
+        point = random_tracker_point
+    else:
+        N, Nc = 9, 3
+        _, obj, _ = make_replanner(
+            "mixed", True, 0.5, N, Nc, Limits(2, 1, 1, du=1), (0.1, 0.1, 0.1), 0.1, rng)
+        point = random_replanner_point
+    patterns = []
+    points = [point(rng, N, Nc) for _ in range(4)]
+    # a degenerate point: at rest, far from every obstacle (many entries vanish)
+    ref, x_lin, w_lin, x0, nu_prev = point(rng, N, Nc)
+    points.append((ref, np.full_like(x_lin, 50.0), np.zeros_like(w_lin), x0, np.zeros(3)))
+    for ref, x_lin, w_lin, x0, nu_prev in points:
+        obj.cost.reference[:] = ref
+        obj.core.x_lin[:] = x_lin
+        obj.core.w_lin[:] = w_lin
+        P, _, A, _, _, _ = obj.core.qp_matrices(obj.cost, x0, nu_prev)
+        patterns.append((_pattern(P), _pattern(A), P.nnz, A.nnz))
+    layout = obj.core.layout
+    for (p_pat, a_pat, p_nnz, a_nnz) in patterns:
+        assert p_nnz == layout.P.nnz and a_nnz == layout.A.nnz
+        for got, want in zip(p_pat, _pattern(layout.P)):
+            np.testing.assert_array_equal(got, want)
+        for got, want in zip(a_pat, _pattern(layout.A)):
+            np.testing.assert_array_equal(got, want)
+    # the degenerate point really stores explicit zeros in the pattern
+    P, _, A, _, _, _ = obj.core.qp_matrices(obj.cost, x0, np.zeros(3))
+    assert np.count_nonzero(A.data == 0.0) > 0
