@@ -13,7 +13,7 @@ import numpy as np
 from .backstepping import Backstepping
 from .controller import Controller
 from .geometry import WaypointReference, pack_obstacles
-from .model import euler_step, eta_dot
+from .model import eta_dot, euler_step
 from .scenario import Scenario
 
 __all__ = ["Disturbances", "SimResult", "simulate"]
