@@ -61,18 +61,19 @@ def points_table(name: str, runs: dict) -> list[str]:
 
 
 def jumps_table(name: str, runs: dict) -> list[str]:
-    lines = ["| controller | where | ours [du, dv, dr] | paper [du, dv, dr] |",
-             "|---|---|---|---|"]
+    lines = ["| controller | where | ours, from rest [du, dv, dr] | ours, after the first sample | "
+             "paper [du, dv, dr] |", "|---|---|---|---|---|"]
     paper = PAPER[name]["jumps"]
     names = PAPER_OBSTACLE_NAMES[name]
     for controller, result in runs.items():
+        later = metrics.max_jumps(result, from_rest=False)
         for where, values in metrics.max_jumps(result).items():
             label = where
             if where.startswith("obstacle "):
                 index = int(where.split()[1])
                 label = f"{where} ({names[index]})" if index in names else where
             theirs = paper.get(controller, {}).get(where)
-            lines.append(f"| {controller} | {label} | {fmt(values)} | "
+            lines.append(f"| {controller} | {label} | {fmt(values)} | {fmt(later[where])} | "
                          f"{fmt(theirs) if theirs else '(not stated)'} |")
     return lines
 
@@ -142,7 +143,11 @@ def claims(runs_by_scenario: dict) -> list[str]:
                "(u 3.65, v -9.32), which suggests the paper's C is its first sample.")
     out.append("4. **The max normalised speed jump is in [-1, 1] for MPC everywhere; far outside "
                "for backstepping at the start** (Tables 2, 4). Reproduced: " + "; ".join(jumps)
-               + ". MPC's one jump of magnitude 1.0 is the first sample, from rest to the bound.")
+               + ". MPC's one jump of magnitude 1.0 is the first sample, from rest to the bound. "
+               "The paper counts its beginning jumps from point C to D, not from rest: its "
+               "polyline Table 4 entries -6.26 and 11.64 are exactly D - C of its Table 3 "
+               "(-2.61 - 3.65 and 2.33 - (-9.32)); the column *after the first sample* counts "
+               "that way.")
     poly = runs_by_scenario.get("polyline")
     if poly is not None:
         bs_turn = [metrics.max_jumps(poly["backstepping"]).get(f"turning point {j}") for j in (0, 1)]

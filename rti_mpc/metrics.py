@@ -61,19 +61,23 @@ def _signed_max(values: np.ndarray) -> np.ndarray:
     return values[rows, np.arange(values.shape[1])]
 
 
-def max_jumps(result: SimResult) -> dict[str, np.ndarray]:
+def max_jumps(result: SimResult, from_rest: bool = True) -> dict[str, np.ndarray]:
     """Signed maximum normalised jumps [du, dv, dr] by phase of the run.
 
     Keys: ``"beginning"`` (t < 1 s), ``"obstacle i"`` (clearance to obstacle i
     below 1 m, after the beginning), ``"turning point j"`` (within 0.5 s of interior
-    waypoint j), and ``"overall"``.
+    waypoint j), and ``"overall"``. With ``from_rest=False`` the first sample's
+    jump from rest is left out, which is how the paper's tables count (its
+    "beginning" jumps are the change from its point C to D).
     """
     jumps = normalised_jumps(result)
     t = result.time[: result.steps]
+    if not from_rest:
+        jumps, t = jumps[1:], t[1:]
     out = {"beginning": _signed_max(jumps[t < BEGINNING_WINDOW_S])}
     later = t >= BEGINNING_WINDOW_S
     for i in range(result.clearance.shape[1]):
-        near = later & (result.clearance[: result.steps, i] < OBSTACLE_WINDOW_M)
+        near = later & (result.clearance[result.steps - t.size : result.steps, i] < OBSTACLE_WINDOW_M)
         out[f"obstacle {i}"] = _signed_max(jumps[near])
     for j, t_turn in enumerate(result.turning_times):
         out[f"turning point {j}"] = _signed_max(jumps[np.abs(t - t_turn) <= TURNING_WINDOW_S])
