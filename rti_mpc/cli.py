@@ -78,6 +78,20 @@ def _parser() -> argparse.ArgumentParser:
                      help="closed-loop samples (default: the scenario's steps)")
     run.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                      help="show a progress bar (default: on a terminal)")
+    bench = commands.add_parser(
+        "bench", help="time every step on this machine, beside the peers a user would pick",
+        description="Time Controller.step and each layer (python bench/step_time.py), then "
+                    "run the peers on the same problem in one process (python "
+                    "bench/compare.py): SciPy SLSQP, CasADi IPOPT and sqpmethod/qrqp, cvxpy. "
+                    "Peers not installed are skipped; pip install \"rti_mpc[bench]\" installs "
+                    "them. Writes JSON, markdown and a scaling plot into the output directory.",
+    )
+    bench.add_argument("--steps", type=int, default=None,
+                       help="closed-loop steps per run (default: 600 for timing, the "
+                            "scenario's for the peers)")
+    bench.add_argument("--out", type=Path, default=Path("bench") / "results", metavar="DIR",
+                       help="output directory (default: ./bench/results)")
+    bench.add_argument("--no-peers", action="store_true", help="time rti_mpc only")
     commands.add_parser("list", help="list the built-in scenarios")
     check = commands.add_parser("check", help="load a scenario and say what it holds")
     check.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
@@ -143,12 +157,27 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    if args.steps is not None and args.steps < 1:
+        return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
+    from .bench import compare, step_time
+
+    steps = [] if args.steps is None else ["--steps", str(args.steps)]
+    code = step_time.main([*steps, "--json", str(args.out / "step_time.json")])
+    if code or args.no_peers:
+        return code
+    return compare.main([*steps, "--json", str(args.out / "compare.json"),
+                         "--markdown", str(args.out / "compare.md")])
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 success, 2 bad input)."""
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command == "run":
         return _run(args)
+    if args.command == "bench":
+        return _bench(args)
     if args.command == "list":
         print("\n".join(list_builtin_scenarios()))
         return 0
