@@ -259,7 +259,12 @@ class RtiCore:
         return P, self.q.copy(), A, self.lower.copy(), self.upper.copy(), constant
 
     def reset(self) -> None:
-        """Forget the previous solution; the next step starts cold."""
+        """Forget the previous solution; the next step starts cold, as after construction."""
+        # OSQP adapts rho as it solves; restore it so a reset run repeats a fresh one
+        if self._ext is not None:
+            self._ext.update_rho(self.solver_settings.rho)
+        else:  # pragma: no cover
+            self._solver.update_settings(rho=self.solver_settings.rho)
         self._cold = True
         self.z[:] = 0.0
         self.y[:] = 0.0
@@ -387,6 +392,9 @@ class RtiCore:
             info.status = SolverStatus.NON_FINITE_SOLUTION
             return False
         self.z[:] = x
+        # the initial state is pinned by an equality row that OSQP meets only to its
+        # tolerance: make the prediction start exactly at the measurement
+        self.x_lin[0] = self._x0
         self.y[:] = solution.y
         info.objective = float(result.obj_val) + constant
         info.consecutive_failures = 0

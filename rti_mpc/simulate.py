@@ -19,11 +19,16 @@ from .scenario import Scenario
 __all__ = ["Disturbances", "SimResult", "simulate"]
 
 
-def _vector3(name: str, value: Sequence[float]) -> tuple[float, float, float]:
-    items = tuple(float(v) for v in value)
-    if len(items) != 3 or not all(math.isfinite(v) and v >= 0 for v in items):
-        raise ValueError(f"Disturbances.{name}: expected three finite numbers >= 0, got {value!r}")
-    return items  # type: ignore[return-value]
+def _numbers(name: str, value: object, count: int, non_negative: bool) -> tuple[float, ...]:
+    word = "finite numbers >= 0" if non_negative else "finite numbers"
+    try:
+        items = tuple(float(v) for v in value)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}") from None
+    if len(items) != count or not all(math.isfinite(v) and (v >= 0 or not non_negative)
+                                      for v in items):
+        raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}")
+    return items
 
 
 @dataclass(frozen=True)
@@ -56,19 +61,22 @@ class Disturbances:
     obstacle_appear_times: tuple[float | None, ...] | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "noise_std", _vector3("noise_std", self.noise_std))
-        current = tuple(float(v) for v in self.current)
-        if len(current) != 2 or not all(math.isfinite(v) for v in current):
-            raise ValueError(f"Disturbances.current: expected [vx, vy], got {self.current!r}")
-        object.__setattr__(self, "current", current)
+        object.__setattr__(self, "noise_std", _numbers("noise_std", self.noise_std, 3, True))
+        object.__setattr__(self, "current", _numbers("current", self.current, 2, False))
         if self.plant not in ("euler", "rk4"):
             raise ValueError(f"Disturbances.plant: expected 'euler' or 'rk4', got {self.plant!r}")
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or self.substeps < 1:
+        if (isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer))
+                or self.substeps < 1):
             raise ValueError(f"Disturbances.substeps: expected an integer >= 1, got {self.substeps!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise ValueError(f"Disturbances.seed: expected an integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
         if self.obstacle_appear_times is not None:
-            times = tuple(None if v is None else float(v) for v in self.obstacle_appear_times)
+            try:
+                times = tuple(None if v is None else float(v) for v in self.obstacle_appear_times)
+            except (TypeError, ValueError):
+                raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 "
+                                 f"or None, got {self.obstacle_appear_times!r}") from None
             if not all(v is None or (math.isfinite(v) and v >= 0) for v in times):
                 raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 or None")
             object.__setattr__(self, "obstacle_appear_times", times)
