@@ -183,4 +183,6 @@ class Replanner:
         self.cost.set_reference(self._eta, t)
         self.core.step(self._eta, nu_prev, self.cost)
         self._plan[:] = self.core.x_solution
+        self._plan[:, 2] += self.core.heading_offset
+        self._plan[0] = self._eta
         return self._plan_view

@@ -174,6 +174,9 @@ class RtiCore:
         self._fill_constant_bounds()
         self._nu_prev = np.zeros(3)
         self._x0 = np.zeros(3)
+        self.heading_offset = 0.0
+        """Multiple of 2 pi [rad] subtracted from the caller's heading in the last step:
+        ``x_solution`` headings plus this are on the caller's branch."""
         self.info = StepInfo()
         self._zeros_n = np.zeros(lay.n_var)
         self._zeros_m = np.zeros(lay.n_con)
@@ -260,14 +263,14 @@ class RtiCore:
 
     def reset(self) -> None:
         """Forget the previous solution; the next step starts cold, as after construction."""
-        # OSQP adapts rho as it solves; restore it so a reset run repeats a fresh one
-        if self._ext is not None:
-            self._ext.update_rho(self.solver_settings.rho)
-        else:  # pragma: no cover
-            self._solver.update_settings(rho=self.solver_settings.rho)
         self._cold = True
         self.z[:] = 0.0
         self.y[:] = 0.0
+        self._nu_prev[:] = 0.0
+        self.heading_offset = 0.0
+        # OSQP keeps state across solves (rho and more): a new instance, set up as at
+        # construction, makes a reset run repeat a fresh one exactly
+        self._solver = self._setup_osqp()
         self.info.fallback_count = 0
         self.info.consecutive_failures = 0
         self.info.steps = 0
@@ -293,6 +296,10 @@ class RtiCore:
         t_start = time.perf_counter_ns()
         info = self.info
         self._x0[:] = x0
+        # work on the heading branch nearest zero, so OSQP sees the same numbers
+        # whatever branch the caller's heading is on (its tolerances are absolute)
+        self.heading_offset = _TWO_PI * round(self._x0[2] / _TWO_PI)
+        self._x0[2] -= self.heading_offset
         self._nu_prev[:] = nu_prev
         if self._cold:
             self._initialise(x0)
@@ -306,8 +313,8 @@ class RtiCore:
             K.shift_duals(self.y, lay.dual_block_starts, lay.dual_block_stages,
                           lay.dual_block_widths)
             iterations = self.solver_settings.sqp_iterations
-        # keep the plan on the caller's heading branch: a 2 pi shift of every
-        # linearised heading changes nothing but the branch
+        # follow the measurement across +-pi: a 2 pi shift of every linearised
+        # heading changes nothing but the branch
         turns = round((self._x0[2] - self.x_lin[0, 2]) / _TWO_PI)
         if turns != 0:
             self.x_lin[:, 2] += turns * _TWO_PI
@@ -413,3 +420,14 @@ class RtiCore:
         info.objective = math.nan
         if info.consecutive_failures >= self.solver_settings.max_consecutive_failures:
             self._cold = True
+            self._solver = self._setup_osqp()
+        else:
+            # a failed solve can leave OSQP's adapted rho far off (1e-6 after
+            # non-finite data), which would spoil the next, healthy QP
+            self._restore_rho()
+
+    def _restore_rho(self) -> None:
+        if self._ext is not None:
+            self._ext.update_rho(self.solver_settings.rho)
+        else:  # pragma: no cover
+            self._solver.update_settings(rho=self.solver_settings.rho)

@@ -24,12 +24,20 @@ __all__ = [
 Triple = tuple[float, float, float]
 
 
+def _is_number(value: object) -> bool:
+    # bool is an int and a str converts with float(): neither is a number here
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+
+
 def _triple(owner: str, name: str, value: object, *, positive: bool = False) -> Triple:
     """Return ``value`` as a tuple of three finite non-negative floats or raise."""
-    try:
-        items = tuple(float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name}: expected three numbers, got {value!r}") from None
+    if not isinstance(value, (tuple, list, np.ndarray)) or not all(
+        _is_number(v) for v in value
+    ):
+        raise ValueError(f"{owner}.{name}: expected three numbers, got {value!r}")
+    items = tuple(float(v) for v in value)
     if len(items) != 3:
         raise ValueError(f"{owner}.{name}: expected three numbers, got {len(items)}")
     for v in items:
@@ -42,20 +50,18 @@ def _triple(owner: str, name: str, value: object, *, positive: bool = False) -> 
 
 
 def _positive(owner: str, name: str, value: float, *, allow_inf: bool = False) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}") from None
+    if not _is_number(value):
+        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
+    value = float(value)
     if math.isnan(value) or value <= 0 or (math.isinf(value) and not allow_inf):
         raise ValueError(f"{owner}.{name}: expected a positive finite number, got {value!r}")
     return value
 
 
 def _non_negative(owner: str, name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}") from None
+    if not _is_number(value):
+        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
+    value = float(value)
     if not math.isfinite(value) or value < 0:
         raise ValueError(f"{owner}.{name}: expected a non-negative finite number, got {value!r}")
     return value

@@ -84,7 +84,8 @@ class Tracker:
 
     @property
     def prediction(self) -> np.ndarray:
-        """Predicted states of the last step, shape (N+1, 3)."""
+        """Predicted states of the last step, shape (N+1, 3); headings on the branch
+        nearest zero (add ``core.heading_offset`` for the caller's)."""
         return self.core.x_solution
 
     def reset(self) -> None:
@@ -111,6 +112,12 @@ class Tracker:
         ndarray, shape (3,)
             [u, v, r] [m/s, m/s, rad/s], inside the bounds. A read-only view of a
             buffer the next call overwrites: copy it to keep it.
+
+        Raises
+        ------
+        ValueError
+            If ``eta`` is not three finite numbers, or ``eta_plan`` has the wrong
+            shape or a non-finite entry.
         """
         read_state(eta, self._eta)
         if np.shape(eta_plan) != self.cost.reference.shape:
@@ -118,6 +125,8 @@ class Tracker:
                 f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
             )
         self.cost.reference[:] = eta_plan
+        if not K.all_finite(self.cost.reference.reshape(-1)):
+            raise ValueError("eta_plan: expected finite numbers")
         self.core.step(self._eta, self._output if nu_prev is None else nu_prev, self.cost)
         np.clip(self.core.w_lin[0], self.core.input_lower, self.core.input_upper, out=self._output)
         return self._output_view

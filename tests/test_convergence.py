@@ -86,9 +86,14 @@ def n_active_bounds(problem, W, tol=1e-7):
 
 
 def assert_consistent_prediction(core, eta, dt):
-    """At convergence the predicted states are the rollout of the free inputs."""
+    """At convergence the predicted states are the rollout of the free inputs.
+
+    The core works on the heading branch nearest zero; ``heading_offset`` maps back.
+    """
     x = rollout(eta, core.w_solution, core.horizon, dt)
-    assert np.max(np.abs(core.x_solution - x)) <= 1e-8
+    predicted = core.x_solution.copy()
+    predicted[:, 2] += core.heading_offset
+    assert np.max(np.abs(predicted - x)) <= 1e-8
 
 
 @pytest.mark.parametrize("seed, Nc, limits, r_delta, active", TRACKER_PROBLEMS)
