@@ -302,7 +302,7 @@ class RtiCore:
         self._x0[2] -= self.heading_offset
         self._nu_prev[:] = nu_prev
         if self._cold:
-            self._initialise(x0)
+            self._initialise(self._x0)
             iterations = self.solver_settings.first_step_iterations
         else:
             K.shift_solution(

@@ -187,7 +187,12 @@ def plot_scaling(results: dict, path: Path) -> None:
     ax_o.set_xlabel("obstacles")
     ax_o.set_ylabel("median step time [us]")
     ax_o.set_title(f"obstacles (exponent {results['obstacles']['growth_exponent_4_to_64']:.2f})")
-    for ax in (ax_h, ax_o):
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    for ax, ticks in ((ax_h, hs), (ax_o, counts)):
+        ax.set_xticks(ticks)
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
     fig.savefig(path, dpi=110)
