@@ -8,7 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from .geometry import Obstacle, Reference
-from .model import read_state, wrap_angle
+from .model import read_state, read_time, wrap_angle
 from .replanner import Replanner
 from .rti import StepInfo
 from .settings import BacksteppingSettings, ReplannerSettings
@@ -113,9 +113,7 @@ class Backstepping:
             If ``eta`` is not three finite numbers or ``t`` is not finite or decreases.
         """
         read_state(eta, self._eta)
-        t = float(t)
-        if not math.isfinite(t) or t < self._last_t:
-            raise ValueError(f"t: expected a finite, non-decreasing time, got {t}")
+        t = read_time(t, self._last_t)
         self._last_t = t
         if not self._started:
             self._desired[:] = self.reference.evaluate(t)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from .geometry import Obstacle, Reference
-from .model import read_state
+from .model import read_state, read_time
 from .replanner import Replanner
 from .rti import StepInfo
 from .settings import ReplannerSettings, TrackerSettings
@@ -174,7 +174,7 @@ class Controller:
             earlier than the previous call's.
         """
         t_start = time.perf_counter_ns()
-        self._check(eta, t)
+        t = self._check(eta, t)
         plan = self.replanner.step(self._eta, t, self._nu)
         np.take(plan, self._plan_rows, axis=0, out=self._tracker_target)
         nu = self.tracker.step(self._eta, self._tracker_target, self._nu)
@@ -185,13 +185,6 @@ class Controller:
         self.info.total_time = (time.perf_counter_ns() - t_start) * 1e-9
         return self._nu_view
 
-    def _check(self, eta: Sequence[float] | np.ndarray, t: float) -> None:
+    def _check(self, eta: Sequence[float] | np.ndarray, t: float) -> float:
         read_state(eta, self._eta)
-        try:
-            t = float(t)
-        except (TypeError, ValueError):
-            raise ValueError(f"t: expected a number of seconds, got {t!r}") from None
-        if not math.isfinite(t):
-            raise ValueError(f"t: expected a finite time, got {t}")
-        if t < self._last_t:
-            raise ValueError(f"t: time went backwards ({t} after {self._last_t})")
+        return read_time(t, self._last_t)

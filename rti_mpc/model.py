@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["rotation", "eta_dot", "euler_step", "euler_jacobians", "wrap_angle", "read_state"]
+__all__ = ["rotation", "eta_dot", "euler_step", "euler_jacobians", "wrap_angle", "read_state", "read_time"]
 
 
 def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
@@ -78,3 +78,22 @@ def read_state(eta: object, out: np.ndarray, name: str = "eta") -> np.ndarray:
     if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
         raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
     return out
+
+
+def read_time(t: object, previous: float) -> float:
+    """Return ``t`` [s] as a float after checking it is finite and not before ``previous``.
+
+    Raises
+    ------
+    ValueError
+        Naming ``t``, if it is not a number, not finite, or earlier than ``previous``.
+    """
+    try:
+        value = float(t)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"t: expected a number of seconds, got {t!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"t: expected a finite time, got {value}")
+    if value < previous:
+        raise ValueError(f"t: time went backwards ({value} after {previous})")
+    return value
