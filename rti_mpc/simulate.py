@@ -6,7 +6,7 @@ import csv
 import math
 import os
 from dataclasses import dataclass, field, fields
-from typing import Callable, Literal, Sequence
+from typing import Callable, Literal
 
 import numpy as np
 

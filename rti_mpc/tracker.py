@@ -84,8 +84,11 @@ class Tracker:
 
     @property
     def prediction(self) -> np.ndarray:
-        """Predicted states of the last step, shape (N+1, 3); headings on the branch
-        nearest zero (add ``core.heading_offset`` for the caller's)."""
+        """Predicted states of the last step, shape (N+1, 3).
+
+        Headings are on the branch nearest zero: add ``core.heading_offset`` for the
+        caller's.
+        """
         return self.core.x_solution
 
     def reset(self) -> None:

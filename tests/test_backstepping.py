@@ -216,7 +216,7 @@ def test_bad_eta(eta) -> None:
 @pytest.mark.parametrize("t", [math.nan, math.inf, -math.inf])
 def test_bad_t(t) -> None:
     bs = Backstepping.from_scenario(straight())
-    with pytest.raises(ValueError, match="t"):
+    with pytest.raises(ValueError, match=r"^t: expected a finite time"):
         bs.step([0.0, 0.0, 0.0], t)
 
 
@@ -224,7 +224,7 @@ def test_time_must_not_decrease() -> None:
     bs = Backstepping.from_scenario(straight())
     bs.step([0.0, 0.0, 0.0], 1.0)
     bs.step([0.0, 0.0, 0.0], 1.0)  # equal is fine
-    with pytest.raises(ValueError, match="t: expected a finite, non-decreasing time"):
+    with pytest.raises(ValueError, match=r"^t: time went backwards \(0.5 after 1.0\)"):
         bs.step([0.0, 0.0, 0.0], 0.5)
 
 

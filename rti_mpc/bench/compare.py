@@ -108,6 +108,7 @@ def closed_loop(make: Callable[[], object], scenario: rti_mpc.Scenario, steps: i
 
 
 def timing(step_ns: np.ndarray) -> dict:
+    """Median, p90, p99 and max [us] of per-step times given in ns."""
     us = np.asarray(step_ns, dtype=float) * US
     return {
         "median_us": float(np.median(us)),
@@ -147,6 +148,7 @@ def quality(scenario: rti_mpc.Scenario, states: np.ndarray, inputs: np.ndarray) 
 
 
 def run_scenario(name: str, steps: int | None, selected: set[str] | None) -> dict:
+    """Run rti_mpc and every selected, installed peer on one built-in scenario."""
     scenario = rti_mpc.load_scenario(name)
     n_steps = scenario.steps if steps is None else int(steps)
     # warm the numba cache of this process (the JIT is step_time.py's business)
@@ -203,6 +205,7 @@ def run_scenario(name: str, steps: int | None, selected: set[str] | None) -> dic
 
 
 def machine() -> dict:
+    """Platform, cores and package versions of this run."""
     versions = {}
     for package in ("numpy", "scipy", "osqp", "numba", "casadi", "cvxpy"):
         try:
@@ -230,6 +233,7 @@ def machine() -> dict:
 
 
 def machine_line(m: dict) -> str:
+    """One line describing the machine for the report."""
     v = m["versions"]
     libs = ", ".join(f"{k} {v[k]}" for k in v if v[k] is not None)
     return (f"{m['platform']}, {m['cpu']}, {m['cores']} cores; Python {m['python']}, "
@@ -241,6 +245,7 @@ def _fmt_speedup(x: float) -> str:
 
 
 def markdown(results: dict) -> str:
+    """The comparison tables as markdown."""
     lines = [f"Machine: {machine_line(results['machine'])}", "",
              f"Controller.step timed with perf_counter_ns after {WARMUP_STEPS} warm-up steps; "
              "speed-up = row median / rti_mpc median, same process.", ""]
@@ -279,6 +284,7 @@ def markdown(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the comparison; write JSON and markdown; return the exit code."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None,
                         help="closed-loop steps per scenario (default: the scenario's)")

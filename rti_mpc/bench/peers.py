@@ -1043,6 +1043,7 @@ class PeerSpec:
 
     @property
     def label(self) -> str:
+        """The peer's name in tables."""
         return self.cls.label
 
 

@@ -32,6 +32,7 @@ US = 1e6
 
 
 def stats(seconds: list[float] | np.ndarray) -> dict[str, float]:
+    """Median, p90, p99 and max [us] of per-step times given in s."""
     a = np.asarray(seconds) * US
     return {
         "median_us": float(np.median(a)),
@@ -42,6 +43,7 @@ def stats(seconds: list[float] | np.ndarray) -> dict[str, float]:
 
 
 def bench_tracker(steps: int) -> dict:
+    """Time Tracker.step on the paper's circle (Np = 9, Nc = 2) after warm-up."""
     ref = rti_mpc.CircleReference(10.0, 0.5)
     settings = rti_mpc.TrackerSettings(horizon=9, control_horizon=2, dt=0.05,
                                        limits=rti_mpc.Limits(8.0, 8.0, 1.0))
@@ -64,6 +66,7 @@ def bench_tracker(steps: int) -> dict:
 
 
 def run_controller(scenario, steps: int, measure_memory: bool = False) -> dict:
+    """Time Controller.step and each layer over a closed loop of ``scenario``."""
     controller = rti_mpc.Controller.from_scenario(scenario)
     eta = np.array(scenario.initial_state, dtype=float)
     dt = scenario.dt
@@ -130,6 +133,7 @@ def scaled_obstacles(count: int) -> tuple:
 
 
 def bench_obstacles(steps: int, counts=(0, 4, 16, 64)) -> dict:
+    """Step time against the number of obstacles, with the fitted growth exponent."""
     base = rti_mpc.load_scenario("circle")
     out = {}
     for count in counts:
@@ -164,6 +168,7 @@ def bench_horizon(steps: int, horizons=(5, 9, 20, 40, 80)) -> dict:
 
 
 def plot_scaling(results: dict, path: Path) -> None:
+    """Log-log plot of step time against horizon and obstacles (skipped without matplotlib)."""
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -227,6 +232,7 @@ def bench_jit() -> dict:
 
 
 def markdown(results: dict) -> str:
+    """The timing tables as markdown."""
     lines = [f"Machine: {results['machine']}", ""]
     lines += ["| what | median us | p90 us | p99 us | max us | notes |", "|---|---|---|---|---|---|"]
     t = results["tracker"]
@@ -270,6 +276,7 @@ def markdown(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the timing benchmark; write JSON and the scaling plot; return the exit code."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=600, help="closed-loop steps per run")
     parser.add_argument("--json", type=Path, default=Path("bench") / "results" / "step_time.json")
