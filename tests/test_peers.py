@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import rti_mpc
-from rti_mpc.model import euler_step
-
 from rti_mpc.bench import peers
+from rti_mpc.model import euler_step
 
 STEPS = 40
 # a re-planner problem with both obstacle terms at work: the first obstacle of the
