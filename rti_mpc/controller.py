@@ -148,7 +148,7 @@ class Controller:
         self.info.steps = 0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
-        """Switch obstacle ``index`` on or off (e.g. when it comes into sensor view)."""
+        """Switch obstacle ``index`` on or off (``active``), e.g. when it comes into sensor view."""
         self.replanner.set_obstacle_active(index, active)
 
     def step(self, eta: Sequence[float] | np.ndarray, t: float) -> np.ndarray:

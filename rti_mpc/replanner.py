@@ -153,7 +153,7 @@ class Replanner:
         self._plan[:] = 0.0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
-        """Switch obstacle ``index`` on or off (e.g. when a sensor first sees it)."""
+        """Switch obstacle ``index`` (into the constructor's list) on or off (``active``)."""
         if not 0 <= index < self.cost.obstacle_active.shape[0]:
             raise ValueError(f"index: no obstacle {index}")
         self.cost.obstacle_active[index] = bool(active)

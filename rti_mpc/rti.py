@@ -238,7 +238,8 @@ class RtiCore:
         """The QP the next solve would see at the current linearisation point.
 
         For inspection and tests: linearises ``cost`` at ``x_lin``/``w_lin`` as they
-        are now (no shift), pins the initial state to ``x0`` and returns copies.
+        are now (no shift), pins the initial state to ``x0`` (shape (3,)), starts the
+        increments from ``nu_prev`` (shape (3,)) and returns copies.
 
         Returns
         -------

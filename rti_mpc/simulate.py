@@ -154,7 +154,7 @@ class SimResult:
         return int(self.inputs.shape[0])
 
     def save_npz(self, path: str | os.PathLike) -> None:
-        """Write every field to a compressed ``.npz`` file."""
+        """Write every field to the compressed ``.npz`` file ``path``."""
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
         np.savez_compressed(path, **arrays)
 
@@ -169,7 +169,11 @@ class SimResult:
         return cls(**values)
 
     def save_csv(self, path: str | os.PathLike) -> None:
-        """Write one row per sample: time, state, input, reference, timing, status."""
+        """Write ``path`` as CSV, one row per sample.
+
+        Columns: time, state, input, reference, step time, statuses, fallback and
+        the clearance to each obstacle.
+        """
         header = ["t", "x", "y", "psi", "u", "v", "r", "x_ref", "y_ref", "psi_ref",
                   "step_time_s", "replanner_status", "tracker_status", "fallback"]
         header += [f"clearance_{i}" for i in range(self.clearance.shape[1])]
