@@ -502,8 +502,11 @@ def shift_duals(y, block_starts, block_stages, block_widths):
 
 
 @njit(cache=True)
-def fallback_inputs(w, lower, upper, nu_prev, rate_step):
-    """Clip free inputs (Nc, 3) into the box and, in sequence, into the rate bounds."""
+def clip_inputs(w, lower, upper, nu_prev, rate_step):
+    """Clip inputs (n, 3) in place into the rate band of their predecessor, then the box.
+
+    Row 0's predecessor is ``nu_prev``; the box wins where the two disagree.
+    """
     for j in range(w.shape[0]):
         for i in range(3):
             base = nu_prev[i] if j == 0 else w[j - 1, i]

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import _kernels as K
 from .geometry import Obstacle, Reference, pack_obstacles
-from .model import read_state
+from .model import read_state, read_time, read_vector
 from .rti import RtiCore, StepInfo
 from .settings import ReplannerSettings
 
@@ -125,12 +125,15 @@ class Replanner:
             settings.solver, settings.R_delta, self.cost.n_halfspaces,
         )
         self._eta = np.zeros(3)
+        self._nu_prev = np.zeros(3)
         self.clearance = math.inf
         """Clearance [m] of the last measured state to the nearest active inflated obstacle
         (negative inside one; ``inf`` without obstacles)."""
         self._plan = np.zeros((settings.horizon + 1, 3))
         self._plan_view = self._plan.view()
         self._plan_view.flags.writeable = False
+        self._reference_view = self.cost.reference.view()
+        self._reference_view.flags.writeable = False
 
     @property
     def info(self) -> StepInfo:
@@ -139,13 +142,16 @@ class Replanner:
 
     @property
     def plan(self) -> np.ndarray:
-        """The last re-planned trajectory, shape (N+1, 3), read-only."""
+        """The last re-planned trajectory, shape (N+1, 3), read-only.
+
+        The next step overwrites it: copy it to keep it.
+        """
         return self._plan_view
 
     @property
     def reference(self) -> np.ndarray:
-        """The global reference poses of the last step's horizon, shape (N+1, 3)."""
-        return self.cost.reference
+        """The global reference poses of the last step's horizon, shape (N+1, 3), read-only."""
+        return self._reference_view
 
     def reset(self) -> None:
         """Forget the previous solution."""
@@ -174,14 +180,22 @@ class Replanner:
         -------
         ndarray, shape (N+1, 3)
             eta_plan, row 0 equal to ``eta``; read-only, overwritten by the next call.
+
+        Raises
+        ------
+        ValueError
+            If ``eta`` or ``nu_prev`` is not three finite numbers or ``t`` is not a
+            finite number.
         """
         read_state(eta, self._eta)
+        t = read_time(t)
+        read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
         obs = self.cost.obstacles
         self.clearance = K.min_active_clearance(
             self._eta[0], self._eta[1], obs.a, obs.b, obs.radius, self.cost.obstacle_active
         )
         self.cost.set_reference(self._eta, t)
-        self.core.step(self._eta, nu_prev, self.cost)
+        self.core.step(self._eta, self._nu_prev, self.cost)
         self._plan[:] = self.core.x_solution
         self._plan[:, 2] += self.core.heading_offset
         self._plan[0] = self._eta

@@ -162,6 +162,10 @@ class RtiCore:
         self.y = np.zeros(lay.n_con)
         self.x_lin = self.z[: lay.w_offset].reshape(N + 1, 3)
         self.w_lin = self.z[lay.w_offset : lay.slack_offset].reshape(Nc, 3)
+        self._x_view = self.x_lin.view()
+        self._x_view.flags.writeable = False
+        self._w_view = self.w_lin.view()
+        self._w_view.flags.writeable = False
         self.stage_hessian = np.zeros((N, 6, 6))
         self.stage_gradient = np.zeros((N, 6))
         self.hs_normals = np.zeros((N, nh, 2))
@@ -224,13 +228,17 @@ class RtiCore:
 
     @property
     def x_solution(self) -> np.ndarray:
-        """Predicted states of the last step, shape (N+1, 3) (a view)."""
-        return self.x_lin
+        """Predicted states of the last step, shape (N+1, 3), read-only.
+
+        The next step overwrites it. Headings are on the branch nearest zero: add
+        ``heading_offset`` for the caller's.
+        """
+        return self._x_view
 
     @property
     def w_solution(self) -> np.ndarray:
-        """Free inputs of the last step, shape (Nc, 3) (a view)."""
-        return self.w_lin
+        """Free inputs of the last step, shape (Nc, 3), read-only; the next step overwrites it."""
+        return self._w_view
 
     def qp_matrices(
         self, cost: Cost, x0: np.ndarray, nu_prev: np.ndarray
@@ -299,7 +307,7 @@ class RtiCore:
         self._x0[:] = x0
         # work on the heading branch nearest zero, so OSQP sees the same numbers
         # whatever branch the caller's heading is on (its tolerances are absolute)
-        self.heading_offset = _TWO_PI * round(self._x0[2] / _TWO_PI)
+        self.heading_offset = _TWO_PI * round(float(self._x0[2]) / _TWO_PI)
         self._x0[2] -= self.heading_offset
         self._nu_prev[:] = nu_prev
         if self._cold:
@@ -316,7 +324,7 @@ class RtiCore:
             iterations = self.solver_settings.sqp_iterations
         # follow the measurement across +-pi: a 2 pi shift of every linearised
         # heading changes nothing but the branch
-        turns = round((self._x0[2] - self.x_lin[0, 2]) / _TWO_PI)
+        turns = round(float(self._x0[2] - self.x_lin[0, 2]) / _TWO_PI)
         if turns != 0:
             self.x_lin[:, 2] += turns * _TWO_PI
 
@@ -414,12 +422,12 @@ class RtiCore:
         info.fallback = True
         info.fallback_count += 1
         info.consecutive_failures += 1
-        K.fallback_inputs(self.w_lin, self.input_lower, self.input_upper, self._nu_prev,
+        K.clip_inputs(self.w_lin, self.input_lower, self.input_upper, self._nu_prev,
                           self.rate_step)
         K.rollout(self._x0, self.w_lin, self.dt, self.x_lin)
         self.y[:] = 0.0
         info.objective = math.nan
-        if info.consecutive_failures >= self.solver_settings.max_consecutive_failures:
+        if info.consecutive_failures % self.solver_settings.max_consecutive_failures == 0:
             self._cold = True
             self._solver = self._setup_osqp()
         else:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from . import _kernels as K
-from .model import read_state
+from .model import read_state, read_vector
 from .rti import RtiCore, StepInfo
 from .settings import TrackerSettings
 
@@ -73,6 +73,8 @@ class Tracker:
             settings.solver, settings.R_delta,
         )
         self._eta = np.zeros(3)
+        self._nu_prev = np.zeros(3)
+        self._first = np.zeros((1, 3))
         self._output = np.zeros(3)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
@@ -113,14 +115,15 @@ class Tracker:
         Returns
         -------
         ndarray, shape (3,)
-            [u, v, r] [m/s, m/s, rad/s], inside the bounds. A read-only view of a
+            [u, v, r] [m/s, m/s, rad/s], inside the box and the rate bounds (from
+            ``nu_prev``). A read-only view of a
             buffer the next call overwrites: copy it to keep it.
 
         Raises
         ------
         ValueError
-            If ``eta`` is not three finite numbers, or ``eta_plan`` has the wrong
-            shape or a non-finite entry.
+            If ``eta`` or ``nu_prev`` is not three finite numbers, or ``eta_plan`` has
+            the wrong shape or a non-finite entry.
         """
         read_state(eta, self._eta)
         if np.shape(eta_plan) != self.cost.reference.shape:
@@ -130,6 +133,15 @@ class Tracker:
         self.cost.reference[:] = eta_plan
         if not K.all_finite(self.cost.reference.reshape(-1)):
             raise ValueError("eta_plan: expected finite numbers")
-        self.core.step(self._eta, self._output if nu_prev is None else nu_prev, self.cost)
-        np.clip(self.core.w_lin[0], self.core.input_lower, self.core.input_upper, out=self._output)
+        if nu_prev is None:
+            self._nu_prev[:] = self._output
+        else:
+            read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
+        core = self.core
+        core.step(self._eta, self._nu_prev, self.cost)
+        # OSQP meets bounds only to its tolerance: clip into the rate band and the box
+        self._first[0] = core.w_solution[0]
+        K.clip_inputs(self._first, core.input_lower, core.input_upper, self._nu_prev,
+                      core.rate_step)
+        self._output[:] = self._first[0]
         return self._output_view

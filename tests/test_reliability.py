@@ -370,9 +370,9 @@ def test_permanent_fault_on_one_layer(name, layer, fault, status):
     assert np.array_equal(run[f"{tag}_count"], steps)
     # no QP ever succeeds, so the run of failures never ends ...
     assert np.array_equal(run[f"{tag}_consec"], steps)
-    # ... and from the max_consecutive_failures-th failure on, every step restarts cold
-    assert not run[f"{tag}_cold"][: limit - 1].any()
-    assert run[f"{tag}_cold"][limit - 1 :].all()
+    # ... and every max_consecutive_failures-th failure restarts the core cold (a new
+    # OSQP instance): once per streak of that length, not on every failing step
+    assert np.array_equal(run[f"{tag}_cold"], steps % limit == 0)
     # the untouched layer keeps solving
     assert all(s is SolverStatus.SOLVED for s in run[f"{other}_status"])
     assert not run[f"{other}_fallback"].any()
@@ -503,12 +503,13 @@ def test_replanner_fallback_plan_is_the_rollout_of_the_shifted_inputs(name):
 
 
 @pytest.mark.parametrize("layer", ["replanner", "tracker"])
-@pytest.mark.parametrize("failures, cold", [(2, False), (3, True), (4, True)])
+@pytest.mark.parametrize("failures, cold", [(2, False), (3, True), (4, False), (6, True)])
 def test_cold_restart_after_max_consecutive_failures(layer, failures, cold):
     """``failures`` failed QPs in a row (limit 3), then the fault is removed.
 
-    Below the limit the next step is warm (one QP); at or above it the core restarts
-    cold (``first_step_iterations`` QPs, from zero) and solves.
+    Every third failure in a row restarts the core cold (``first_step_iterations`` QPs,
+    from zero, a new OSQP instance); after any other failure the next step is warm
+    (one QP) from the fallback. Either way the step after the fault solves.
     """
     scenario = with_solver(rti_mpc.load_scenario("circle"), "both", max_consecutive_failures=3)
     k = 30
@@ -561,11 +562,9 @@ def test_tracker_refuses_a_non_finite_plan_and_carries_on(bad, where):
 
 
 @pytest.mark.parametrize("rate", [False, True], ids=["box", "box+rate"])
-@pytest.mark.parametrize("nu_prev", [[math.nan, 0, 0], [0, math.inf, 0], [0, 0, -math.inf],
-                                     [5.0, 5.0, 5.0], [1e300, 0, 0]],
-                         ids=["nan", "inf", "-inf", "outside-box", "huge"])
-def test_tracker_with_bad_previous_input_stays_bounded(rate, nu_prev):
-    """``Tracker.step(nu_prev=...)`` is not validated either: the output stays bounded."""
+@pytest.mark.parametrize("nu_prev", [[5.0, 5.0, 5.0], [1e300, 0, 0]], ids=["outside-box", "huge"])
+def test_tracker_with_a_wild_previous_input_stays_bounded(rate, nu_prev):
+    """A finite ``nu_prev`` far outside the bounds: the output stays in the box."""
     limits = Limits(1.0, 1.0, 1.0, du=1.0, dv=1.0, dr=1.0) if rate else Limits(1.0, 1.0, 1.0)
     settings = TrackerSettings(limits=limits)
     tracker = Tracker(settings)
@@ -574,6 +573,17 @@ def test_tracker_with_bad_previous_input_stays_bounded(rate, nu_prev):
     for _ in range(2):
         assert_bounded(tracker.step(np.zeros(3), plan, np.asarray(nu_prev, float)), limits)
         assert_bounded(tracker.step(np.zeros(3), plan), limits)
+
+
+@pytest.mark.parametrize("nu_prev", [[math.nan, 0, 0], [0, math.inf, 0], [0, 0, -math.inf],
+                                     [1.0, 2.0], 5.0, ["1", "2", "3"]],
+                         ids=["nan", "inf", "-inf", "short", "scalar", "strings"])
+def test_tracker_refuses_a_bad_previous_input(nu_prev):
+    tracker = Tracker(TrackerSettings())
+    plan = np.zeros((10, 3))
+    with pytest.raises(ValueError, match=r"^nu_prev: "):
+        tracker.step(np.zeros(3), plan, nu_prev)
+    assert_bounded(tracker.step(np.zeros(3), plan), TrackerSettings().limits)
 
 
 def test_tracker_refuses_bad_eta_and_plan_shape():
