@@ -73,6 +73,10 @@ class Backstepping:
         self._desired = np.zeros(3)
         self._plan_input = np.zeros(3)
         self._nu = np.zeros(3)
+        self._nu_view = self._nu.view()
+        self._nu_view.flags.writeable = False
+        self._desired_view = self._desired.view()
+        self._desired_view.flags.writeable = False
         self._started = False
         self._last_t = -math.inf
 
@@ -94,8 +98,8 @@ class Backstepping:
 
     @property
     def desired(self) -> np.ndarray:
-        """The desired pose eta_d of the last step, shape (3,)."""
-        return self._desired
+        """The desired pose eta_d for the next step, shape (3,) [m, m, rad], read-only."""
+        return self._desired_view
 
     def reset(self) -> None:
         """Start again from the reference's start pose."""
@@ -105,7 +109,21 @@ class Backstepping:
         self._last_t = -math.inf
 
     def step(self, eta: Sequence[float] | np.ndarray, t: float) -> np.ndarray:
-        """Return the backstepping input [u, v, r] for state ``eta`` at time ``t`` [s].
+        """Re-plan the desired trajectory one sample on and return the backstepping input.
+
+        Parameters
+        ----------
+        eta : array_like, shape (3,)
+            Measured state [x, y, psi] [m, m, rad].
+        t : float
+            Time since the scenario's start [s]; never decreasing between calls.
+            Call once per sample: the desired state advances one sample per call.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            [u, v, r] [m/s, m/s, rad/s], finite but deliberately unbounded. A
+            read-only view of a buffer the next call overwrites: copy it to keep it.
 
         Raises
         ------
@@ -131,4 +149,4 @@ class Backstepping:
         self._nu[1] = -s * wx + c * wy
         self._nu[2] = wr
         self._desired[:] = plan[1]
-        return self._nu.copy()
+        return self._nu_view

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -98,6 +99,12 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _file_stem(name: str) -> str:
+    """A scenario name made safe as a file name (a name may hold any string)."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._")
+    return stem or "scenario"
+
+
 def _fail(message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return 2
@@ -125,7 +132,8 @@ def _run(args: argparse.Namespace) -> int:
             from . import plotting
         except ImportError as error:
             return _fail(f"{error} (or pass --no-plots)")
-    out = Path("out") / scenario.name if args.out is None else args.out
+    stem = _file_stem(scenario.name)
+    out = Path("out") / stem if args.out is None else args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -141,7 +149,7 @@ def _run(args: argparse.Namespace) -> int:
         results.append(result)
         rows.append({"controller": name, **metrics.summary(result)})
         for suffix, save in ((".npz", result.save_npz), (".csv", result.save_csv)):
-            path = out / f"{scenario.name}_{name}{suffix}"
+            path = out / f"{stem}_{name}{suffix}"
             save(path)
             written.append(path)
     summary_path = out / "summary.json"
@@ -149,7 +157,7 @@ def _run(args: argparse.Namespace) -> int:
                                         "runs": rows}, indent=2))
     written.append(summary_path)
     if not args.no_plots:
-        written += plotting.save_all(results, out, scenario.name)
+        written += plotting.save_all(results, out, stem)
     print(f"{scenario.name}: {results[0].steps} samples of {scenario.dt} s, "
           f"{len(scenario.obstacles)} obstacles ({scenario.source})")
     print(_table(rows))

@@ -131,7 +131,10 @@ class Controller:
 
     @property
     def plan(self) -> np.ndarray:
-        """The latest re-planned trajectory eta_plan, shape (Np+1, 3), read-only."""
+        """The latest re-planned trajectory eta_plan, shape (Np+1, 3), read-only.
+
+        The next step overwrites it: copy it to keep it.
+        """
         return self.replanner.plan
 
     @property
@@ -160,12 +163,16 @@ class Controller:
             Measured state [x, y, psi] [m, m, rad]; psi on any branch.
         t : float
             Time since the scenario's start [s]; never decreasing between calls.
+            Call once per sample ``dt``: each call shifts the warm start by one
+            sample whatever ``t`` says (after a pause, :meth:`reset` first).
 
         Returns
         -------
         ndarray, shape (3,)
-            [u, v, r] [m/s, m/s, rad/s] as float64, always inside the bounds and
-            finite. A read-only view of a buffer the next call overwrites.
+            [u, v, r] [m/s, m/s, rad/s] as float64, always inside the box (and rate)
+            bounds and finite. A read-only view of a buffer the next call
+            overwrites. Check ``info.fallback``: a failed QP is reported there (and by
+            one :class:`~rti_mpc.RtiMpcWarning` per streak of failures), not raised.
 
         Raises
         ------

@@ -31,6 +31,17 @@ REFERENCE_CIRCLE = 0
 REFERENCE_WAYPOINTS = 1
 
 
+def _real(owner: str, name: str, value: object) -> float:
+    """``value`` as a finite float, refusing bools, strings and non-numbers."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{owner}.{name}: expected a finite number, got {value!r}")
+    return float(value)
+
+
 def _point(owner: str, name: str, value: object) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in value)  # type: ignore[attr-defined]
@@ -88,14 +99,16 @@ class CircleReference:
     goal: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.radius) and self.radius > 0):
-            raise ValueError(f"CircleReference.radius: expected a positive number, got {self.radius}")
-        if not math.isfinite(self.omega) or self.omega == 0:
-            raise ValueError(f"CircleReference.omega: expected a non-zero number, got {self.omega}")
-        object.__setattr__(self, "center", _point("CircleReference", "center", self.center))
-        if not math.isfinite(self.psi0):
-            raise ValueError(f"CircleReference.psi0: expected a finite number, got {self.psi0}")
-        _check_goal("CircleReference", self.goal)
+        owner = "CircleReference"
+        object.__setattr__(self, "radius", _real(owner, "radius", self.radius))
+        if self.radius <= 0:
+            raise ValueError(f"{owner}.radius: expected a positive number, got {self.radius}")
+        object.__setattr__(self, "omega", _real(owner, "omega", self.omega))
+        if self.omega == 0:
+            raise ValueError(f"{owner}.omega: expected a non-zero number, got {self.omega}")
+        object.__setattr__(self, "center", _point(owner, "center", self.center))
+        object.__setattr__(self, "psi0", _real(owner, "psi0", self.psi0))
+        object.__setattr__(self, "goal", _check_goal(owner, self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
         """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
@@ -158,7 +171,7 @@ class WaypointReference:
             raise ValueError("WaypointReference.points: consecutive points must differ")
         object.__setattr__(self, "points", pts)
         object.__setattr__(self, "times", times)
-        _check_goal("WaypointReference", self.goal)
+        object.__setattr__(self, "goal", _check_goal("WaypointReference", self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
         """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
@@ -184,12 +197,13 @@ class WaypointReference:
 Reference = Union[CircleReference, WaypointReference]
 
 
-def _check_goal(owner: str, goal: object) -> None:
+def _check_goal(owner: str, goal: object) -> tuple[float, float, float] | None:
     if goal is None:
-        return
-    values = tuple(goal)  # type: ignore[arg-type]
-    if len(values) != 3 or not all(math.isfinite(float(v)) for v in values):
+        return None
+    if not isinstance(goal, (tuple, list, np.ndarray)) or len(goal) != 3:
         raise ValueError(f"{owner}.goal: expected [x, y, psi] of finite numbers, got {goal!r}")
+    x, y, psi = (_real(owner, "goal", v) for v in goal)
+    return (x, y, psi)
 
 
 def path_reference_time(reference: Reference, position: Sequence[float], t: float) -> float:
@@ -277,7 +291,8 @@ class CircleObstacle:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _point("CircleObstacle", "center", self.center))
-        if not (math.isfinite(self.radius) and self.radius > 0):
+        object.__setattr__(self, "radius", _real("CircleObstacle", "radius", self.radius))
+        if self.radius <= 0:
             raise ValueError(f"CircleObstacle.radius: expected a positive number, got {self.radius}")
 
     def core(self) -> tuple[tuple[float, float], tuple[float, float], float]:
@@ -329,9 +344,20 @@ class PackedObstacles:
 
 
 def pack_obstacles(obstacles: Sequence[Obstacle], hull_radius: float = 0.0) -> PackedObstacles:
-    """Pack obstacles for the kernels, inflated by the vehicle's ``hull_radius`` [m]."""
-    if not (math.isfinite(hull_radius) and hull_radius >= 0):
-        raise ValueError(f"hull_radius: expected a non-negative number, got {hull_radius}")
+    """Pack ``obstacles`` for the kernels, inflated by the vehicle's ``hull_radius`` [m].
+
+    Raises
+    ------
+    ValueError
+        If ``obstacles`` is not a sequence of obstacles or ``hull_radius`` (the
+        vehicle radius) is not a non-negative number.
+    """
+    if isinstance(hull_radius, (bool, np.bool_)) or not isinstance(
+        hull_radius, (int, float, np.integer, np.floating)
+    ) or not (math.isfinite(hull_radius) and hull_radius >= 0):
+        raise ValueError(f"vehicle_radius: expected a non-negative number, got {hull_radius!r}")
+    if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence):
+        raise ValueError(f"obstacles: expected a sequence of obstacles, got {obstacles!r}")
     n = len(obstacles)
     a = np.zeros((n, 2))
     b = np.zeros((n, 2))

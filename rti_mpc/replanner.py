@@ -8,7 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from . import _kernels as K
-from .geometry import Obstacle, Reference, pack_obstacles
+from .geometry import CircleReference, Obstacle, Reference, WaypointReference, pack_obstacles
 from .model import read_state, read_time, read_vector
 from .rti import RtiCore, StepInfo
 from .settings import ReplannerSettings
@@ -46,6 +46,11 @@ class ReplanningCost:
     ) -> None:
         N = settings.horizon
         self.settings = settings
+        if not isinstance(reference, (CircleReference, WaypointReference)):
+            raise ValueError(
+                "reference: expected a CircleReference or WaypointReference, "
+                f"got {type(reference).__name__}"
+            )
         self.packed_reference = reference.pack()
         goal = reference.goal
         if settings.reference == "path" and goal is None:
@@ -160,8 +165,11 @@ class Replanner:
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
         """Switch obstacle ``index`` (into the constructor's list) on or off (``active``)."""
-        if not 0 <= index < self.cost.obstacle_active.shape[0]:
-            raise ValueError(f"index: no obstacle {index}")
+        count = self.cost.obstacle_active.shape[0]
+        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)) or not (
+            0 <= index < count
+        ):
+            raise ValueError(f"index: expected an obstacle index in [0, {count}), got {index!r}")
         self.cost.obstacle_active[index] = bool(active)
 
     def step(self, eta: np.ndarray, t: float, nu_prev: np.ndarray) -> np.ndarray:

@@ -11,6 +11,11 @@ a step needs. A step is the real-time iteration:
 2. *feedback*: pin the initial state to the measurement, warm-start primal and
    dual from the shifted solution, solve.
 
+Both phases run inside :meth:`RtiCore.step`, once the measurement is there (the
+controllers' ``step(eta, t)`` gets both at once); they are timed separately
+(``StepInfo.preparation_time``, ``feedback_time``), so the latency a split loop
+would save can be read off, but they are not yet callable on their own.
+
 The layer (tracker or re-planner) owns only its cost: an object with a
 ``linearise(core) -> float`` method that fills ``core.stage_hessian``,
 ``core.stage_gradient`` (and, for clearance, ``core.hs_normals`` and
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Protocol
@@ -30,6 +36,7 @@ import osqp
 import scipy.sparse as sp
 
 from . import _kernels as K
+from .errors import RtiMpcWarning
 from .qp_layout import QpLayout, build_layout
 from .settings import Limits, SolverSettings
 
@@ -422,6 +429,12 @@ class RtiCore:
         info.fallback = True
         info.fallback_count += 1
         info.consecutive_failures += 1
+        if info.consecutive_failures == 1:
+            # once per streak: a control loop must not drown in warnings, nor miss one
+            warnings.warn(
+                f"QP {info.status.name}: fell back to the shifted previous solution "
+                "(see StepInfo.fallback)", RtiMpcWarning, stacklevel=2,
+            )
         K.clip_inputs(self.w_lin, self.input_lower, self.input_upper, self._nu_prev,
                           self.rate_step)
         K.rollout(self._x0, self.w_lin, self.dt, self.x_lin)

@@ -97,12 +97,22 @@ def _show(value: object) -> str:
     return repr(value)
 
 
+MAX_HORIZON = 1000
+"""Largest horizon a file may ask for (the QP grows linearly; 1000 stages is ~10 ms)."""
+MAX_STEPS = 100_000_000
+"""Largest number of closed-loop samples a file may ask for."""
+
+
 def _number_problem(value: object, low: float | None, strict: bool) -> str | None:
     """Why ``value`` is not a finite number ``> low`` (strict) or ``>= low``; None if it is."""
     # bool is an int in Python: ``dt = true`` must not read as 1.
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         return f"expected a number, got {_show(value)}"
-    if not math.isfinite(value):
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # a TOML integer too large for a float
+        finite = False
+    if not finite:
         return f"expected a finite number, got {_show(value)}"
     if low is not None and (value <= low if strict else value < low):
         return f"expected a number {'>' if strict else '>='} {low:g}, got {_show(value)}"
@@ -288,7 +298,7 @@ def _obstacle(src: str, index: int, raw: object) -> Obstacle:
 
 def _layer(table: _Table) -> dict[str, Any]:
     """Read and validate the keys both MPC layers share."""
-    horizon = table.integer("horizon", 1)
+    horizon = table.integer("horizon", 1, MAX_HORIZON)
     return dict(
         horizon=horizon,
         control_horizon=table.integer("control_horizon", 1, horizon),
@@ -322,7 +332,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     top = _Table(source, "", data, _TOP)
     name = top.string("name")
     dt = top.number("dt", low=0, strict=True)
-    steps = top.integer("steps", 1)
+    steps = top.integer("steps", 1, MAX_STEPS)
     reference = _reference(top)
 
     vehicle = top.table("vehicle", ("initial_state", "radius"))

@@ -279,24 +279,35 @@ class ReplannerSettings(_LayerSettings):
     zeta : float
         Positive regulariser in eq. 11's denominator [m^2].
     obstacle_range : float
-        Range [m]: an obstacle farther (inflated distance) from a predicted position
-        contributes no potential there. ``inf`` is the paper's literal potential.
-        The potential is shifted so it falls continuously to zero at the range.
+        Range [m], checked at every stage of the horizon: an obstacle whose inflated
+        distance from the stage's predicted position exceeds it adds no potential
+        at that stage. The potential is shifted so it falls continuously (with zero
+        slope) to zero at the range. Default 0.5 m, what works (see the README);
+        ``math.inf`` is the paper's literal potential, which taxes speed everywhere.
+        (A scenario file that omits the key gets ``inf``, as the format says.) The
+        clearance rows below ignore the range: they bind only near an obstacle.
     reference : {"time", "path"}
         ``"time"`` (default) plans against eta_ref(t + i dt), the reference every
         metric is measured against; ``"path"`` uses the paper's section 3.3.1 rule
         (axis-parallel cuts through the vehicle, the cut nearest the goal), advanced
-        at the path's nominal speed.
+        at the path's nominal speed. ``"path"`` is for goal-directed open paths: on
+        a closed path (a circle) the cut nearest a fixed goal parks the vehicle there.
     hard_clearance : bool
         Linearised clearance constraints with penalised slack (beyond the paper);
         ``False`` is the paper's pure potential.
     clearance_margin : float
         Extra distance [m] the clearance constraint keeps beyond the inflated radius.
     symmetry_angle : float
-        When an obstacle lies dead ahead (its normal within this angle [rad] of the
-        direction of travel), the constraint normal is tilted to this angle toward
-        the side the vehicle already leans to (left when exactly centred), so the
-        plan passes on one side instead of stalling in front of it.
+        When an obstacle lies dead ahead (the normal from its nearest point to the
+        predicted position within this angle [rad] of the reverse direction of
+        travel), the constraint normal is tilted to this angle toward the side the
+        plan already leans to (left when exactly centred), so the plan passes on one
+        side instead of stalling in front of it. This applies where the nearest
+        point is a point, a circle's centre or a segment's end; a segment lying
+        square across the path (nearest point inside it) is not tilted, since that
+        would cut into it: it is a local minimum even for the converged NLP, and
+        the vehicle stops in front of it, clear of it. With the tilt active the
+        converged plan differs from the NLP optimum (it keeps the chosen side).
     """
 
     Q: Triple = (10.0, 10.0, 0.1)

@@ -236,3 +236,12 @@ def test_bad_gains() -> None:
         for value in (0.0, -1.0, math.nan, math.inf):
             with pytest.raises(ValueError, match=f"BacksteppingSettings.{name}"):
                 BacksteppingSettings(**{name: value})
+
+
+def test_step_returns_a_read_only_buffer_and_desired_is_read_only() -> None:
+    bs = Backstepping.from_scenario(straight())
+    nu = bs.step([0.0, 0.0, 0.0], 0.0)
+    assert not nu.flags.writeable and not bs.desired.flags.writeable
+    again = bs.step([0.1, 0.0, 0.0], 0.05)
+    # one buffer, overwritten by the next call (as Controller.step's)
+    assert np.shares_memory(again, nu)

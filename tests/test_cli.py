@@ -283,3 +283,17 @@ def test_progress_bar(tmp_path, capsys, eager_progress, flag) -> None:
     else:  # off, and off by default when stderr is not a terminal
         assert captured.err == ""
     assert "[#" not in captured.out
+
+
+@pytest.mark.parametrize("name, stem", [("sub/dir", "sub_dir"), ("../up", "up"), ("..", "scenario"),
+                                        ("a b:c", "a_b_c")])
+def test_a_scenario_name_is_made_safe_for_file_names(tmp_path, name, stem) -> None:
+    base = (Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text()
+    path = tmp_path / "named.toml"
+    path.write_text(base.replace('name = "polyline"', f'name = "{name}"'))
+    out = tmp_path / "out"
+    assert cli.main(["run", str(path), "--steps", "5", "--no-plots", "--controller", "mpc",
+                     "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [f"{stem}_mpc.npz", f"{stem}_mpc.csv", "summary.json"])
+    assert not (tmp_path / "up_mpc.npz").exists()

@@ -736,3 +736,24 @@ def test_reset_controller_repeats_a_fresh_run(name):
     assert diff.max() == 0.0, (
         f"after reset() inputs differ from a fresh controller's by up to {diff.max():.3g} "
         f"(first at step {int(np.argmax(diff > 0))})")
+
+
+def test_a_failure_streak_warns_once():
+    """A fallback warns (RtiMpcWarning) at the start of each streak of failures, not every step."""
+    scenario = rti_mpc.load_scenario("circle")
+    ctrl = Controller.from_scenario(scenario)
+    eta = np.array(scenario.initial_state)
+    for n in range(20):
+        eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits), scenario.dt)
+    _set_fault(ctrl, "tracker", dict(max_iter=1))
+    with pytest.warns(rti_mpc.RtiMpcWarning, match="fell back to the shifted previous") as caught:
+        for n in range(20, 24):
+            eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits),
+                             scenario.dt)
+    assert len(caught) == 1
+    _set_fault(ctrl, "tracker", None)
+    import warnings as _w
+    with _w.catch_warnings():
+        _w.simplefilter("error", rti_mpc.RtiMpcWarning)
+        step_ok(ctrl, eta, 24 * scenario.dt, scenario.limits)
+    assert ctrl.info.tracker.status is SolverStatus.SOLVED

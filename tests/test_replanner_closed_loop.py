@@ -275,3 +275,21 @@ def test_circle_obstacle_on_the_path_is_passed():
 
 def test_point_obstacle_slightly_off_the_path_is_passed():
     _check_passed(PointObstacle((8.0, 0.05)), (8.0, 0.05), 0.0)
+
+
+@pytest.mark.parametrize("half_width", [0.1, 0.5, 1.5])
+def test_a_segment_square_across_the_path_stops_the_vehicle_clear_of_it(half_width):
+    """The known limitation, pinned down: a wall square across the path is a local
+    minimum (even the converged NLP stalls there; a local method cannot pick an end),
+    and the symmetry tilt only applies at points and segment ends. What must hold is
+    safety: the vehicle stops in front of the wall, clear of it, and never crosses it."""
+    from rti_mpc.geometry import SegmentObstacle
+
+    wall = SegmentObstacle((8.0, -half_width), (8.0, half_width))
+    result = run(_straight([wall]), 400)
+    assert np.all(np.isfinite(result["inputs"]))
+    assert result["clearance"].min() > 0.0
+    assert result["states"][:, 0].max() < 8.0 - HULL
+    # it does stop: the last 2 s move it less than 5 cm
+    tail = result["states"][-40:, :2]
+    assert np.hypot(*(tail[-1] - tail[0])) < 0.05
