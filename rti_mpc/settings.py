@@ -165,7 +165,7 @@ class SolverSettings:
     first_step_iterations: int = 10
     eps_abs: float = 1e-4
     eps_rel: float = 1e-4
-    max_iter: int = 400
+    max_iter: int = 1000
     time_limit: float | None = None
     polishing: bool = False
     rho: float = 0.1
