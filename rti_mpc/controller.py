@@ -110,7 +110,6 @@ class Controller:
         n_plan = replanner.horizon
         # the tracker follows the plan stage by stage, holding its end if it looks further
         self._plan_rows = np.minimum(np.arange(tracker.horizon + 1), n_plan)
-        self._tracker_target = np.zeros((tracker.horizon + 1, 3))
         self._eta = np.zeros(3)
         self._nu = np.zeros(3)
         self._nu_view = self._nu.view()
@@ -182,9 +181,11 @@ class Controller:
         """
         t_start = time.perf_counter_ns()
         t = self._check(eta, t)
-        plan = self.replanner.step(self._eta, t, self._nu)
-        np.take(plan, self._plan_rows, axis=0, out=self._tracker_target)
-        nu = self.tracker.step(self._eta, self._tracker_target, self._nu)
+        # the layers' own step() would check eta and the plan again: checked once here,
+        # and the plan (finite by construction) goes straight into the tracker's target
+        plan = self.replanner._advance(self._eta, t, self._nu)
+        np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+        nu = self.tracker._advance(self._eta, self._nu)
         self._nu[:] = nu
         self._last_t = t
         self.info.clearance = self.replanner.clearance

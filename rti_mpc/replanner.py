@@ -198,13 +198,17 @@ class Replanner:
         read_state(eta, self._eta)
         t = read_time(t)
         read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
+        return self._advance(self._eta, t, self._nu_prev)
+
+    def _advance(self, eta: np.ndarray, t: float, nu_prev: np.ndarray) -> np.ndarray:
+        """:meth:`step` on inputs already checked (float64 arrays of shape (3,))."""
         obs = self.cost.obstacles
         self.clearance = K.min_active_clearance(
-            self._eta[0], self._eta[1], obs.a, obs.b, obs.radius, self.cost.obstacle_active
+            eta[0], eta[1], obs.a, obs.b, obs.radius, self.cost.obstacle_active
         )
-        self.cost.set_reference(self._eta, t)
-        self.core.step(self._eta, self._nu_prev, self.cost)
+        self.cost.set_reference(eta, t)
+        self.core.step(eta, nu_prev, self.cost)
         self._plan[:] = self.core.x_solution
         self._plan[:, 2] += self.core.heading_offset
-        self._plan[0] = self._eta
+        self._plan[0] = eta
         return self._plan_view

@@ -137,11 +137,15 @@ class Tracker:
             self._nu_prev[:] = self._output
         else:
             read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
+        return self._advance(self._eta, self._nu_prev)
+
+    def _advance(self, eta: np.ndarray, nu_prev: np.ndarray) -> np.ndarray:
+        """:meth:`step` on inputs already checked and ``cost.reference`` already filled."""
         core = self.core
-        core.step(self._eta, self._nu_prev, self.cost)
+        core.step(eta, nu_prev, self.cost)
         # OSQP meets bounds only to its tolerance: clip into the rate band and the box
         self._first[0] = core.w_solution[0]
-        K.clip_inputs(self._first, core.input_lower, core.input_upper, self._nu_prev,
+        K.clip_inputs(self._first, core.input_lower, core.input_upper, nu_prev,
                       core.rate_step)
         self._output[:] = self._first[0]
         return self._output_view

@@ -41,6 +41,16 @@ def full_symmetric(P) -> np.ndarray:
     assert np.all(np.tril(U, -1) == 0.0), "P must hold the upper triangle only"
     return U + U.T - np.diag(np.diag(U))
 
+def _model_at_linearisation(layer, ref, x_lin, w_lin, x0, nu_prev) -> float:
+    """The layer's QP objective plus constant, evaluated at its linearisation point."""
+    layer.cost.reference[:] = ref
+    layer.core.x_lin[:] = x_lin
+    layer.core.w_lin[:] = w_lin
+    P, q, _, _, _, constant = layer.core.qp_matrices(layer.cost, x0, nu_prev)
+    z = np.concatenate([x_lin.ravel(), w_lin.ravel()])
+    return constant + 0.5 * z @ full_symmetric(P) @ z + q @ z
+
+
 
 def assert_close(name: str, actual: np.ndarray, expected: np.ndarray, rtol: float = RTOL) -> None:
     """|actual - expected| <= rtol * max(1, max|expected|); +-1e30 entries must match exactly."""
@@ -151,13 +161,7 @@ def test_tracker_cost_at_rollout_matches_reference_nlp(seed):
         R=settings.R, Rd=settings.R_delta, nu_prev=nu_prev, ubound=settings.limits.upper,
     )
     expected = tracker_cost(w_lin, problem)
-    tracker.cost.reference[:] = ref
-    tracker.core.x_lin[:] = x_lin
-    tracker.core.w_lin[:] = w_lin
-    P, q, _, _, _, constant = tracker.core.qp_matrices(tracker.cost, x0, nu_prev)
-    H = full_symmetric(P)
-    z = np.concatenate([x_lin.ravel(), w_lin.ravel()])
-    got = constant + 0.5 * z @ H @ z + q @ z
+    got = _model_at_linearisation(tracker, ref, x_lin, w_lin, x0, nu_prev)
     assert abs(got - expected) <= 1e-10 * max(1.0, abs(expected))
 
 
@@ -344,13 +348,7 @@ def test_replanner_cost_at_rollout_matches_reference_nlp(seed, obstacle_range):
         zeta=settings.zeta, rng=obstacle_range, a=a, b=b, rho=rho,
     )
     expected = replanner_cost(w_lin, problem)
-    replanner.cost.reference[:] = ref
-    replanner.core.x_lin[:] = x_lin
-    replanner.core.w_lin[:] = w_lin
-    P, q, _, _, _, constant = replanner.core.qp_matrices(replanner.cost, x0, nu_prev)
-    H = full_symmetric(P)
-    z = np.concatenate([x_lin.ravel(), w_lin.ravel()])
-    got = constant + 0.5 * z @ H @ z + q @ z
+    got = _model_at_linearisation(replanner, ref, x_lin, w_lin, x0, nu_prev)
     assert abs(got - expected) <= 1e-10 * max(1.0, abs(expected))
 
 
