@@ -31,7 +31,11 @@ class ControllerInfo:
     replanner, tracker : StepInfo
         Each layer's information (the same objects every step).
     total_time : float
-        Seconds spent in the last :meth:`Controller.step`.
+        Seconds spent in the last sample's :meth:`Controller.prepare` and
+        :meth:`Controller.feedback` (what :meth:`Controller.step` takes).
+    feedback_time : float
+        Seconds spent in the last :meth:`Controller.feedback`: the latency from the
+        measurement to the command.
     steps : int
         Steps since construction or reset.
     clearance : float
@@ -43,6 +47,7 @@ class ControllerInfo:
     replanner: StepInfo
     tracker: StepInfo
     total_time: float = 0.0
+    feedback_time: float = 0.0
     steps: int = 0
     clearance: float = math.inf
 
@@ -106,15 +111,24 @@ class Controller:
         self.dt = replanner.dt
         self.replanner = Replanner(replanner, reference, obstacles, vehicle_radius)
         self.tracker = Tracker(tracker)
+        plan_model, track_model = self.replanner.model, self.tracker.model
+        if plan_model.nx != track_model.nx:
+            raise ValueError(
+                f"tracker.model: expected the re-planner's state size ({plan_model.nx}), "
+                f"got {track_model.nx}"
+            )
         self.limits = tracker.limits
         n_plan = replanner.horizon
         # the tracker follows the plan stage by stage, holding its end if it looks further
         self._plan_rows = np.minimum(np.arange(tracker.horizon + 1), n_plan)
-        self._eta = np.zeros(3)
-        self._nu = np.zeros(3)
+        self._x = np.zeros(track_model.nx)
+        self._nu = np.zeros(track_model.nu)
         self._nu_view = self._nu.view()
         self._nu_view.flags.writeable = False
         self._last_t = -math.inf
+        self._t = 0.0
+        self._prepared = False
+        self._t_prepare = 0
         self.info = ControllerInfo(self.replanner.info, self.tracker.info)
 
     @classmethod
@@ -130,7 +144,7 @@ class Controller:
 
     @property
     def plan(self) -> np.ndarray:
-        """The latest re-planned trajectory eta_plan, shape (Np+1, 3), read-only.
+        """The latest re-planned trajectory eta_plan, shape (Np+1, nx), read-only.
 
         The next step overwrites it: copy it to keep it.
         """
@@ -138,7 +152,7 @@ class Controller:
 
     @property
     def last_input(self) -> np.ndarray:
-        """The last returned input [u, v, r], read-only."""
+        """The last returned input, shape (nu,), read-only."""
         return self._nu_view
 
     def reset(self) -> None:
@@ -147,6 +161,7 @@ class Controller:
         self.tracker.reset()
         self._nu[:] = 0.0
         self._last_t = -math.inf
+        self._prepared = False
         self.info.steps = 0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
@@ -154,12 +169,13 @@ class Controller:
         self.replanner.set_obstacle_active(index, active)
 
     def step(self, eta: Sequence[float] | np.ndarray, t: float) -> np.ndarray:
-        """Re-plan, track, and return the input to apply now.
+        """Re-plan, track, and return the input to apply now: :meth:`prepare` then :meth:`feedback`.
 
         Parameters
         ----------
-        eta : array_like, shape (3,)
-            Measured state [x, y, psi] [m, m, rad]; psi on any branch.
+        eta : array_like, shape (nx,)
+            Measured state ([x, y, psi] [m, m, rad] for the kinematic model); psi on
+            any branch.
         t : float
             Time since the scenario's start [s]; never decreasing between calls.
             Call once per sample ``dt``: each call shifts the warm start by one
@@ -167,32 +183,81 @@ class Controller:
 
         Returns
         -------
-        ndarray, shape (3,)
-            [u, v, r] [m/s, m/s, rad/s] as float64, always inside the box (and rate)
-            bounds and finite. A read-only view of a buffer the next call
-            overwrites. Check ``info.fallback``: a failed QP is reported there (and by
-            one :class:`~rti_mpc.RtiMpcWarning` per streak of failures), not raised.
+        ndarray, shape (nu,)
+            The input ([u, v, r] [m/s, m/s, rad/s] for the kinematic model) as
+            float64, always inside the box (and rate) bounds and finite. A read-only
+            view of a buffer the next call overwrites. Check ``info.fallback``: a
+            failed QP is reported there (and by one :class:`~rti_mpc.RtiMpcWarning`
+            per streak of failures), not raised.
 
         Raises
         ------
         ValueError
-            If ``eta`` is not three finite numbers, or ``t`` is not finite or is
-            earlier than the previous call's.
+            If ``eta`` has the wrong size or a non-finite entry, or ``t`` is not
+            finite or is earlier than the previous call's.
+        """
+        self.prepare(t)
+        return self.feedback(eta)
+
+    def prepare(self, t: float) -> None:
+        """The preparation phase for the sample at time ``t`` [s]: no measurement needed.
+
+        Shifts the re-planner's previous solution, fills its reference for ``t`` and
+        linearises it where the previous plan put the vehicle now; call it while
+        waiting for the measurement, then :meth:`feedback`. The tracker's preparation
+        needs the new plan, so it runs inside :meth:`feedback`.
+
+        Parameters
+        ----------
+        t : float
+            Time since the scenario's start [s]; never decreasing between calls.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not finite or is earlier than the previous call's.
         """
         t_start = time.perf_counter_ns()
-        t = self._check(eta, t)
-        # the layers' own step() would check eta and the plan again: checked once here,
-        # and the plan (finite by construction) goes straight into the tracker's target
-        plan = self.replanner._advance(self._eta, t, self._nu)
-        np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
-        nu = self.tracker._advance(self._eta, self._nu)
-        self._nu[:] = nu
+        t = read_time(t, self._last_t)
+        self.replanner._prepare_checked(t, self._nu)
+        self._t = t
         self._last_t = t
-        self.info.clearance = self.replanner.clearance
-        self.info.steps += 1
-        self.info.total_time = (time.perf_counter_ns() - t_start) * 1e-9
-        return self._nu_view
+        self._prepared = True
+        self._t_prepare = time.perf_counter_ns() - t_start
 
-    def _check(self, eta: Sequence[float] | np.ndarray, t: float) -> float:
-        read_state(eta, self._eta)
-        return read_time(t, self._last_t)
+    def feedback(self, eta: Sequence[float] | np.ndarray) -> np.ndarray:
+        """The feedback phase: re-plan and track from the measured state ``eta``.
+
+        Parameters
+        ----------
+        eta : array_like, shape (nx,)
+            Measured state, as in :meth:`step`.
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+            As :meth:`step`. ``info.feedback_time`` is this call's latency.
+
+        Raises
+        ------
+        ValueError
+            If ``eta`` has the wrong size or a non-finite entry.
+        RuntimeError
+            If :meth:`prepare` was not called since the last feedback.
+        """
+        t_start = time.perf_counter_ns()
+        if not self._prepared:
+            raise RuntimeError("Controller.feedback: call prepare(t) first (once per sample)")
+        read_state(eta, self._x)
+        self._prepared = False
+        plan = self.replanner._feedback_checked(self._x)
+        np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+        self.tracker._prepare_checked(self._nu)
+        nu = self.tracker._feedback_checked(self._x)
+        self._nu[:] = nu
+        info = self.info
+        info.clearance = self.replanner.clearance
+        info.steps += 1
+        info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
+        info.total_time = info.feedback_time + self._t_prepare * 1e-9
+        return self._nu_view

@@ -66,39 +66,48 @@ def _is_real(value: object) -> bool:
 
 def read_vector(eta: object, out: np.ndarray, name: str = "eta",
                 what: str = "[x, y, psi]") -> np.ndarray:
-    """Copy three finite real numbers into ``out`` (3,) after checking them; return ``out``.
+    """Copy ``len(out)`` finite real numbers into ``out`` after checking them; return ``out``.
 
     Cheap enough for the hot path: no array is created for a float64 ndarray input.
 
     Raises
     ------
     ValueError
-        Naming ``name``, if the value is not three finite real numbers of shape (3,).
+        Naming ``name``, if the value is not ``len(out)`` finite real numbers.
     """
+    n = out.shape[0]
     if isinstance(eta, np.ndarray):
         shape = eta.shape
         real = eta.dtype.kind in "fiu"
     else:
         shape = np.shape(eta)
-        real = shape != (3,) or all(_is_real(v) for v in eta)  # type: ignore[attr-defined]
-    if shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,) {what}, got shape {shape}")
+        real = shape != (n,) or all(_is_real(v) for v in eta)  # type: ignore[attr-defined]
+    if shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},) {what}, got shape {shape}")
     if not real:
-        raise ValueError(f"{name}: expected three real numbers {what}, got {eta!r}")
-    out[0] = eta[0]  # type: ignore[index]
-    out[1] = eta[1]  # type: ignore[index]
-    out[2] = eta[2]  # type: ignore[index]
-    if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
+        raise ValueError(f"{name}: expected {_COUNT_WORDS.get(n, n)} real numbers {what}, got {eta!r}")
+    if n == 3:
+        out[0] = eta[0]  # type: ignore[index]
+        out[1] = eta[1]  # type: ignore[index]
+        out[2] = eta[2]  # type: ignore[index]
+        finite = math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])
+    else:
+        out[:] = eta  # type: ignore[index]
+        finite = bool(np.isfinite(out).all())
+    if not finite:
         raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
     return out
 
 
+_COUNT_WORDS = {2: "two", 3: "three", 4: "four", 6: "six"}
+
+
 def read_state(eta: object, out: np.ndarray, name: str = "eta") -> np.ndarray:
-    """Copy a state [x, y, psi] into ``out`` (3,) after checking it; return ``out``.
+    """Copy a state ([x, y, psi] for the kinematic model) into ``out`` after checking it.
 
     See :func:`read_vector`.
     """
-    return read_vector(eta, out, name, "[x, y, psi]")
+    return read_vector(eta, out, name, "[x, y, psi]" if out.shape[0] == 3 else "state")
 
 
 def read_time(t: object, previous: float = -math.inf) -> float:

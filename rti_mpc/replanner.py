@@ -10,8 +10,10 @@ import numpy as np
 from . import _kernels as K
 from .geometry import CircleReference, Obstacle, Reference, WaypointReference, pack_obstacles
 from .model import read_state, read_time, read_vector
+from .models import Model
 from .rti import RtiCore, StepInfo
 from .settings import ReplannerSettings
+from .tracker import pose_weights
 
 __all__ = ["Replanner", "ReplanningCost"]
 
@@ -19,11 +21,11 @@ __all__ = ["Replanner", "ReplanningCost"]
 class ReplanningCost:
     """Deviation from the global reference, input weights and the obstacle potential.
 
-    Stage k = 1..N costs ``||eta_k - eta_ref,k||^2_Q + ||nu_{k-1}||^2_R`` plus, for
-    every active obstacle within ``obstacle_range`` of the stage's position,
-    eq. 11's ``S_obs (u^2 + v^2) g(d)^2`` (see ``_kernels.potential_shape``). With
-    ``hard_clearance`` it also writes one linearised clearance half-plane per stage
-    and obstacle into the core.
+    Stage k = 1..N costs ``||eta_k - eta_ref,k||^2_Q + ||u_{k-1}||^2_R`` (eta the
+    model's pose) plus, for every active obstacle within ``obstacle_range`` of the
+    stage's position, eq. 11's ``S_obs (u^2 + v^2) g(d)^2`` with u, v the model's
+    speeds (see ``_kernels.potential_shape``). With ``hard_clearance`` it also writes
+    one linearised clearance half-plane per stage and obstacle into the core.
 
     Parameters
     ----------
@@ -35,6 +37,8 @@ class ReplanningCost:
         Obstacles (inflated by ``vehicle_radius``).
     vehicle_radius : float
         Hull radius [m] added to every obstacle.
+    model : Model
+        The prediction model.
     """
 
     def __init__(
@@ -43,9 +47,11 @@ class ReplanningCost:
         reference: Reference,
         obstacles: Sequence[Obstacle],
         vehicle_radius: float,
+        model: Model,
     ) -> None:
         N = settings.horizon
         self.settings = settings
+        self.model = model
         if not isinstance(reference, (CircleReference, WaypointReference)):
             raise ValueError(
                 "reference: expected a CircleReference or WaypointReference, "
@@ -59,40 +65,62 @@ class ReplanningCost:
         packed = pack_obstacles(obstacles, vehicle_radius)
         self.obstacles = packed
         self.obstacle_active = np.ones(packed.count, dtype=np.bool_)
-        self.reference = np.zeros((N + 1, 3))
-        self.state_weight = np.tile(np.asarray(settings.Q, dtype=float), (N + 1, 1))
+        self.pose_reference = np.zeros((N + 1, 3))
+        self._pose_cols = np.array(
+            list(model.position_indices)
+            + ([model.heading_index] if model.heading_index is not None else []), dtype=np.int64
+        )
+        # the reference in the model's state layout (the pose filled, the rest unweighted)
+        self.reference = np.zeros((N + 1, model.nx))
+        self.state_weight = np.tile(pose_weights(model, settings.Q), (N + 1, 1))
         self.state_weight[0] = 0.0
         self.input_weight = np.asarray(settings.R, dtype=float)
         self.hard_clearance = settings.hard_clearance and packed.count > 0
         self.sin_tilt = math.sin(settings.symmetry_angle)
+        self._heading = -1 if model.heading_index is None else model.heading_index
+        self._px, self._py = model.position_indices
+        self._speed_u, self._speed_v = model.speed_indices
+        self._kinematic_layout = model.nx == 3 and tuple(self._pose_cols) == (0, 1, 2)
 
     @property
     def n_halfspaces(self) -> int:
         """Clearance constraints per stage."""
         return self.obstacles.count if self.hard_clearance else 0
 
-    def set_reference(self, eta: np.ndarray, t: float) -> None:
-        """Fill the horizon's reference poses for a step at time ``t`` from ``eta``."""
+    def set_reference(self, position: np.ndarray, t: float) -> None:
+        """Fill the horizon's reference poses for a step at time ``t``.
+
+        ``position`` (2,) is where the vehicle is taken to be; only the path-mode
+        reference point depends on it.
+        """
         ref = self.packed_reference
         start = t
         if self.settings.reference == "path":
             start = K.path_reference_time(
-                ref.kind, ref.circle, ref.points, ref.times, eta[0], eta[1],
+                ref.kind, ref.circle, ref.points, ref.times, position[0], position[1],
                 self.goal[0], self.goal[1], t,
             )
-        K.reference_fill(ref.kind, ref.circle, ref.points, ref.times, start,
-                         self.settings.dt, self.reference)
+        if self._kinematic_layout:
+            K.reference_fill(ref.kind, ref.circle, ref.points, ref.times, start,
+                             self.settings.dt, self.reference)
+        else:
+            K.reference_fill(ref.kind, ref.circle, ref.points, ref.times, start,
+                             self.settings.dt, self.pose_reference)
+            for i, col in enumerate(self._pose_cols):
+                self.reference[:, col] = self.pose_reference[:, i]
 
     def linearise(self, core: RtiCore) -> float:
         """Fill the core's Gauss-Newton stage terms and clearance rows; return the cost."""
         s, obs = self.settings, self.obstacles
         if self.hard_clearance:
             K.clearance_halfspaces(
-                core.x_lin, self.reference, obs.a, obs.b, obs.radius, self.obstacle_active,
-                s.clearance_margin, self.sin_tilt, core.hs_normals, core.hs_rhs,
+                core.x_lin, self.reference, self._px, self._py, self._heading, obs.a, obs.b,
+                obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
+                core.hs_normals, core.hs_rhs,
             )
         return K.stage_gauss_newton(
             core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
+            self._heading, self._px, self._py, self._speed_u, self._speed_v,
             obs.a, obs.b, obs.radius, self.obstacle_active, s.S_obs, s.zeta, s.obstacle_range,
             core.stage_hessian, core.stage_gradient,
         )
@@ -104,7 +132,7 @@ class Replanner:
     Parameters
     ----------
     settings : ReplannerSettings
-        Horizon, weights, obstacle terms, bounds and solver settings.
+        Horizon, weights, obstacle terms, bounds, model and solver settings.
     reference : Reference
         Global reference (:class:`~rti_mpc.CircleReference` or
         :class:`~rti_mpc.WaypointReference`).
@@ -124,17 +152,21 @@ class Replanner:
         if not isinstance(settings, ReplannerSettings):
             raise ValueError(f"settings: expected ReplannerSettings, got {type(settings).__name__}")
         self.settings = settings
-        self.cost = ReplanningCost(settings, reference, obstacles, vehicle_radius)
+        model = settings.prediction_model
+        self.model = model
+        self.cost = ReplanningCost(settings, reference, obstacles, vehicle_radius, model)
         self.core = RtiCore(
-            settings.horizon, settings.control_horizon, settings.dt, settings.limits,
-            settings.solver, settings.R_delta, self.cost.n_halfspaces,
+            model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
+            settings.R_delta, self.cost.n_halfspaces, settings.rate_limits,
         )
-        self._eta = np.zeros(3)
-        self._nu_prev = np.zeros(3)
+        self._x = np.zeros(model.nx)
+        self._u_prev = np.zeros(model.nu)
+        self._position = np.zeros(2)
+        self._t = 0.0
         self.clearance = math.inf
         """Clearance [m] of the last measured state to the nearest active inflated obstacle
         (negative inside one; ``inf`` without obstacles)."""
-        self._plan = np.zeros((settings.horizon + 1, 3))
+        self._plan = np.zeros((settings.horizon + 1, model.nx))
         self._plan_view = self._plan.view()
         self._plan_view.flags.writeable = False
         self._reference_view = self.cost.reference.view()
@@ -147,7 +179,7 @@ class Replanner:
 
     @property
     def plan(self) -> np.ndarray:
-        """The last re-planned trajectory, shape (N+1, 3), read-only.
+        """The last re-planned trajectory, shape (N+1, nx), read-only.
 
         The next step overwrites it: copy it to keep it.
         """
@@ -155,7 +187,10 @@ class Replanner:
 
     @property
     def reference(self) -> np.ndarray:
-        """The global reference poses of the last step's horizon, shape (N+1, 3), read-only."""
+        """The global reference of the last step's horizon, shape (N+1, nx), read-only.
+
+        The pose entries hold the reference; other states are zero (unweighted).
+        """
         return self._reference_view
 
     def reset(self) -> None:
@@ -173,42 +208,104 @@ class Replanner:
         self.cost.obstacle_active[index] = bool(active)
 
     def step(self, eta: np.ndarray, t: float, nu_prev: np.ndarray) -> np.ndarray:
-        """Re-plan from state ``eta`` at time ``t``.
+        """Re-plan from state ``eta`` at time ``t``: :meth:`prepare` then :meth:`feedback`.
 
         Parameters
         ----------
-        eta : ndarray, shape (3,)
-            Measured state [x, y, psi] [m, m, rad].
+        eta : ndarray, shape (nx,)
+            Measured state ([x, y, psi] [m, m, rad] for the kinematic model).
         t : float
             Time since the reference's start [s].
-        nu_prev : ndarray, shape (3,)
+        nu_prev : ndarray, shape (nu,)
             Input applied in the previous sample.
 
         Returns
         -------
-        ndarray, shape (N+1, 3)
+        ndarray, shape (N+1, nx)
             eta_plan, row 0 equal to ``eta``; read-only, overwritten by the next call.
 
         Raises
         ------
         ValueError
-            If ``eta`` or ``nu_prev`` is not three finite numbers or ``t`` is not a
-            finite number.
+            If ``eta`` or ``nu_prev`` has the wrong size or a non-finite entry, or ``t``
+            is not a finite number.
         """
-        read_state(eta, self._eta)
-        t = read_time(t)
-        read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
-        return self._advance(self._eta, t, self._nu_prev)
+        self.prepare(t, nu_prev)
+        return self.feedback(eta)
 
-    def _advance(self, eta: np.ndarray, t: float, nu_prev: np.ndarray) -> np.ndarray:
-        """:meth:`step` on inputs already checked (float64 arrays of shape (3,))."""
+    def prepare(self, t: float, nu_prev: np.ndarray) -> None:
+        """The preparation phase at time ``t`` [s]: everything that needs no measurement.
+
+        Assumes the vehicle is near the state the previous step predicted for now:
+        the linearisation and, with ``reference = "path"``, the reference point use
+        that prediction (at the very first step they wait for the measurement).
+
+        Parameters
+        ----------
+        t : float
+            Time since the reference's start [s].
+        nu_prev : ndarray, shape (nu,)
+            Input applied in the previous sample.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not a finite number or ``nu_prev`` has the wrong size or a
+            non-finite entry.
+        """
+        t = read_time(t)
+        read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
+        self._prepare_checked(t, self._u_prev)
+
+    def feedback(self, eta: np.ndarray) -> np.ndarray:
+        """The feedback phase: re-plan from the measured state ``eta`` (shape (nx,)).
+
+        Returns
+        -------
+        ndarray, shape (N+1, nx)
+            As :meth:`step`.
+
+        Raises
+        ------
+        ValueError
+            If ``eta`` has the wrong size or a non-finite entry.
+        RuntimeError
+            If :meth:`prepare` was not called since the last feedback.
+        """
+        read_state(eta, self._x)
+        return self._feedback_checked(self._x)
+
+    def _prepare_checked(self, t: float, u_prev: np.ndarray) -> None:
+        """:meth:`prepare` on checked inputs."""
+        if u_prev is not self._u_prev:
+            self._u_prev[:] = u_prev
+        self._t = t
+        core = self.core
+        cold = core._cold
+        if not cold:
+            px, py = self.model.position_indices
+            # where the shifted plan puts the vehicle now (the plan's row 1)
+            self._position[0] = core.x_solution[1, px]
+            self._position[1] = core.x_solution[1, py]
+            self.cost.set_reference(self._position, t)
+        core.prepare(self.cost, self._u_prev)
+
+    def _feedback_checked(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`feedback` on a checked state."""
+        core = self.core
+        px, py = self.model.position_indices
+        if core._cold:
+            # nothing was predicted: the reference waits for the measurement
+            self._position[0] = x[px]
+            self._position[1] = x[py]
+            self.cost.set_reference(self._position, self._t)
+        core.feedback(x, self.cost)
+        self._plan[:] = core.x_solution
+        if self.model.heading_index is not None:
+            self._plan[:, self.model.heading_index] += core.heading_offset
+        self._plan[0] = x
         obs = self.cost.obstacles
         self.clearance = K.min_active_clearance(
-            eta[0], eta[1], obs.a, obs.b, obs.radius, self.cost.obstacle_active
+            x[px], x[py], obs.a, obs.b, obs.radius, self.cost.obstacle_active
         )
-        self.cost.set_reference(eta, t)
-        self.core.step(eta, nu_prev, self.cost)
-        self._plan[:] = self.core.x_solution
-        self._plan[:, 2] += self.core.heading_offset
-        self._plan[0] = eta
         return self._plan_view

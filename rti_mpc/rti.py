@@ -1,20 +1,22 @@
-"""The real-time-iteration core shared by every MPC layer.
+"""The real-time-iteration core shared by every MPC layer, for any model and any backend.
 
-One :class:`RtiCore` holds a nonlinear least-squares optimal control problem on
-the kinematic model, the one OSQP instance that solves its QP, and every buffer
-a step needs. A step is the real-time iteration:
+One :class:`RtiCore` holds a nonlinear least-squares optimal control problem on a
+:class:`~rti_mpc.models.Model`, its stage-structured QP
+(:class:`~rti_mpc.stage_qp.StageQp`), the backend that solves it and every
+buffer a step needs. A step is the real-time iteration, in two public phases:
 
-1. *preparation* (needs no measurement): shift the previous solution one sample,
-   let the layer's cost linearise its residuals there (Gauss-Newton), write the
-   numbers into the fixed-pattern QP and hand P and A to OSQP (which
-   refactorises now, not after the measurement arrives);
-2. *feedback*: pin the initial state to the measurement, warm-start primal and
-   dual from the shifted solution, solve.
+1. :meth:`RtiCore.prepare` (needs no measurement): shift the previous solution
+   one sample, let the layer's cost linearise its residuals there (Gauss-Newton),
+   linearise the model, and let the backend do its expensive work (OSQP
+   refactorises, DAQP condenses);
+2. :meth:`RtiCore.feedback`: pin the initial state to the measurement, solve,
+   and fall back safely if the solve fails.
 
-Both phases run inside :meth:`RtiCore.step`, once the measurement is there (the
-controllers' ``step(eta, t)`` gets both at once); they are timed separately
-(``StepInfo.preparation_time``, ``feedback_time``), so the latency a split loop
-would save can be read off, but they are not yet callable on their own.
+:meth:`RtiCore.step` is both. ``prepare`` assumes the vehicle is near where the
+previous solution predicted it (that is where it linearises); the heading's
+branch is matched to the measurement in ``feedback``. The very first step (and
+the first after a cold restart) has nothing to shift: ``prepare`` then does
+nothing and ``feedback`` linearises at the measurement itself.
 
 The layer (tracker or re-planner) owns only its cost: an object with a
 ``linearise(core) -> float`` method that fills ``core.stage_hessian``,
@@ -28,39 +30,21 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Protocol
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
 
 from . import _kernels as K
+from .backends import SolverStatus, make_backend
 from .errors import RtiMpcWarning
-from .qp_layout import QpLayout, build_layout
-from .settings import Limits, SolverSettings
+from .models import Model
+from .settings import SolverSettings
+from .stage_qp import StageQp
 
 __all__ = ["RtiCore", "StepInfo", "SolverStatus", "Cost"]
 
 _TWO_PI = 2.0 * math.pi
-
-
-class SolverStatus(IntEnum):
-    """Status of a layer's step: OSQP's codes, plus our own below 1."""
-
-    NOT_RUN = 0
-    NON_FINITE_SOLUTION = -1
-    SOLVED = 1
-    SOLVED_INACCURATE = 2
-    PRIMAL_INFEASIBLE = 3
-    PRIMAL_INFEASIBLE_INACCURATE = 4
-    DUAL_INFEASIBLE = 5
-    DUAL_INFEASIBLE_INACCURATE = 6
-    MAX_ITER_REACHED = 7
-    TIME_LIMIT_REACHED = 8
-    NON_CONVEX = 9
-    SIGINT = 10
-    UNSOLVED = 11
 
 
 @dataclass(slots=True)
@@ -72,14 +56,21 @@ class StepInfo:
     status : SolverStatus
         Status of the last QP of the step.
     iterations : int
-        OSQP iterations summed over the step's QPs.
+        Backend iterations summed over the step's QPs.
     qp_count : int
         QPs solved in the step (1 for a real-time iteration).
     objective : float
         Gauss-Newton model of the layer's cost at the step's solution.
-    preparation_time, feedback_time, qp_time, total_time : float
-        Seconds spent linearising and filling the QP, in the feedback phase,
-        inside OSQP's solve, and in the whole step.
+    preparation_time : float
+        Seconds spent in the preparation phase (linearising, filling the QP, the
+        backend's preparation), including the re-linearisations of extra SQP iterations.
+    feedback_time : float
+        Seconds from the measurement to the solution: the latency of
+        :meth:`RtiCore.feedback`.
+    qp_time : float
+        Seconds inside the backend's solver.
+    total_time : float
+        Seconds of the whole step (both phases).
     fallback : bool
         Whether the step fell back to the shifted previous solution.
     fallback_count : int
@@ -88,6 +79,8 @@ class StepInfo:
         Failed QPs in a row up to this step.
     steps : int
         Steps since construction (or reset).
+    backend : str
+        The backend that solved the step's QPs.
     """
 
     status: SolverStatus = SolverStatus.NOT_RUN
@@ -102,6 +95,7 @@ class StepInfo:
     fallback_count: int = 0
     consecutive_failures: int = 0
     steps: int = 0
+    backend: str = ""
 
 
 class Cost(Protocol):
@@ -111,131 +105,118 @@ class Cost(Protocol):
         """Fill the core's stage terms at its linearisation point; return the cost."""
 
 
-_STATUS_BY_CODE = {int(s): s for s in SolverStatus}
-
-
 class RtiCore:
-    """Fixed-pattern QP, one OSQP instance and the buffers of one MPC layer.
+    """Stage QP, backend and buffers of one MPC layer.
 
     Parameters
     ----------
+    model : Model
+        Prediction model; its input bounds are the QP's input box.
     horizon : int
         Prediction horizon N (stages).
     control_horizon : int
         Free inputs Nc; inputs after Nc are held at the last free one.
     dt : float
-        Sample time [s] (the Euler step).
-    limits : Limits
-        Input box and optional rate bounds.
+        Sample time [s].
     solver : SolverSettings
-        OSQP and iteration settings.
-    r_delta : array_like, shape (3,)
+        Backend, tolerances and iteration settings.
+    r_delta : array_like, shape (nu,), optional
         Weights on input increments (the first from the last applied input).
-    n_halfspaces : int
+    n_halfspaces : int, optional
         Clearance constraints per stage (0 for none).
+    rate_limits : array_like, shape (nu,), optional
+        Largest input rate of change [input unit / s] (``inf`` for none).
     """
 
     def __init__(
         self,
+        model: Model,
         horizon: int,
         control_horizon: int,
         dt: float,
-        limits: Limits,
         solver: SolverSettings,
-        r_delta: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+        r_delta: np.ndarray | tuple[float, ...] | None = None,
         n_halfspaces: int = 0,
+        rate_limits: np.ndarray | tuple[float, ...] | None = None,
     ) -> None:
+        if not isinstance(model, Model):
+            raise ValueError(f"model: expected a Model, got {type(model).__name__}")
+        nu = model.nu
+        self.model = model
         self.horizon = int(horizon)
         self.control_horizon = int(control_horizon)
         self.dt = float(dt)
-        self.limits = limits
         self.solver_settings = solver
-        self.r_delta = np.asarray(r_delta, dtype=float).copy()
-        self.layout: QpLayout = build_layout(
-            self.horizon, self.control_horizon, int(n_halfspaces), limits.has_rate_limits,
-            self.r_delta, solver.input_regularization, solver.slack_weight,
-            solver.slack_weight_linear,
+        r_delta = np.zeros(nu) if r_delta is None else np.asarray(r_delta, dtype=float)
+        rates = np.full(nu, math.inf) if rate_limits is None else np.asarray(rate_limits, dtype=float)
+        if r_delta.shape != (nu,):
+            raise ValueError(f"r_delta: expected {nu} weights, got shape {r_delta.shape}")
+        if rates.shape != (nu,):
+            raise ValueError(f"rate_limits: expected {nu} numbers, got shape {rates.shape}")
+        self.r_delta = r_delta.copy()
+        self.qp = StageQp(
+            model, self.horizon, self.control_horizon, self.dt, int(n_halfspaces),
+            rates * self.dt, self.r_delta, solver.input_regularization,
+            solver.slack_weight, solver.slack_weight_linear,
         )
-        lay = self.layout
-        N, Nc, nh = self.horizon, self.control_horizon, lay.n_halfspaces
-        self.input_upper = limits.upper
-        self.input_lower = -self.input_upper
-        self.rate_step = limits.rate_upper * self.dt
-        self._rate_step_capped = np.minimum(self.rate_step, K.OSQP_INF)
-
-        # primal and dual iterate: the solution after a step, the linearisation point
-        # after the shift at the start of the next one
-        self.z = np.zeros(lay.n_var)
-        self.y = np.zeros(lay.n_con)
-        self.x_lin = self.z[: lay.w_offset].reshape(N + 1, 3)
-        self.w_lin = self.z[lay.w_offset : lay.slack_offset].reshape(Nc, 3)
-        self._x_view = self.x_lin.view()
+        qp = self.qp
+        self.input_lower = qp.u_lower
+        self.input_upper = qp.u_upper
+        self.rate_step = rates * self.dt
+        self._heading = qp.heading_index
+        self._dynamics = model.kernel_functions[0]
+        self._x_view = qp.x.view()
         self._x_view.flags.writeable = False
-        self._w_view = self.w_lin.view()
+        self._w_view = qp.w.view()
         self._w_view.flags.writeable = False
-        self.stage_hessian = np.zeros((N, 6, 6))
-        self.stage_gradient = np.zeros((N, 6))
-        self.hs_normals = np.zeros((N, nh, 2))
-        self.hs_rhs = np.full((N, nh), -K.OSQP_INF)
-        self.p_data = lay.P.data.copy()
-        self.a_data = lay.A.data.copy()
-        self.q = lay.q_const.copy()
-        self.lower = np.full(lay.n_con, -K.OSQP_INF)
-        self.upper = np.full(lay.n_con, K.OSQP_INF)
-        self._fill_constant_bounds()
-        self._nu_prev = np.zeros(3)
-        self._x0 = np.zeros(3)
+        self._z_lin = np.zeros(qp.n_primal)
+        self._x_lin_saved = self._z_lin[: qp.w_offset].reshape(qp.x.shape)
+        self._w_lin_saved = self._z_lin[qp.w_offset : qp.slack_offset].reshape(qp.w.shape)
         self.heading_offset = 0.0
-        """Multiple of 2 pi [rad] subtracted from the caller's heading in the last step:
-        ``x_solution`` headings plus this are on the caller's branch."""
+        """Multiple of 2 pi [rad] subtracted from the caller's heading: ``x_solution``
+        headings plus this are on the caller's branch."""
         self.info = StepInfo()
-        self._zeros_n = np.zeros(lay.n_var)
-        self._zeros_m = np.zeros(lay.n_con)
-        self._solver = self._setup_osqp()
+        self._nominal()
+        self.backend = make_backend(qp, solver)
+        self.info.backend = self.backend.name
         self._cold = True
+        self._prepared = False
 
-    # ----------------------------------------------------------------- set-up
+    # ------------------------------------------------------------ the stage QP
 
-    def _fill_constant_bounds(self) -> None:
-        lay = self.layout
-        self.lower[lay.input_row : lay.rate_row] = np.tile(self.input_lower, self.control_horizon)
-        self.upper[lay.input_row : lay.rate_row] = np.tile(self.input_upper, self.control_horizon)
-        self.lower[lay.slack_row :] = 0.0
-        self.upper[lay.slack_row :] = K.OSQP_INF
+    @property
+    def x_lin(self) -> np.ndarray:
+        """Linearisation point's states, shape (N+1, nx) (writable: costs read, the core writes)."""
+        return self.qp.x
 
-    def _setup_osqp(self) -> osqp.OSQP:
-        s = self.solver_settings
-        # a nominal linearisation (at rest, at the origin) gives the setup real numbers
-        self._fill(self._zero_cost_linearise())
-        P = self.layout.P.copy()
-        P.data[:] = self.p_data
-        A = self.layout.A.copy()
-        A.data[:] = self.a_data
-        solver = osqp.OSQP()
-        solver.setup(
-            P, self.q, A, self.lower, self.upper,
-            verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-            polishing=s.polishing, rho=s.rho, warm_starting=True,
-            # iteration-based rho adaptation and termination checks keep runs
-            # deterministic (OSQP's default adapts on measured time)
-            adaptive_rho_interval=25, check_termination=5,
-            time_limit=1e10 if s.time_limit is None else s.time_limit,
-        )
-        # the extension object takes arrays as they are; the Python wrapper copies
-        # and clips them on every call, which costs more than the QP data itself
-        self._ext = getattr(solver, "_solver", None)
-        return solver
+    @property
+    def w_lin(self) -> np.ndarray:
+        """Linearisation point's free inputs, shape (Nc, nu)."""
+        return self.qp.w
 
-    def _zero_cost_linearise(self) -> float:
-        self.stage_hessian[:] = 0.0
-        self.stage_gradient[:] = 0.0
-        return 0.0
+    @property
+    def stage_hessian(self) -> np.ndarray:
+        """Gauss-Newton Hessians the cost writes, shape (N, nz, nz)."""
+        return self.qp.cost_H
 
-    # ----------------------------------------------------------------- public
+    @property
+    def stage_gradient(self) -> np.ndarray:
+        """Gauss-Newton gradients the cost writes, shape (N, nz)."""
+        return self.qp.cost_g
+
+    @property
+    def hs_normals(self) -> np.ndarray:
+        """Clearance normals the cost writes, shape (N, n_halfspaces, 2)."""
+        return self.qp.row_normals
+
+    @property
+    def hs_rhs(self) -> np.ndarray:
+        """Clearance right-hand sides the cost writes, shape (N, n_halfspaces)."""
+        return self.qp.row_rhs
 
     @property
     def x_solution(self) -> np.ndarray:
-        """Predicted states of the last step, shape (N+1, 3), read-only.
+        """Predicted states of the last step, shape (N+1, nx), read-only.
 
         The next step overwrites it. Headings are on the branch nearest zero: add
         ``heading_offset`` for the caller's.
@@ -244,17 +225,30 @@ class RtiCore:
 
     @property
     def w_solution(self) -> np.ndarray:
-        """Free inputs of the last step, shape (Nc, 3), read-only; the next step overwrites it."""
+        """Free inputs of the last step, shape (Nc, nu), read-only; the next step overwrites it."""
         return self._w_view
 
-    def qp_matrices(
-        self, cost: Cost, x0: np.ndarray, nu_prev: np.ndarray
-    ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray, float]:
-        """The QP the next solve would see at the current linearisation point.
+    def _nominal(self) -> None:
+        """The stage QP at rest at the origin, with no cost: what a backend is set up on."""
+        qp = self.qp
+        qp.z[:] = 0.0
+        qp.u_prev[:] = 0.0
+        qp.cost_H[:] = 0.0
+        qp.cost_g[:] = 0.0
+        qp.stage_cost = 0.0
+        qp.row_normals[:] = 0.0
+        qp.row_rhs[:] = -K.INF
+        qp.linearise_dynamics()
 
-        For inspection and tests: linearises ``cost`` at ``x_lin``/``w_lin`` as they
-        are now (no shift), pins the initial state to ``x0`` (shape (3,)), starts the
-        increments from ``nu_prev`` (shape (3,)) and returns copies.
+    def qp_matrices(
+        self, cost: Cost, x0: np.ndarray, u_prev: np.ndarray
+    ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray, float]:
+        """The sparse QP the next solve would see at the current linearisation point.
+
+        For inspection and tests: linearises ``cost`` and the model at ``x_lin``/``w_lin``
+        as they are now (no shift), pins the initial state to ``x0`` (shape (nx,)),
+        starts the increments from ``u_prev`` (shape (nu,)) and returns copies of the
+        sparse form (whatever the backend).
 
         Returns
         -------
@@ -266,41 +260,152 @@ class RtiCore:
         constant : float
             Added to ``0.5 z'Pz + q'z`` it gives the Gauss-Newton model of the cost.
         """
-        self._x0[:] = x0
-        self._nu_prev[:] = nu_prev
-        constant = self._fill(cost.linearise(self))
-        self.lower[:3] = self._x0
-        self.upper[:3] = self._x0
-        P = self.layout.P.copy()
-        P.data[:] = self.p_data
-        A = self.layout.A.copy()
-        A.data[:] = self.a_data
-        return P, self.q.copy(), A, self.lower.copy(), self.upper.copy(), constant
+        from .backends.sparse_form import SparseForm
+
+        qp = self.qp
+        qp.x0[:] = x0
+        qp.u_prev[:] = u_prev
+        qp.stage_cost = cost.linearise(self)
+        qp.linearise_dynamics()
+        form = getattr(self.backend, "form", None) or SparseForm(qp)
+        constant = form.fill()
+        form.pin_initial_state()
+        P, q, A, lower, upper = form.matrices()
+        return P, q, A, lower, upper, constant
+
+    # ------------------------------------------------------------------ phases
 
     def reset(self) -> None:
         """Forget the previous solution; the next step starts cold, as after construction."""
         self._cold = True
-        self.z[:] = 0.0
-        self.y[:] = 0.0
-        self._nu_prev[:] = 0.0
+        self._prepared = False
         self.heading_offset = 0.0
-        # OSQP keeps state across solves (rho and more): a new instance, set up as at
-        # construction, makes a reset run repeat a fresh one exactly
-        self._solver = self._setup_osqp()
+        self._nominal()
+        self.backend.reset(cold=True)
         self.info.fallback_count = 0
         self.info.consecutive_failures = 0
         self.info.steps = 0
         self.info.status = SolverStatus.NOT_RUN
 
-    def step(self, x0: np.ndarray, nu_prev: np.ndarray, cost: Cost) -> StepInfo:
-        """One real-time iteration (or ``sqp_iterations`` of them) from state ``x0``.
+    def prepare(self, cost: Cost, u_prev: np.ndarray) -> None:
+        """The preparation phase: everything that needs no measurement.
 
         Parameters
         ----------
-        x0 : ndarray, shape (3,)
-            Measured state [x, y, psi] (heading on any branch).
-        nu_prev : ndarray, shape (3,)
-            Input applied in the previous sample (increments start from it).
+        cost : Cost
+            The layer's cost (its data for this step already set).
+        u_prev : ndarray, shape (nu,)
+            Input applied in the previous sample (increments and rate rows start from it).
+        """
+        t_start = time.perf_counter_ns()
+        qp = self.qp
+        qp.u_prev[:] = u_prev
+        if not self._cold:
+            K.shift_primal(self._dynamics, qp.z, qp.x, qp.w, qp.slack_offset, qp.n_stages,
+                           qp.n_rows, self.dt)
+            self.backend.shift_duals()
+            if self._heading >= 0:
+                # keep the prediction on the heading branch nearest zero: the backends'
+                # tolerances are absolute, so the numbers must not grow with every turn
+                turns = round(float(qp.x[0, self._heading]) / _TWO_PI)
+                if turns != 0:
+                    qp.x[:, self._heading] -= turns * _TWO_PI
+                    self.heading_offset += turns * _TWO_PI
+            self._linearise(cost)
+        self._prepared = True
+        self.info.preparation_time = (time.perf_counter_ns() - t_start) * 1e-9
+        self.info.feedback_time = 0.0
+
+    def feedback(self, x0: np.ndarray, cost: Cost) -> StepInfo:
+        """The feedback phase: pin the measured state, solve, fall back if the solve fails.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+            Measured state (heading on any branch).
+        cost : Cost
+            The layer's cost (used again only for extra SQP iterations or a cold start).
+
+        Returns
+        -------
+        StepInfo
+            This core's step information (the same object every call).
+
+        Raises
+        ------
+        RuntimeError
+            If :meth:`prepare` was not called since the last feedback.
+        """
+        t_start = time.perf_counter_ns()
+        if not self._prepared:
+            raise RuntimeError("RtiCore.feedback: call prepare() first (once per sample)")
+        self._prepared = False
+        info = self.info
+        qp = self.qp
+        qp.x0[:] = x0
+        h = self._heading
+        if h >= 0:
+            if self._cold:
+                self.heading_offset = _TWO_PI * round(float(qp.x0[h]) / _TWO_PI)
+            qp.x0[h] -= self.heading_offset
+            if not self._cold:
+                # the measurement on the prediction's branch (a 2 pi shift changes nothing else)
+                turns = round(float(qp.x0[h] - qp.x[0, h]) / _TWO_PI)
+                if turns != 0:
+                    qp.x0[h] -= turns * _TWO_PI
+                    self.heading_offset += turns * _TWO_PI
+        if self._cold:
+            qp.z[:] = 0.0
+            qp.x[:] = qp.x0
+            self.backend.forget_duals()
+            self._cold = False
+            iterations = self.solver_settings.first_step_iterations
+            linearised = False
+        else:
+            iterations = self.solver_settings.sqp_iterations
+            linearised = True
+        info.iterations = 0
+        info.qp_count = 0
+        info.qp_time = 0.0
+        info.fallback = False
+        warm = self.solver_settings.warm_start
+        for _ in range(iterations):
+            if not linearised:
+                t_prep = time.perf_counter_ns()
+                self._linearise(cost)
+                info.preparation_time += (time.perf_counter_ns() - t_prep) * 1e-9
+            linearised = False
+            status = self.backend.feedback(warm)
+            info.qp_time += self.backend.solve_time
+            info.qp_count += 1
+            info.iterations += self.backend.iterations
+            info.status = status
+            if status is not SolverStatus.SOLVED:
+                self._fall_back()
+                break
+            # the initial state is pinned by an equality row that an iterative solver
+            # meets only to its tolerance: make the prediction start exactly there
+            qp.x[0] = qp.x0
+            info.consecutive_failures = 0
+            info.objective = K.gauss_newton_value(
+                qp.x, qp.w, qp.slack, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
+                qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
+                qp.slack_quadratic, qp.slack_linear,
+            )
+        info.steps += 1
+        info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
+        info.total_time = info.preparation_time + info.feedback_time
+        return info
+
+    def step(self, x0: np.ndarray, u_prev: np.ndarray, cost: Cost) -> StepInfo:
+        """Both phases: :meth:`prepare` then :meth:`feedback`.
+
+        Parameters
+        ----------
+        x0 : ndarray, shape (nx,)
+            Measured state (heading on any branch).
+        u_prev : ndarray, shape (nu,)
+            Input applied in the previous sample.
         cost : Cost
             The layer's cost.
 
@@ -309,147 +414,34 @@ class RtiCore:
         StepInfo
             This core's step information (the same object every call).
         """
-        t_start = time.perf_counter_ns()
-        info = self.info
-        self._x0[:] = x0
-        # work on the heading branch nearest zero, so OSQP sees the same numbers
-        # whatever branch the caller's heading is on (its tolerances are absolute)
-        self.heading_offset = _TWO_PI * round(float(self._x0[2]) / _TWO_PI)
-        self._x0[2] -= self.heading_offset
-        self._nu_prev[:] = nu_prev
-        if self._cold:
-            self._initialise(self._x0)
-            iterations = self.solver_settings.first_step_iterations
-        else:
-            K.shift_solution(
-                self.z, self.x_lin, self.w_lin, self.horizon, self.layout.slack_offset,
-                self.layout.n_halfspaces, self.dt,
-            )
-            lay = self.layout
-            K.shift_duals(self.y, lay.dual_block_starts, lay.dual_block_stages,
-                          lay.dual_block_widths)
-            iterations = self.solver_settings.sqp_iterations
-        # follow the measurement across +-pi: a 2 pi shift of every linearised
-        # heading changes nothing but the branch
-        turns = round(float(self._x0[2] - self.x_lin[0, 2]) / _TWO_PI)
-        if turns != 0:
-            self.x_lin[:, 2] += turns * _TWO_PI
+        self.prepare(cost, u_prev)
+        return self.feedback(x0, cost)
 
-        info.iterations = 0
-        info.qp_count = 0
-        info.preparation_time = 0.0
-        info.feedback_time = 0.0
-        info.qp_time = 0.0
-        info.fallback = False
-        for _ in range(iterations):
-            t_prep = time.perf_counter_ns()
-            constant = self._fill(cost.linearise(self))
-            self._upload_matrices()
-            t_feedback = time.perf_counter_ns()
-            ok = self._feedback(constant)
-            t_end = time.perf_counter_ns()
-            info.preparation_time += (t_feedback - t_prep) * 1e-9
-            info.feedback_time += (t_end - t_feedback) * 1e-9
-            if not ok:
-                self._fall_back()
-                break
-        info.steps += 1
-        info.total_time = (time.perf_counter_ns() - t_start) * 1e-9
-        return info
-
-    # ---------------------------------------------------------------- phases
-
-    def _initialise(self, x0: np.ndarray) -> None:
-        self.z[:] = 0.0
-        self.y[:] = 0.0
-        self.x_lin[:] = x0
-        self._cold = False
-
-    def _fill(self, stage_cost: float) -> float:
-        lay = self.layout
-        return K.fill_qp(
-            self.x_lin, self.w_lin, self.z, self.dt, self.stage_hessian, self.stage_gradient,
-            stage_cost, lay.p_const, lay.p_stage_map, lay.q_const, self.r_delta,
-            self.solver_settings.input_regularization, self._nu_prev,
-            self.a_data, lay.dyn_map, lay.has_rates, lay.dyn_row, lay.rate_row,
-            self._rate_step_capped, self.hs_normals, self.hs_rhs, lay.hs_map, lay.hs_row,
-            lay.w_offset, self.p_data, self.q, self.lower, self.upper,
-        )
-
-    def _upload_matrices(self) -> None:
-        if self._ext is not None:
-            self._ext.update_data_mat(P_x=self.p_data, P_i=None, A_x=self.a_data, A_i=None)
-            self._ext.update_data_vec(q=self.q, l=None, u=None)
-        else:  # pragma: no cover - only if osqp's wrapper changes shape
-            self._solver.update(Px=self.p_data, Ax=self.a_data, q=self.q)
-
-    def _feedback(self, constant: float) -> bool:
-        info = self.info
-        self.lower[:3] = self._x0
-        self.upper[:3] = self._x0
-        t_qp = time.perf_counter_ns()
-        if self._ext is not None:
-            ext = self._ext
-            ext.update_data_vec(q=None, l=self.lower, u=self.upper)
-            if self.solver_settings.warm_start:
-                ext.warm_start(self.z, self.y)
-            else:
-                ext.warm_start(self._zeros_n, self._zeros_m)
-            ext.solve()
-            result = ext.info
-            solution = ext.solution
-        else:  # pragma: no cover
-            self._solver.update(l=self.lower, u=self.upper)
-            self._solver.warm_start(x=self.z, y=self.y)
-            out = self._solver.solve(raise_error=False)
-            result, solution = out.info, out
-        info.qp_time += (time.perf_counter_ns() - t_qp) * 1e-9
-        info.qp_count += 1
-        info.iterations += int(result.iter)
-        code = int(result.status_val)
-        info.status = _STATUS_BY_CODE.get(code, SolverStatus.UNSOLVED)
-        if info.status is not SolverStatus.SOLVED:
-            return False
-        x = solution.x
-        if not K.all_finite(x):
-            info.status = SolverStatus.NON_FINITE_SOLUTION
-            return False
-        self.z[:] = x
-        # the initial state is pinned by an equality row that OSQP meets only to its
-        # tolerance: make the prediction start exactly at the measurement
-        self.x_lin[0] = self._x0
-        self.y[:] = solution.y
-        info.objective = float(result.obj_val) + constant
-        info.consecutive_failures = 0
-        return True
+    def _linearise(self, cost: Cost) -> None:
+        qp = self.qp
+        qp.stage_cost = cost.linearise(self)
+        qp.linearise_dynamics()
+        self._z_lin[:] = qp.z
+        self.backend.prepare()
 
     def _fall_back(self) -> None:
         """Keep the shifted previous inputs, clipped to the bounds, rolled out from x0."""
         info = self.info
+        qp = self.qp
         info.fallback = True
         info.fallback_count += 1
         info.consecutive_failures += 1
         if info.consecutive_failures == 1:
             # once per streak: a control loop must not drown in warnings, nor miss one
             warnings.warn(
-                f"QP {info.status.name}: fell back to the shifted previous solution "
-                "(see StepInfo.fallback)", RtiMpcWarning, stacklevel=2,
+                f"QP {info.status.name} ({self.backend.name}): fell back to the shifted "
+                "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=3,
             )
-        K.clip_inputs(self.w_lin, self.input_lower, self.input_upper, self._nu_prev,
-                          self.rate_step)
-        K.rollout(self._x0, self.w_lin, self.dt, self.x_lin)
-        self.y[:] = 0.0
+        K.clip_inputs(qp.w, qp.u_lower, qp.u_upper, qp.u_prev, qp.rate_step)
+        K.rollout(self._dynamics, qp.x0, qp.w, self.dt, qp.x)
         info.objective = math.nan
         if info.consecutive_failures % self.solver_settings.max_consecutive_failures == 0:
             self._cold = True
-            self._solver = self._setup_osqp()
+            self.backend.reset(cold=True)
         else:
-            # a failed solve can leave OSQP's adapted rho far off (1e-6 after
-            # non-finite data), which would spoil the next, healthy QP
-            self._restore_rho()
-
-    def _restore_rho(self) -> None:
-        if self._ext is not None:
-            self._ext.update_rho(self.solver_settings.rho)
-        else:  # pragma: no cover
-            self._solver.update_settings(rho=self.solver_settings.rho)
+            self.backend.reset(cold=False)

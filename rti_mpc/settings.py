@@ -7,11 +7,14 @@ never deep inside a solve.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
+from .models import Model, kinematic_model
 
 __all__ = [
     "Limits",
@@ -47,6 +50,18 @@ def _triple(owner: str, name: str, value: object, *, positive: bool = False) -> 
             word = "positive" if positive else "non-negative"
             raise ValueError(f"{owner}.{name}: expected {word} numbers, got {value!r}")
     return items  # type: ignore[return-value]
+
+
+def _weights(owner: str, name: str, value: object, count: int) -> tuple[float, ...]:
+    """Return ``value`` as ``count`` finite non-negative floats or raise."""
+    if not isinstance(value, (tuple, list, np.ndarray)) or not all(_is_number(v) for v in value):
+        raise ValueError(f"{owner}.{name}: expected {count} numbers, got {value!r}")
+    items = tuple(float(v) for v in value)
+    if len(items) != count:
+        raise ValueError(f"{owner}.{name}: expected {count} numbers (one per input), got {len(items)}")
+    if not all(math.isfinite(v) and v >= 0 for v in items):
+        raise ValueError(f"{owner}.{name}: expected finite non-negative numbers, got {value!r}")
+    return items
 
 
 def _positive(owner: str, name: str, value: float, *, allow_inf: bool = False) -> float:
@@ -198,6 +213,12 @@ class SolverSettings:
             raise ValueError(f"{owner}.slack_weight: a slack needs a positive weight")
 
 
+@functools.lru_cache(maxsize=64)
+def _kinematic(upper: tuple[float, ...]) -> Model:
+    # building a model compiles nothing but wraps its functions: share one per bound set
+    return kinematic_model(upper)
+
+
 @dataclass(frozen=True)
 class _LayerSettings:
     horizon: int = 9
@@ -207,6 +228,21 @@ class _LayerSettings:
     R: Triple = (0.01, 0.01, 0.01)
     R_delta: Triple = (0.0, 0.0, 0.0)
     solver: SolverSettings = field(default_factory=SolverSettings)
+    model: Model | None = None
+
+    @property
+    def prediction_model(self) -> Model:
+        """The model the layer predicts with: ``model``, or the kinematic model bounded by ``limits``."""
+        if self.model is not None:
+            return self.model
+        return _kinematic(tuple(float(v) for v in self.limits.upper))
+
+    @property
+    def rate_limits(self) -> np.ndarray:
+        """Input rate bounds, shape (nu,): the kinematic ``limits``' rates, or none for a given model."""
+        if self.model is not None:
+            return np.full(self.model.nu, math.inf)
+        return self.limits.rate_upper
 
     def _validate_common(self, owner: str) -> None:
         _count(owner, "horizon", self.horizon, 1)
@@ -223,8 +259,15 @@ class _LayerSettings:
             raise ValueError(
                 f"{owner}.solver: expected a SolverSettings, got {type(self.solver).__name__}"
             )
-        object.__setattr__(self, "R", _triple(owner, "R", self.R))
-        object.__setattr__(self, "R_delta", _triple(owner, "R_delta", self.R_delta))
+        if self.model is not None and not isinstance(self.model, Model):
+            raise ValueError(f"{owner}.model: expected a Model, got {type(self.model).__name__}")
+        n_inputs = 3 if self.model is None else self.model.nu
+        if n_inputs == 3 and self.model is None:
+            object.__setattr__(self, "R", _triple(owner, "R", self.R))
+            object.__setattr__(self, "R_delta", _triple(owner, "R_delta", self.R_delta))
+        else:
+            object.__setattr__(self, "R", _weights(owner, "R", self.R, n_inputs))
+            object.__setattr__(self, "R_delta", _weights(owner, "R_delta", self.R_delta, n_inputs))
 
 
 @dataclass(frozen=True)
@@ -251,6 +294,11 @@ class TrackerSettings(_LayerSettings):
         Weights on input increments (including from the last applied input).
     solver : SolverSettings
         QP and iteration settings.
+    model : Model or None
+        Prediction model; ``None`` (default) is the kinematic model with the box
+        ``limits`` (and its rate bounds). A given model brings its own input bounds;
+        ``R`` and ``R_delta`` then have one entry per input and ``Q`` weighs its
+        position and heading.
     """
 
     Q: Triple = (10.0, 10.0, 1.0)
@@ -270,7 +318,7 @@ class ReplannerSettings(_LayerSettings):
 
     Parameters
     ----------
-    horizon, control_horizon, dt, limits, R, R_delta, solver
+    horizon, control_horizon, dt, limits, R, R_delta, solver, model
         As in :class:`TrackerSettings`.
     Q : tuple of 3 float
         Weights on the plan's deviation from the global reference.

@@ -7,39 +7,60 @@ import math
 import numpy as np
 
 from . import _kernels as K
+from .models import Model
 from .model import read_state, read_vector
 from .rti import RtiCore, StepInfo
 from .settings import TrackerSettings
 
-__all__ = ["Tracker", "TrackingCost"]
+__all__ = ["Tracker", "TrackingCost", "pose_weights"]
 
 _NO_OBSTACLES = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.bool_))
+
+
+def pose_weights(model: Model, pose: tuple[float, float, float]) -> np.ndarray:
+    """Weights over a model's states from weights on its pose [x, y, psi], shape (nx,).
+
+    The other states get no weight; a model without a heading ignores ``pose[2]``.
+    """
+    weights = np.zeros(model.nx)
+    weights[model.position_indices[0]] = pose[0]
+    weights[model.position_indices[1]] = pose[1]
+    if model.heading_index is not None:
+        weights[model.heading_index] = pose[2]
+    return weights
 
 
 class TrackingCost:
     """Weighted tracking error to a given trajectory, plus input weights.
 
-    Stage k = 1..N-1 weighs the error with Q, the last stage with Q0 (eq. 7);
+    Stage k = 1..N-1 weighs the pose error with Q, the last stage with Q0 (eq. 7);
     heading errors are wrapped to (-pi, pi].
 
     Parameters
     ----------
     settings : TrackerSettings
         Weights and horizon.
+    model : Model
+        The prediction model (where the pose sits in its state).
     """
 
-    def __init__(self, settings: TrackerSettings) -> None:
+    def __init__(self, settings: TrackerSettings, model: Model) -> None:
         N = settings.horizon
-        self.reference = np.zeros((N + 1, 3))
-        self.state_weight = np.tile(np.asarray(settings.Q, dtype=float), (N + 1, 1))
-        self.state_weight[N] = settings.Q_terminal
+        self.model = model
+        self.reference = np.zeros((N + 1, model.nx))
+        self.state_weight = np.tile(pose_weights(model, settings.Q), (N + 1, 1))
+        self.state_weight[N] = pose_weights(model, settings.Q_terminal)
         self.state_weight[0] = 0.0
         self.input_weight = np.asarray(settings.R, dtype=float)
+        self._heading = -1 if model.heading_index is None else model.heading_index
+        self._px, self._py = model.position_indices
+        self._speed_u, self._speed_v = model.speed_indices
 
     def linearise(self, core: RtiCore) -> float:
         """Fill the core's Gauss-Newton stage terms; return the cost at the linearisation."""
         return K.stage_gauss_newton(
             core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
+            self._heading, self._px, self._py, self._speed_u, self._speed_v,
             *_NO_OBSTACLES, 0.0, 1.0, math.inf, core.stage_hessian, core.stage_gradient,
         )
 
@@ -50,7 +71,7 @@ class Tracker:
     Parameters
     ----------
     settings : TrackerSettings
-        Horizon, weights, bounds and solver settings.
+        Horizon, weights, bounds, model and solver settings.
 
     Examples
     --------
@@ -67,15 +88,17 @@ class Tracker:
         if not isinstance(settings, TrackerSettings):
             raise ValueError(f"settings: expected TrackerSettings, got {type(settings).__name__}")
         self.settings = settings
-        self.cost = TrackingCost(settings)
+        model = settings.prediction_model
+        self.model = model
+        self.cost = TrackingCost(settings, model)
         self.core = RtiCore(
-            settings.horizon, settings.control_horizon, settings.dt, settings.limits,
-            settings.solver, settings.R_delta,
+            model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
+            settings.R_delta, 0, settings.rate_limits,
         )
-        self._eta = np.zeros(3)
-        self._nu_prev = np.zeros(3)
-        self._first = np.zeros((1, 3))
-        self._output = np.zeros(3)
+        self._x = np.zeros(model.nx)
+        self._u_prev = np.zeros(model.nu)
+        self._first = np.zeros((1, model.nu))
+        self._output = np.zeros(model.nu)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
 
@@ -86,7 +109,7 @@ class Tracker:
 
     @property
     def prediction(self) -> np.ndarray:
-        """Predicted states of the last step, shape (N+1, 3).
+        """Predicted states of the last step, shape (N+1, nx).
 
         Headings are on the branch nearest zero: add ``core.heading_offset`` for the
         caller's.
@@ -103,29 +126,52 @@ class Tracker:
     ) -> np.ndarray:
         """Track ``eta_plan`` from state ``eta``; return the input to apply.
 
+        :meth:`prepare` then :meth:`feedback`.
+
         Parameters
         ----------
-        eta : ndarray, shape (3,)
-            Measured state [x, y, psi] [m, m, rad].
-        eta_plan : ndarray, shape (N+1, 3)
-            Trajectory to follow; row k is the target at t + k dt (row 0 is ignored).
-        nu_prev : ndarray, shape (3,), optional
+        eta : ndarray, shape (nx,)
+            Measured state ([x, y, psi] [m, m, rad] for the kinematic model).
+        eta_plan : ndarray, shape (N+1, nx)
+            Trajectory to follow in the model's state layout; row k is the target at
+            t + k dt (row 0 is ignored; only the pose entries are weighted).
+        nu_prev : ndarray, shape (nu,), optional
             Input applied in the previous sample; defaults to this tracker's last output.
 
         Returns
         -------
-        ndarray, shape (3,)
-            [u, v, r] [m/s, m/s, rad/s], inside the box and the rate bounds (from
-            ``nu_prev``). A read-only view of a
+        ndarray, shape (nu,)
+            The input ([u, v, r] [m/s, m/s, rad/s] for the kinematic model), inside
+            the box and the rate bounds (from ``nu_prev``). A read-only view of a
             buffer the next call overwrites: copy it to keep it.
 
         Raises
         ------
         ValueError
-            If ``eta`` or ``nu_prev`` is not three finite numbers, or ``eta_plan`` has
-            the wrong shape or a non-finite entry.
+            If ``eta`` or ``nu_prev`` has the wrong size or a non-finite entry, or
+            ``eta_plan`` has the wrong shape or a non-finite entry.
         """
-        read_state(eta, self._eta)
+        self.prepare(eta_plan, nu_prev)
+        return self.feedback(eta)
+
+    def prepare(self, eta_plan: np.ndarray, nu_prev: np.ndarray | None = None) -> None:
+        """The preparation phase: set the trajectory and linearise (no measurement needed).
+
+        Assumes the vehicle is near the state the previous step predicted for now.
+
+        Parameters
+        ----------
+        eta_plan : ndarray, shape (N+1, nx)
+            Trajectory to follow (see :meth:`step`).
+        nu_prev : ndarray, shape (nu,), optional
+            Input applied in the previous sample; defaults to this tracker's last output.
+
+        Raises
+        ------
+        ValueError
+            If ``eta_plan`` has the wrong shape or a non-finite entry, or ``nu_prev``
+            the wrong size or a non-finite entry.
+        """
         if np.shape(eta_plan) != self.cost.reference.shape:
             raise ValueError(
                 f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
@@ -134,18 +180,42 @@ class Tracker:
         if not K.all_finite(self.cost.reference.reshape(-1)):
             raise ValueError("eta_plan: expected finite numbers")
         if nu_prev is None:
-            self._nu_prev[:] = self._output
+            self._u_prev[:] = self._output
         else:
-            read_vector(nu_prev, self._nu_prev, "nu_prev", "[u, v, r]")
-        return self._advance(self._eta, self._nu_prev)
+            read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
+        self._prepare_checked(self._u_prev)
 
-    def _advance(self, eta: np.ndarray, nu_prev: np.ndarray) -> np.ndarray:
-        """:meth:`step` on inputs already checked and ``cost.reference`` already filled."""
+    def feedback(self, eta: np.ndarray) -> np.ndarray:
+        """The feedback phase: solve from the measured state ``eta`` (shape (nx,)).
+
+        Returns
+        -------
+        ndarray, shape (nu,)
+            As :meth:`step`.
+
+        Raises
+        ------
+        ValueError
+            If ``eta`` has the wrong size or a non-finite entry.
+        RuntimeError
+            If :meth:`prepare` was not called since the last feedback.
+        """
+        read_state(eta, self._x)
+        return self._feedback_checked(self._x)
+
+    def _prepare_checked(self, u_prev: np.ndarray) -> None:
+        """:meth:`prepare` with ``cost.reference`` filled and ``u_prev`` checked."""
+        if u_prev is not self._u_prev:
+            self._u_prev[:] = u_prev
+        self.core.prepare(self.cost, self._u_prev)
+
+    def _feedback_checked(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`feedback` on a checked state."""
         core = self.core
-        core.step(eta, nu_prev, self.cost)
-        # OSQP meets bounds only to its tolerance: clip into the rate band and the box
+        core.feedback(x, self.cost)
+        # iterative solvers meet bounds only to their tolerance: clip into the rate band and the box
         self._first[0] = core.w_solution[0]
-        K.clip_inputs(self._first, core.input_lower, core.input_upper, nu_prev,
+        K.clip_inputs(self._first, core.input_lower, core.input_upper, self._u_prev,
                       core.rate_step)
         self._output[:] = self._first[0]
         return self._output_view

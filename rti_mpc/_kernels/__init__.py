@@ -1,0 +1,41 @@
+"""Every numba kernel of rti_mpc that is not a model's own, in one bounded package.
+
+Kernels take arrays and scalars only (never settings objects) and write into
+preallocated buffers, so the hot path allocates nothing. All are compiled with
+``cache=True`` so a second process starts warm. ``geometry`` holds angles,
+references and obstacles; ``costs`` the Gauss-Newton stage terms; ``dynamics``
+the model over the horizon and the iterate's shift; ``sparse`` and ``condense``
+write the stage QP into each backend's form.
+"""
+
+from .condense import condense, condensed_feedback, expand_condensed
+from .costs import clearance_halfspaces, gauss_newton_value, stage_gauss_newton
+from .dynamics import (
+    all_finite,
+    clip_inputs,
+    linear_rollout,
+    linearise_dynamics,
+    rollout,
+    shift_duals,
+    shift_primal,
+)
+from .geometry import (
+    INF,
+    min_active_clearance,
+    nearest_on_segment,
+    obstacle_clearances,
+    path_reference_time,
+    potential_shape,
+    reference_fill,
+    reference_point,
+    wrap_angle,
+)
+from .sparse import fill_sparse
+
+__all__ = [
+    "INF", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
+    "expand_condensed", "fill_sparse", "gauss_newton_value", "linear_rollout",
+    "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
+    "path_reference_time", "potential_shape", "reference_fill", "reference_point", "rollout",
+    "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",
+]

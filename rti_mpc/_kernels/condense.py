@@ -1,0 +1,208 @@
+"""Kernels that condense a stage QP onto its free inputs and slacks (the dense backend's form).
+
+The states are eliminated through the linearised dynamics,
+``x_k = M_k x0 + G_k w + e_k``, so the QP keeps ``v = [w, s]`` (Nc nu + N nh
+numbers). Everything that does not need the measurement ``x0`` is computed in
+:func:`condense`; :func:`condensed_feedback` adds the ``x0`` terms (two small
+matrix-vector products), and :func:`expand_condensed` rebuilds the states.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+from .dynamics import linear_rollout
+from .geometry import INF
+
+
+@njit(cache=True)
+def condense(
+    x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
+    r_delta, lm_weight, u_prev, slack_quadratic, slack_linear, normals, rhs,
+    position_x, position_y, has_rates, rate_step, u_lower, u_upper,
+    M, G, e, T, HM, lin, H, f0, F, A, lower0, upper0, Bx,
+):
+    """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
+
+    ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
+    (rate rows, then soft position rows); the position rows' lower bound still lacks
+    ``- Bx x0`` (Bx (N nh, nx)). ``M`` (N+1, nx, nx), ``G`` (N+1, nx, n_w), ``e``
+    (N+1, nx), ``T`` (nz, n_w), ``HM`` (nz, nx) and ``lin`` (nz,) are scratch. See :mod:`rti_mpc.stage_qp` for the QP.
+    """
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    nu = w_lin.shape[1]
+    nz = nx + nu
+    n_free = w_lin.shape[0]
+    last = n_free - 1
+    n_w = n_free * nu
+    n_rows = rhs.shape[1]
+    n_var = H.shape[0]
+    H[:, :] = 0.0
+    f0[:] = 0.0
+    F[:, :] = 0.0
+    A[:, :] = 0.0
+    # state sensitivities: M_{k+1} = A_k M_k, G_{k+1} = A_k G_k + B_k S_k, e_{k+1} = A_k e_k + c_k
+    M[0, :, :] = 0.0
+    G[0, :, :] = 0.0
+    e[0, :] = 0.0
+    for i in range(nx):
+        M[0, i, i] = 1.0
+    for k in range(n_stages):
+        col = nu * min(k, last)
+        for i in range(nx):
+            value = dyn_c[k, i]
+            for j in range(nx):
+                value += dyn_A[k, i, j] * e[k, j]
+            e[k + 1, i] = value
+            for m in range(nx):
+                value = 0.0
+                for j in range(nx):
+                    value += dyn_A[k, i, j] * M[k, j, m]
+                M[k + 1, i, m] = value
+            for m in range(n_w):
+                value = 0.0
+                for j in range(nx):
+                    value += dyn_A[k, i, j] * G[k, j, m]
+                G[k + 1, i, m] = value
+            for j in range(nu):
+                G[k + 1, i, col + j] += dyn_B[k, i, j]
+    # stage costs over z_k = [x_k, u_{k-1}] = Zx x0 + Zw w + ze, in absolute variables
+    for k in range(1, n_stages + 1):
+        Hk = stage_hessian[k - 1]
+        gk = stage_gradient[k - 1]
+        col = nu * min(k - 1, last)
+        # T = Hk Zw (nz, n_w): Zw = [G_k; selection of w_{k-1}]
+        for a in range(nz):
+            for m in range(n_w):
+                value = 0.0
+                for b in range(nx):
+                    value += Hk[a, b] * G[k, b, m]
+                T[a, m] = value
+            for j in range(nu):
+                T[a, col + j] += Hk[a, nx + j]
+        # HM = Hk Zx (nz, nx): Zx = [M_k; 0]
+        for a in range(nz):
+            for p in range(nx):
+                value = 0.0
+                for b in range(nx):
+                    value += Hk[a, b] * M[k, b, p]
+                HM[a, p] = value
+        # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0]
+        for a in range(nz):
+            value = gk[a]
+            for b in range(nx):
+                value += Hk[a, b] * (e[k, b] - x_lin[k, b])
+            for j in range(nu):
+                value -= Hk[a, nx + j] * w_lin[min(k - 1, last), j]
+            lin[a] = value
+        # H += Zw' T, f0 += Zw' lin, F += Zw' HM: the state rows of Zw are G_k ...
+        for b in range(nx):
+            for m in range(n_w):
+                gbm = G[k, b, m]
+                if gbm == 0.0:
+                    continue
+                for m2 in range(n_w):
+                    H[m, m2] += gbm * T[b, m2]
+                f0[m] += gbm * lin[b]
+                for p in range(nx):
+                    F[m, p] += gbm * HM[b, p]
+        # ... and its input rows select w_{k-1}
+        for j in range(nu):
+            m = col + j
+            for m2 in range(n_w):
+                H[m, m2] += T[nx + j, m2]
+            f0[m] += lin[nx + j]
+            for p in range(nx):
+                F[m, p] += HM[nx + j, p]
+    # increment weights (first increment from the last applied input) and LM damping
+    for j in range(n_free):
+        for i in range(nu):
+            m = nu * j + i
+            H[m, m] += 2.0 * r_delta[i] + 2.0 * lm_weight
+            f0[m] -= 2.0 * lm_weight * w_lin[j, i]
+            if j >= 1:
+                H[m - nu, m - nu] += 2.0 * r_delta[i]
+                H[m - nu, m] -= 2.0 * r_delta[i]
+                H[m, m - nu] -= 2.0 * r_delta[i]
+    for i in range(nu):
+        f0[i] -= 2.0 * r_delta[i] * u_prev[i]
+    # slacks
+    for m in range(n_w, n_var):
+        H[m, m] += 2.0 * slack_quadratic
+        f0[m] += slack_linear
+    # simple bounds
+    for j in range(n_free):
+        for i in range(nu):
+            lower0[nu * j + i] = u_lower[i]
+            upper0[nu * j + i] = u_upper[i]
+    for m in range(n_w, n_var):
+        lower0[m] = 0.0
+        upper0[m] = INF
+    # rate rows
+    row = 0
+    if has_rates:
+        for j in range(n_free):
+            for i in range(nu):
+                A[row, nu * j + i] = 1.0
+                base = u_prev[i]
+                if j >= 1:
+                    A[row, nu * (j - 1) + i] = -1.0
+                    base = 0.0
+                step = rate_step[i]
+                lower0[n_var + row] = base - step if step < INF else -INF
+                upper0[n_var + row] = base + step if step < INF else INF
+                row += 1
+    # soft position rows on x_{k+1}: n . (G w + M x0 + e) + s >= rhs
+    for k in range(n_stages):
+        for o in range(n_rows):
+            nx_, ny_ = normals[k, o, 0], normals[k, o, 1]
+            r = row + k * n_rows + o
+            for m in range(n_w):
+                A[r, m] = nx_ * G[k + 1, position_x, m] + ny_ * G[k + 1, position_y, m]
+            A[r, n_w + k * n_rows + o] = 1.0
+            for p in range(nx):
+                Bx[k * n_rows + o, p] = nx_ * M[k + 1, position_x, p] + ny_ * M[k + 1, position_y, p]
+            if rhs[k, o] <= -INF:
+                lower0[n_var + r] = -INF
+            else:
+                lower0[n_var + r] = rhs[k, o] - nx_ * e[k + 1, position_x] - ny_ * e[k + 1, position_y]
+            upper0[n_var + r] = INF
+
+
+@njit(cache=True)
+def condensed_feedback(f0, F, lower0, Bx, x0, first_position_row, f, lower):
+    """The measurement's terms: ``f = f0 + F x0`` and the position rows' ``lower -= Bx x0``."""
+    n = f0.shape[0]
+    nx = x0.shape[0]
+    for m in range(n):
+        value = f0[m]
+        for p in range(nx):
+            value += F[m, p] * x0[p]
+        f[m] = value
+    lower[:] = lower0
+    for r in range(Bx.shape[0]):
+        if lower0[first_position_row + r] <= -INF:
+            continue
+        value = 0.0
+        for p in range(nx):
+            value += Bx[r, p] * x0[p]
+        lower[first_position_row + r] -= value
+
+
+@njit(cache=True)
+def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, w_out, slack_out, x_out):
+    """Split ``v = [w, s]`` into ``w_out`` (Nc, nu), ``slack_out`` (N, nh) and roll the states out.
+
+    The states ``x_out`` (N+1, nx) follow the linearised dynamics from ``x0`` exactly.
+    """
+    n_free, nu = w_out.shape
+    n_w = n_free * nu
+    for j in range(n_free):
+        for i in range(nu):
+            w_out[j, i] = v[nu * j + i]
+    n_stages, n_rows = slack_out.shape
+    for k in range(n_stages):
+        for o in range(n_rows):
+            slack_out[k, o] = v[n_w + k * n_rows + o]
+    linear_rollout(x0, w_out, dyn_A, dyn_B, dyn_c, x_out)

@@ -1,0 +1,217 @@
+"""Cost kernels: the Gauss-Newton stage terms and the clearance rows of any model.
+
+Stage ``k = 1..N`` owns the local vector ``[x_k, u_{k-1}]`` (nx + nu numbers); its
+Gauss-Newton terms are an (nx+nu)-square Hessian and gradient at the
+linearisation point. Positions, heading and the speeds the potential taxes are
+found through the model's indices, so nothing here knows a vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .geometry import INF, _TINY, nearest_on_segment, potential_shape, wrap_angle
+
+
+@njit(cache=True, inline="always")
+def _local(x_lin, u, k, index):
+    """Entry ``index`` of stage k's local vector [x_k, u_{k-1}]."""
+    nx = x_lin.shape[1]
+    return x_lin[k, index] if index < nx else u[index - nx]
+
+
+@njit(cache=True, inline="always")
+def _add_upper(H, a, b, value):
+    if a <= b:
+        H[a, b] += value
+    else:
+        H[b, a] += value
+
+
+@njit(cache=True)
+def stage_gauss_newton(
+    x_lin, w_lin, ref, state_weight, input_weight, heading_index, position_x, position_y,
+    speed_u, speed_v, obs_a, obs_b, obs_radius, obs_active, s_obs, zeta, obstacle_range,
+    stage_hessian, stage_gradient,
+):
+    """Gauss-Newton terms of the stage costs at the linearisation point.
+
+    Stage ``k = 1..N`` costs ``||x_k - ref_k||^2_Wx[k] + ||u_{k-1}||^2_Wu`` (the error
+    of state ``heading_index`` wrapped; -1 for none) plus, per active obstacle, the
+    eq.-11 potential written as two squared residuals ``sqrt(S) s_i g(d)`` with s_i
+    the local entries ``speed_u`` and ``speed_v`` and d the clearance of the position
+    (``position_x``, ``position_y``).
+
+    Writes ``stage_hessian[k-1]`` = 2 J'J and ``stage_gradient[k-1]`` = 2 J'r over the
+    local variables; returns the cost sum r'r.
+    """
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    nu = w_lin.shape[1]
+    nz = nx + nu
+    last = w_lin.shape[0] - 1
+    sqrt_s = math.sqrt(s_obs)
+    use_obstacles = s_obs > 0.0
+    cost = 0.0
+    for k in range(1, n_stages + 1):
+        H = stage_hessian[k - 1]
+        g = stage_gradient[k - 1]
+        H[:, :] = 0.0
+        g[:] = 0.0
+        u = w_lin[min(k - 1, last)]
+        for i in range(nx):
+            e = x_lin[k, i] - ref[k, i]
+            if i == heading_index:
+                e = wrap_angle(e)
+            wx = state_weight[k, i]
+            H[i, i] += 2.0 * wx
+            g[i] += 2.0 * wx * e
+            cost += wx * e * e
+        for i in range(nu):
+            wu = input_weight[i]
+            H[nx + i, nx + i] += 2.0 * wu
+            g[nx + i] += 2.0 * wu * u[i]
+            cost += wu * u[i] * u[i]
+        if use_obstacles:
+            px, py = x_lin[k, position_x], x_lin[k, position_y]
+            for o in range(obs_radius.shape[0]):
+                if not obs_active[o]:
+                    continue
+                cx, cy, _ = nearest_on_segment(
+                    px, py, obs_a[o, 0], obs_a[o, 1], obs_b[o, 0], obs_b[o, 1]
+                )
+                dx, dy = px - cx, py - cy
+                dist = math.hypot(dx, dy)
+                factor, dfactor = potential_shape(dist - obs_radius[o], zeta, obstacle_range)
+                if factor == 0.0 and dfactor == 0.0:
+                    continue
+                nxo, nyo = 0.0, 0.0
+                if dist > _TINY:
+                    nxo, nyo = dx / dist, dy / dist
+                for axis in range(2):
+                    index = speed_u if axis == 0 else speed_v
+                    speed = _local(x_lin, u, k, index)
+                    r = sqrt_s * speed * factor
+                    jx = sqrt_s * speed * dfactor * nxo
+                    jy = sqrt_s * speed * dfactor * nyo
+                    jv = sqrt_s * factor
+                    cost += r * r
+                    g[position_x] += 2.0 * jx * r
+                    g[position_y] += 2.0 * jy * r
+                    g[index] += 2.0 * jv * r
+                    _add_upper(H, position_x, position_x, 2.0 * jx * jx)
+                    _add_upper(H, position_x, position_y, 2.0 * jx * jy)
+                    _add_upper(H, position_y, position_y, 2.0 * jy * jy)
+                    _add_upper(H, position_x, index, 2.0 * jx * jv)
+                    _add_upper(H, position_y, index, 2.0 * jy * jv)
+                    _add_upper(H, index, index, 2.0 * jv * jv)
+        # only the upper triangle was accumulated above; mirror it
+        for a in range(nz):
+            for b in range(a + 1, nz):
+                H[b, a] = H[a, b]
+    return cost
+
+
+@njit(cache=True)
+def clearance_halfspaces(
+    x_lin, ref, position_x, position_y, heading_index, obs_a, obs_b, obs_radius, obs_active,
+    margin, sin_tilt, normals, rhs,
+):
+    """Linearised clearance constraints ``n . p_k + slack >= rhs`` per stage and obstacle.
+
+    ``p_k`` is stage k's position (states ``position_x``, ``position_y``); ``n`` the
+    unit normal from the obstacle's nearest core point to it: the tangent half-plane,
+    which never contains a convex obstacle. When the obstacle lies dead ahead (the
+    normal within ``asin(sin_tilt)`` of the reverse travel direction) and the nearest
+    point is a point or a segment end, the normal is tilted to that angle toward the
+    side the plan already leans to (left when exactly centred), so the plan slides
+    past on one side instead of stopping in front. The travel direction is the
+    reference's, else the plan's, else the heading (state ``heading_index``, -1 for
+    none: then +x). Inactive obstacles get a zero row with ``rhs = -INF``.
+    Writes ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs).
+    """
+    n_stages = x_lin.shape[0] - 1
+    for k in range(1, n_stages + 1):
+        px, py = x_lin[k, position_x], x_lin[k, position_y]
+        tx, ty = ref[k, position_x] - ref[k - 1, position_x], ref[k, position_y] - ref[k - 1, position_y]
+        tnorm = math.hypot(tx, ty)
+        if tnorm <= _TINY:
+            tx, ty = px - x_lin[k - 1, position_x], py - x_lin[k - 1, position_y]
+            tnorm = math.hypot(tx, ty)
+        if tnorm <= _TINY:
+            if heading_index >= 0:
+                tx, ty = math.cos(x_lin[k, heading_index]), math.sin(x_lin[k, heading_index])
+            else:
+                tx, ty = 1.0, 0.0
+            tnorm = 1.0
+        tx, ty = tx / tnorm, ty / tnorm
+        lx, ly = -ty, tx
+        for o in range(obs_radius.shape[0]):
+            if not obs_active[o]:
+                normals[k - 1, o, 0] = 0.0
+                normals[k - 1, o, 1] = 0.0
+                rhs[k - 1, o] = -INF
+                continue
+            cx, cy, s = nearest_on_segment(
+                px, py, obs_a[o, 0], obs_a[o, 1], obs_b[o, 0], obs_b[o, 1]
+            )
+            dx, dy = px - cx, py - cy
+            dist = math.hypot(dx, dy)
+            if dist > _TINY:
+                nx, ny = dx / dist, dy / dist
+            else:
+                nx, ny = -tx, -ty
+            at_end = s <= 0.0 or s >= 1.0
+            if sin_tilt > 0.0 and at_end:
+                along = nx * tx + ny * ty
+                lateral = nx * lx + ny * ly
+                if along < 0.0 and abs(lateral) < sin_tilt:
+                    side = 1.0 if lateral >= 0.0 else -1.0
+                    lateral = side * sin_tilt
+                    along = -math.sqrt(1.0 - lateral * lateral)
+                    nx = along * tx + lateral * lx
+                    ny = along * ty + lateral * ly
+            normals[k - 1, o, 0] = nx
+            normals[k - 1, o, 1] = ny
+            rhs[k - 1, o] = obs_radius[o] + margin + nx * cx + ny * cy
+
+
+@njit(cache=True)
+def gauss_newton_value(
+    x, w, slack, x_lin, w_lin, stage_hessian, stage_gradient, stage_cost, r_delta, u_prev,
+    lm_weight, slack_quadratic, slack_linear,
+):
+    """The stage QP's objective (the Gauss-Newton model of the cost) at ``x``, ``w``, ``slack``.
+
+    Shapes as in :class:`rti_mpc.stage_qp.StageQp`; ``x_lin``, ``w_lin`` are the
+    linearisation point the stage terms were computed at.
+    """
+    n_stages = x.shape[0] - 1
+    nx = x.shape[1]
+    nu = w.shape[1]
+    nz = nx + nu
+    last = w.shape[0] - 1
+    value = stage_cost
+    for k in range(1, n_stages + 1):
+        j = min(k - 1, last)
+        H = stage_hessian[k - 1]
+        g = stage_gradient[k - 1]
+        for a in range(nz):
+            da = x[k, a] - x_lin[k, a] if a < nx else w[j, a - nx] - w_lin[j, a - nx]
+            value += g[a] * da
+            for b in range(nz):
+                db = x[k, b] - x_lin[k, b] if b < nx else w[j, b - nx] - w_lin[j, b - nx]
+                value += 0.5 * da * H[a, b] * db
+    for j in range(w.shape[0]):
+        for i in range(nu):
+            previous = u_prev[i] if j == 0 else w[j - 1, i]
+            step = w[j, i] - previous
+            change = w[j, i] - w_lin[j, i]
+            value += r_delta[i] * step * step + lm_weight * change * change
+    for k in range(slack.shape[0]):
+        for o in range(slack.shape[1]):
+            s = slack[k, o]
+            value += slack_quadratic * s * s + slack_linear * s
+    return value

@@ -1,0 +1,125 @@
+"""Kernels that evaluate a model over the horizon, and the iterate's shift and clip.
+
+The model's two functions arrive as one-element typed lists of first-class
+functions (see :mod:`rti_mpc.models.base`), which keeps these kernels cached and
+cheap to call for any model. The input applied at stage ``k`` is
+``w[min(k, Nc-1)]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+
+@njit(cache=True)
+def linearise_dynamics(dynamics, jacobians, x_lin, w_lin, h, A, B, c, x_next):
+    """``x_{k+1} ~ A[k] x_k + B[k] u_k + c[k]`` around (x_lin[k], u_k), k = 0..N-1.
+
+    Writes A (N, nx, nx), B (N, nx, nu) and c (N, nx); ``x_next`` (nx,) is scratch.
+    """
+    f = dynamics[0]
+    jac = jacobians[0]
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    nu = w_lin.shape[1]
+    last = w_lin.shape[0] - 1
+    for k in range(n_stages):
+        u = w_lin[min(k, last)]
+        x = x_lin[k]
+        jac(x, u, h, A[k], B[k])
+        f(x, u, h, x_next)
+        for i in range(nx):
+            value = x_next[i]
+            for j in range(nx):
+                value -= A[k, i, j] * x[j]
+            for j in range(nu):
+                value -= B[k, i, j] * u[j]
+            c[k, i] = value
+
+
+@njit(cache=True)
+def rollout(dynamics, x0, w, h, out):
+    """States from ``x0`` under the held inputs ``w`` (Nc, nu), into ``out`` (N+1, nx)."""
+    f = dynamics[0]
+    n_stages = out.shape[0] - 1
+    last = w.shape[0] - 1
+    out[0, :] = x0
+    for k in range(n_stages):
+        f(out[k], w[min(k, last)], h, out[k + 1])
+
+
+@njit(cache=True)
+def linear_rollout(x0, w, A, B, c, out):
+    """States of the linearised dynamics from ``x0`` under ``w``, into ``out`` (N+1, nx)."""
+    n_stages = out.shape[0] - 1
+    nx = out.shape[1]
+    nu = w.shape[1]
+    last = w.shape[0] - 1
+    out[0, :] = x0
+    for k in range(n_stages):
+        u = w[min(k, last)]
+        for i in range(nx):
+            value = c[k, i]
+            for j in range(nx):
+                value += A[k, i, j] * out[k, j]
+            for j in range(nu):
+                value += B[k, i, j] * u[j]
+            out[k + 1, i] = value
+
+
+@njit(cache=True)
+def shift_primal(dynamics, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h):
+    """Shift a primal iterate one sample forward, in place.
+
+    ``x_view`` (N+1, nx) and ``w_view`` (Nc, nu) are views into ``z``; the last
+    state is extrapolated with the held input, the last free input is kept.
+    """
+    f = dynamics[0]
+    n_stages = x_view.shape[0] - 1
+    last = w_view.shape[0] - 1
+    for k in range(n_stages):
+        x_view[k, :] = x_view[k + 1, :]
+    if n_stages >= 1:
+        f(x_view[n_stages - 1], w_view[last], h, x_view[n_stages])
+    for j in range(last):
+        w_view[j, :] = w_view[j + 1, :]
+    shift_block(z, slack_offset, n_slack_stages, slack_per_stage)
+
+
+@njit(cache=True, inline="always")
+def shift_block(vec, start, n_stages, per_stage):
+    """Move ``n_stages`` stage blocks of ``per_stage`` entries one stage down; keep the last."""
+    for i in range(start, start + (n_stages - 1) * per_stage):
+        vec[i] = vec[i + per_stage]
+
+
+@njit(cache=True)
+def shift_duals(y, block_starts, block_stages, block_widths):
+    """Shift every stage-structured block of a dual vector one stage down."""
+    for b in range(block_starts.shape[0]):
+        if block_stages[b] > 1:
+            shift_block(y, block_starts[b], block_stages[b], block_widths[b])
+
+
+@njit(cache=True)
+def clip_inputs(w, lower, upper, u_prev, rate_step):
+    """Clip inputs (n, nu) in place into the rate band of their predecessor, then the box.
+
+    Row 0's predecessor is ``u_prev``; the box wins where the two disagree.
+    """
+    for j in range(w.shape[0]):
+        for i in range(w.shape[1]):
+            base = u_prev[i] if j == 0 else w[j - 1, i]
+            value = min(max(w[j, i], base - rate_step[i]), base + rate_step[i])
+            w[j, i] = min(max(value, lower[i]), upper[i])
+
+
+@njit(cache=True)
+def all_finite(values):
+    """Whether every entry of a 1-D array is finite."""
+    for v in values:
+        if not math.isfinite(v):
+            return False
+    return True

@@ -1,0 +1,101 @@
+"""Kernels that write a stage QP into the fixed-pattern sparse form (OSQP's).
+
+The pattern and index maps come from :mod:`rti_mpc.backends.sparse_layout`;
+these kernels only write numbers through them, so the pattern never changes.
+"""
+
+from __future__ import annotations
+
+from numba import njit
+
+from .geometry import INF
+
+
+@njit(cache=True)
+def fill_sparse(
+    x_lin, w_lin, stage_hessian, stage_gradient, stage_cost,
+    p_const, p_stage_map, q_const, r_delta, lm_weight, u_prev,
+    dyn_A, dyn_B, dyn_c, a_rows, a_cols, b_rows, b_cols, dyn_map, dyn_row,
+    has_rates, rate_row, rate_step, normals, rhs, hs_map, hs_row, w_offset,
+    a_data, p_data, q, lower, upper,
+):
+    """Write ``P.data``, ``q``, ``A.data``, ``l``, ``u`` from the stage QP, in place.
+
+    Every entry of the pattern is written (explicit zeros included). The
+    initial-state rows are left to the feedback phase. Returns the constant that
+    turns the sparse objective ``1/2 z'Pz + q'z`` into the Gauss-Newton model.
+    """
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    nu = w_lin.shape[1]
+    nz = nx + nu
+    n_free = w_lin.shape[0]
+    last = n_free - 1
+    p_data[:] = p_const
+    q[:] = q_const
+    constant = stage_cost
+    # stage Gauss-Newton blocks over [x_k, u_{k-1}]
+    for k in range(1, n_stages + 1):
+        H = stage_hessian[k - 1]
+        g = stage_gradient[k - 1]
+        j = min(k - 1, last)
+        xk = nx * k
+        wj = w_offset + nu * j
+        entry = 0
+        for a in range(nz):
+            for b in range(a, nz):
+                p_data[p_stage_map[k - 1, entry]] += H[a, b]
+                entry += 1
+        for a in range(nz):
+            hz = 0.0
+            for b in range(nz):
+                zb = x_lin[k, b] if b < nx else w_lin[j, b - nx]
+                hz += H[a, b] * zb
+            za = x_lin[k, a] if a < nx else w_lin[j, a - nx]
+            index = xk + a if a < nx else wj + a - nx
+            q[index] += g[a] - hz
+            constant += -g[a] * za + 0.5 * hz * za
+    # increment weights: the first increment is from the last applied input
+    for i in range(nu):
+        q[w_offset + i] -= 2.0 * r_delta[i] * u_prev[i]
+        constant += r_delta[i] * u_prev[i] * u_prev[i]
+    # Levenberg-Marquardt damping of the free inputs around the linearisation point
+    if lm_weight > 0.0:
+        for j in range(n_free):
+            for i in range(nu):
+                q[w_offset + nu * j + i] -= 2.0 * lm_weight * w_lin[j, i]
+                constant += lm_weight * w_lin[j, i] * w_lin[j, i]
+    # linearised dynamics: x_{k+1} - A_k x_k - B_k u_k = c_k
+    n_a = a_rows.shape[0]
+    n_b = b_rows.shape[0]
+    for k in range(n_stages):
+        m = dyn_map[k]
+        for i in range(nx):
+            a_data[m[i]] = 1.0
+        for e in range(n_a):
+            a_data[m[nx + e]] = -dyn_A[k, a_rows[e], a_cols[e]]
+        for e in range(n_b):
+            a_data[m[nx + n_a + e]] = -dyn_B[k, b_rows[e], b_cols[e]]
+        row = dyn_row + nx * k
+        for i in range(nx):
+            lower[row + i] = dyn_c[k, i]
+            upper[row + i] = dyn_c[k, i]
+    # rate bounds: the first increment is from the last applied input
+    if has_rates:
+        for j in range(n_free):
+            for i in range(nu):
+                row = rate_row + nu * j + i
+                step = rate_step[i]
+                base = u_prev[i] if j == 0 else 0.0
+                lower[row] = base - step if step < INF else -INF
+                upper[row] = base + step if step < INF else INF
+    # soft position rows (clearance half-planes)
+    n_rows = rhs.shape[1]
+    for k in range(n_stages):
+        for o in range(n_rows):
+            a_data[hs_map[k, o, 0]] = normals[k, o, 0]
+            a_data[hs_map[k, o, 1]] = normals[k, o, 1]
+            row = hs_row + k * n_rows + o
+            lower[row] = rhs[k, o]
+            upper[row] = INF
+    return constant

@@ -1,0 +1,117 @@
+"""The DAQP backend: the stage QP condensed onto its free inputs and slacks, solved exactly.
+
+The states are eliminated (:mod:`rti_mpc._kernels.condense`), leaving a dense QP
+in Nc nu + N nh variables that DAQP's dual active-set method solves to machine
+precision in a few iterations: no iteration cap is reached on the small QPs of
+this library, and the answer does not depend on the units.
+"""
+
+from __future__ import annotations
+
+import time
+
+import daqp
+import numpy as np
+
+from .._kernels import all_finite, condense, condensed_feedback, expand_condensed
+from .._kernels.geometry import INF
+from ..settings import SolverSettings
+from ..stage_qp import StageQp
+from .base import SolverStatus
+
+__all__ = ["DaqpBackend"]
+
+# DAQP exit flags (its documentation's "exitflag" table) onto ours
+_STATUS = {
+    1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED,  # 2: optimal with soft constraints
+    -1: SolverStatus.PRIMAL_INFEASIBLE, -3: SolverStatus.DUAL_INFEASIBLE,
+    -4: SolverStatus.MAX_ITER_REACHED, -5: SolverStatus.NON_CONVEX,
+    -7: SolverStatus.TIME_LIMIT_REACHED,
+}
+
+
+class DaqpBackend:
+    """Condensed dense QP solved by DAQP in :meth:`feedback`.
+
+    Parameters
+    ----------
+    qp : StageQp
+        The stage QP.
+    settings : SolverSettings
+        ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
+        DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
+    """
+
+    name = "daqp"
+
+    def __init__(self, qp: StageQp, settings: SolverSettings) -> None:
+        self.qp = qp
+        self.settings = settings
+        N, Nc, nh, nx, nu, nz = qp.n_stages, qp.n_free, qp.n_rows, qp.nx, qp.nu, qp.nz
+        self.n_w = Nc * nu
+        self.n_var = self.n_w + N * nh
+        self.n_rate_rows = self.n_w if qp.has_rates else 0
+        n_general = self.n_rate_rows + N * nh
+        self.first_position_row = self.n_var + self.n_rate_rows
+        self._M = np.zeros((N + 1, nx, nx))
+        self._G = np.zeros((N + 1, nx, self.n_w))
+        self._e = np.zeros((N + 1, nx))
+        self._T = np.zeros((nz, self.n_w))
+        self._HM = np.zeros((nz, nx))
+        self._lin = np.zeros(nz)
+        self.H = np.zeros((self.n_var, self.n_var))
+        self.f0 = np.zeros(self.n_var)
+        self.F = np.zeros((self.n_var, nx))
+        self.f = np.zeros(self.n_var)
+        self.A = np.zeros((n_general, self.n_var))
+        self.lower0 = np.full(self.n_var + n_general, -INF)
+        self.upper0 = np.full(self.n_var + n_general, INF)
+        self.lower = self.lower0.copy()
+        self.Bx = np.zeros((N * nh, nx))
+        self.sense = np.zeros(self.n_var + n_general, dtype=np.int32)
+        self.v = np.zeros(self.n_var)
+        self._options = {"iter_limit": settings.max_iter}
+        if settings.time_limit is not None:
+            self._options["time_limit"] = settings.time_limit
+        self.iterations = 0
+        self.solve_time = 0.0
+
+    def prepare(self) -> None:
+        """Condense the stage QP (everything but the measurement's terms)."""
+        qp = self.qp
+        px, py = qp.position_indices
+        condense(
+            qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
+            qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
+            qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step, qp.u_lower,
+            qp.u_upper, self._M, self._G, self._e, self._T, self._HM, self._lin,
+            self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx,
+        )
+
+    def feedback(self, warm_start: bool) -> SolverStatus:
+        """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
+        qp = self.qp
+        condensed_feedback(self.f0, self.F, self.lower0, self.Bx, qp.x0,
+                           self.first_position_row, self.f, self.lower)
+        t0 = time.perf_counter_ns()
+        x, fval, exitflag, info = daqp.solve(
+            self.H, self.f, self.A, self.upper0, self.lower, self.sense, **self._options
+        )
+        self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
+        self.iterations = int(info["iterations"])
+        status = _STATUS.get(int(exitflag), SolverStatus.UNSOLVED)
+        if status is not SolverStatus.SOLVED:
+            return status
+        if not all_finite(x):
+            return SolverStatus.NON_FINITE_SOLUTION
+        expand_condensed(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.w, qp.slack, qp.x)
+        return status
+
+    def shift_duals(self) -> None:
+        """Nothing to shift: DAQP starts each QP from its own active set."""
+
+    def forget_duals(self) -> None:
+        """Nothing to forget: no duals are kept."""
+
+    def reset(self, cold: bool) -> None:
+        """Nothing to forget: DAQP keeps no state between solves."""

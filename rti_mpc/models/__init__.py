@@ -1,0 +1,14 @@
+"""Vehicle models the RTI core predicts with.
+
+A :class:`Model` is data (sizes, names, units, which states are the position and
+the heading, input bounds) plus two numba functions: the discrete dynamics and
+its Jacobians. :func:`kinematic_model` is the paper's 3-DOF kinematics; a user
+writes their own with two ``@numba.njit`` functions (see
+``examples/custom_model.py``) and checks them with :func:`check_jacobians`.
+"""
+
+from .base import DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE, Model, check_jacobians
+from .kinematic import kinematic_model
+
+__all__ = ["Model", "check_jacobians", "kinematic_model", "DYNAMICS_SIGNATURE",
+           "JACOBIANS_SIGNATURE"]
