@@ -1,8 +1,10 @@
-"""rti_mpc: real-time-iteration MPC re-planning and tracking for AUVs.
+"""rti_mpc: real-time-iteration MPC re-planning and tracking for marine vehicles.
 
-One warm-started OSQP QP per layer per 0.05 s sample: an MPC re-planner bends a
-global reference around obstacles (Hu, Zhu, Cui, Sun, eq. 12) and an MPC tracker
-follows the re-planned trajectory under speed limits (eqs. 6-10).
+One warm-started QP per layer per sample (OSQP by default, DAQP or any qpsolvers
+solver on request): an MPC re-planner bends a global reference around obstacles
+(Hu, Zhu, Cui, Sun, eq. 12) and an MPC tracker follows the re-planned trajectory
+within the vehicle's limits (eqs. 6-10), for the kinematic model or any
+:class:`Model`.
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -19,8 +21,10 @@ from .geometry import (
     WaypointReference,
     pack_obstacles,
 )
+from .models import Model, check_jacobians, kinematic_model
 from .replanner import Replanner
 from .rti import RtiCore, SolverStatus, StepInfo
+from .stage_qp import StageQp
 from .scenario import Scenario, list_builtin_scenarios, load_scenario, scenario_from_dict
 from .settings import (
     BacksteppingSettings,
@@ -46,6 +50,7 @@ __all__ = [
     "Disturbances",
     "ControllerInfo",
     "Limits",
+    "Model",
     "PointObstacle",
     "Replanner",
     "ReplannerSettings",
@@ -58,11 +63,14 @@ __all__ = [
     "SimResult",
     "SolverSettings",
     "SolverStatus",
+    "StageQp",
     "StepInfo",
     "Tracker",
     "TrackerSettings",
     "WaypointReference",
     "__version__",
+    "check_jacobians",
+    "kinematic_model",
     "list_builtin_scenarios",
     "load_scenario",
     "metrics",

@@ -174,6 +174,12 @@ class SolverSettings:
     warm_start : bool
         Warm-start OSQP's primal and dual from the shifted previous solution;
         ``False`` starts every QP from zero (for comparisons).
+    backend : str
+        The QP solver: ``"osqp"`` (default: the fixed-pattern sparse QP and ADMM),
+        ``"daqp"`` (the QP condensed onto the free inputs and slacks, solved exactly
+        by an active-set method; fastest on the small QPs of this library) or
+        ``"qpsolvers:NAME"`` (any solver qpsolvers knows, on the sparse QP: the slow
+        path for research and cross-checks).
     """
 
     sqp_iterations: int = 1
@@ -189,9 +195,17 @@ class SolverSettings:
     slack_weight_linear: float = 1e3
     max_consecutive_failures: int = 5
     warm_start: bool = True
+    backend: str = "osqp"
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
+        if not isinstance(self.backend, str) or not (
+            self.backend in ("osqp", "daqp")
+            or (self.backend.startswith("qpsolvers:") and len(self.backend) > len("qpsolvers:"))
+        ):
+            raise ValueError(
+                f"{owner}.backend: expected 'osqp', 'daqp' or 'qpsolvers:NAME', got {self.backend!r}"
+            )
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"{owner}.warm_start: expected a bool, got {self.warm_start!r}")
         _count(owner, "sqp_iterations", self.sqp_iterations, 1)
@@ -266,6 +280,11 @@ class _LayerSettings:
             object.__setattr__(self, "R", _triple(owner, "R", self.R))
             object.__setattr__(self, "R_delta", _triple(owner, "R_delta", self.R_delta))
         else:
+            for name in ("R", "R_delta"):
+                value = getattr(self, name)
+                # the defaults are uniform triples: spread them over the model's inputs
+                if value == getattr(type(self), name) and len(set(value)) == 1:
+                    object.__setattr__(self, name, (value[0],) * n_inputs)
             object.__setattr__(self, "R", _weights(owner, "R", self.R, n_inputs))
             object.__setattr__(self, "R_delta", _weights(owner, "R_delta", self.R_delta, n_inputs))
 

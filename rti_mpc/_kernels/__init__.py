@@ -8,7 +8,7 @@ the model over the horizon and the iterate's shift; ``sparse`` and ``condense``
 write the stage QP into each backend's form.
 """
 
-from .condense import condense, condensed_feedback, expand_condensed
+from .condense import condense, condensed_feedback, expand_condensed, guess_active_set
 from .costs import clearance_halfspaces, gauss_newton_value, stage_gauss_newton
 from .dynamics import (
     all_finite,
@@ -34,7 +34,7 @@ from .sparse import fill_sparse
 
 __all__ = [
     "INF", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
-    "expand_condensed", "fill_sparse", "gauss_newton_value", "linear_rollout",
+    "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "path_reference_time", "potential_shape", "reference_fill", "reference_point", "rollout",
     "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",

@@ -206,3 +206,37 @@ def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, w_out, slack_out, x_out):
         for o in range(n_rows):
             slack_out[k, o] = v[n_w + k * n_rows + o]
     linear_rollout(x0, w_out, dyn_A, dyn_B, dyn_c, x_out)
+
+
+@njit(cache=True)
+def guess_active_set(w, slack, A, lower, upper, tolerance, sense):
+    """DAQP's warm start: mark the constraints active at the warm-start point ``[w, s]``.
+
+    ``sense`` (n + m,) gets 3 (active at the lower bound), 1 (active at the upper
+    bound) or 0 per simple bound and general row, from the shifted previous
+    solution; DAQP corrects a wrong guess itself, a good one saves most iterations.
+    """
+    n_free, nu = w.shape
+    n_w = n_free * nu
+    n_stages, n_rows = slack.shape
+    n_var = n_w + n_stages * n_rows
+    for i in range(n_var + A.shape[0]):
+        if i < n_var:
+            if i < n_w:
+                value = w[i // nu, i % nu]
+            else:
+                value = slack[(i - n_w) // n_rows, (i - n_w) % n_rows]
+        else:
+            value = 0.0
+            r = i - n_var
+            for m in range(n_var):
+                a = A[r, m]
+                if a != 0.0:
+                    value += a * (w[m // nu, m % nu] if m < n_w
+                                  else slack[(m - n_w) // n_rows, (m - n_w) % n_rows])
+        if lower[i] > -INF and value <= lower[i] + tolerance:
+            sense[i] = 3
+        elif upper[i] < INF and value >= upper[i] - tolerance:
+            sense[i] = 1
+        else:
+            sense[i] = 0

@@ -41,7 +41,7 @@ def stage_gauss_newton(
     Stage ``k = 1..N`` costs ``||x_k - ref_k||^2_Wx[k] + ||u_{k-1}||^2_Wu`` (the error
     of state ``heading_index`` wrapped; -1 for none) plus, per active obstacle, the
     eq.-11 potential written as two squared residuals ``sqrt(S) s_i g(d)`` with s_i
-    the local entries ``speed_u`` and ``speed_v`` and d the clearance of the position
+    the local entries ``speed_u`` and ``speed_v`` (-1: none) and d the clearance of the position
     (``position_x``, ``position_y``).
 
     Writes ``stage_hessian[k-1]`` = 2 J'J and ``stage_gradient[k-1]`` = 2 J'r over the
@@ -92,6 +92,8 @@ def stage_gauss_newton(
                     nxo, nyo = dx / dist, dy / dist
                 for axis in range(2):
                     index = speed_u if axis == 0 else speed_v
+                    if index < 0:
+                        continue
                     speed = _local(x_lin, u, k, index)
                     r = sqrt_s * speed * factor
                     jx = sqrt_s * speed * dfactor * nxo

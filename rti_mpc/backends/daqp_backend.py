@@ -13,7 +13,7 @@ import time
 import daqp
 import numpy as np
 
-from .._kernels import all_finite, condense, condensed_feedback, expand_condensed
+from .._kernels import all_finite, condense, condensed_feedback, expand_condensed, guess_active_set
 from .._kernels.geometry import INF
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
@@ -93,6 +93,10 @@ class DaqpBackend:
         qp = self.qp
         condensed_feedback(self.f0, self.F, self.lower0, self.Bx, qp.x0,
                            self.first_position_row, self.f, self.lower)
+        if warm_start:
+            guess_active_set(qp.w, qp.slack, self.A, self.lower, self.upper0, 1e-9, self.sense)
+        else:
+            self.sense[:] = 0
         t0 = time.perf_counter_ns()
         x, fval, exitflag, info = daqp.solve(
             self.H, self.f, self.A, self.upper0, self.lower, self.sense, **self._options
@@ -108,7 +112,7 @@ class DaqpBackend:
         return status
 
     def shift_duals(self) -> None:
-        """Nothing to shift: DAQP starts each QP from its own active set."""
+        """Nothing to shift: the active set is guessed from the shifted primal iterate."""
 
     def forget_duals(self) -> None:
         """Nothing to forget: no duals are kept."""

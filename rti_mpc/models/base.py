@@ -99,7 +99,8 @@ class Model:
     speed_indices : tuple of 2 int
         The body-frame surge and sway speeds [m/s] the obstacle potential taxes, as
         indices into a stage's local vector ``[x_k, u_{k-1}]`` (nx + nu entries): an
-        input ``i`` is ``nx + i``, a state ``i`` is ``i``.
+        input ``i`` is ``nx + i``, a state ``i`` is ``i``; ``None`` for a speed the model
+        does not have (a unicycle has no sway).
     a_pattern, b_pattern : array_like of bool, shapes (nx, nx), (nx, nu), optional
         Where the Jacobians can be non-zero (default: everywhere). The sparse backend
         keeps only these entries; :func:`check_jacobians` checks the rest stay zero.
@@ -121,7 +122,7 @@ class Model:
     jacobians: Any
     position_indices: tuple[int, int] = (0, 1)
     heading_index: int | None = 2
-    speed_indices: tuple[int, int] = (3, 4)
+    speed_indices: tuple[int | None, int | None] = (3, 4)
     a_pattern: Any = None
     b_pattern: Any = None
     _kernel_functions: tuple[List, List] = field(init=False, repr=False)
@@ -152,7 +153,12 @@ class Model:
         if self.heading_index is not None:
             self._indices("heading_index", (self.heading_index,), nx)
             set_(self, "heading_index", int(self.heading_index))
-        set_(self, "speed_indices", self._indices("speed_indices", self.speed_indices, nx + nu))
+        speeds = self.speed_indices
+        if not isinstance(speeds, (tuple, list)) or len(speeds) != 2:
+            raise ValueError(f"Model.speed_indices: expected two indices, got {speeds!r}")
+        given = tuple(v for v in speeds if v is not None)
+        self._indices("speed_indices", given, nx + nu)
+        set_(self, "speed_indices", tuple(-1 if v is None else int(v) for v in speeds))
         set_(self, "a_pattern", _pattern("a_pattern", self.a_pattern, (nx, nx)))
         set_(self, "b_pattern", _pattern("b_pattern", self.b_pattern, (nx, nu)))
         set_(self, "_kernel_functions", (
@@ -196,9 +202,24 @@ class Model:
         return self._kernel_functions
 
     def step(self, x: Any, u: Any, dt: float) -> np.ndarray:
-        """The state one sample ``dt`` [s] after ``x`` (nx,) under input ``u`` (nu,); a new array."""
-        x = np.ascontiguousarray(x, dtype=float)
-        u = np.ascontiguousarray(u, dtype=float)
+        """The state one sample after ``x`` under input ``u``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State.
+        u : array_like, shape (nu,)
+            Input.
+        dt : float
+            Sample time [s].
+
+        Returns
+        -------
+        ndarray, shape (nx,)
+            A new array.
+        """
+        x = np.array(x, dtype=float)  # a writable contiguous copy, as the signature needs
+        u = np.array(u, dtype=float)
         if x.shape != (self.nx,) or u.shape != (self.nu,):
             raise ValueError(
                 f"x, u: expected shapes ({self.nx},) and ({self.nu},), got {x.shape} and {u.shape}"
@@ -208,9 +229,26 @@ class Model:
         return out
 
     def linearise(self, x: Any, u: Any, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """The Jacobians (A (nx, nx), B (nx, nu)) of :meth:`step` at ``x``, ``u``; new arrays."""
-        x = np.ascontiguousarray(x, dtype=float)
-        u = np.ascontiguousarray(u, dtype=float)
+        """The Jacobians of :meth:`step` at ``x``, ``u``.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            State.
+        u : array_like, shape (nu,)
+            Input.
+        dt : float
+            Sample time [s].
+
+        Returns
+        -------
+        A : ndarray, shape (nx, nx)
+            d x_next / d x (a new array).
+        B : ndarray, shape (nx, nu)
+            d x_next / d u (a new array).
+        """
+        x = np.array(x, dtype=float)  # a writable contiguous copy, as the signature needs
+        u = np.array(u, dtype=float)
         if x.shape != (self.nx,) or u.shape != (self.nu,):
             raise ValueError(
                 f"x, u: expected shapes ({self.nx},) and ({self.nu},), got {x.shape} and {u.shape}"

@@ -1,0 +1,256 @@
+"""Every QP backend against an independent reference, and the redesign against the first release.
+
+- Each backend's QP solution equals the dense plain-numpy QP of ``dense_qp``
+  (assembled from the problem statement, solved by clarabel) within 1e-6, at random
+  linearisation points where input bounds, rate rows and soft clearance rows are
+  active.
+- ``prepare(t)`` then ``feedback(eta)`` gives exactly what ``step(eta, t)`` gives.
+- On the OSQP backend with the kinematic model and the first release's settings,
+  the built-in closed loops are the first release's (``tests/data``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import dense_qp
+import numpy as np
+import pytest
+import qpsolvers
+import scipy.sparse as sp
+from closed_loop import simulate
+
+import rti_mpc
+from rti_mpc import (
+    CircleObstacle,
+    Limits,
+    PointObstacle,
+    Replanner,
+    ReplannerSettings,
+    SegmentObstacle,
+    SolverSettings,
+    Tracker,
+    TrackerSettings,
+    WaypointReference,
+)
+from rti_mpc.backends import SolverStatus
+from rti_mpc.stage_qp import StageQp
+
+BACKENDS = ["osqp", "daqp", "qpsolvers:clarabel"]
+# the iterative backend solves these reference QPs to a tight tolerance; DAQP is exact as it is
+ACCURATE = {
+    "osqp": dict(eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True),
+    "daqp": {},
+    "qpsolvers:clarabel": {},
+}
+# clarabel at qpsolvers' default settings (the backend passes none) stops at an
+# interior-point gap of about 1e-5 on inputs at their bounds
+TOLERANCE = {"osqp": 1e-6, "daqp": 1e-6, "qpsolvers:clarabel": 2e-5}
+LINE = WaypointReference(((0.0, 0.0), (10.0, 0.0)), (0.0, 10.0))
+HULL = 0.1
+RELEASE1 = np.load(__import__("pathlib").Path(__file__).parent / "data" / "release1_closed_loops.npz")
+
+
+def _layer(kind: str, backend: str):
+    solver = SolverSettings(backend=backend, **ACCURATE[backend])
+    if kind == "tracker":
+        settings = TrackerSettings(limits=Limits(1.0, 0.5, 0.5, du=5.0), R_delta=(0.1, 0.1, 0.1),
+                                   solver=solver)
+        return settings, Tracker(settings), None
+    settings = ReplannerSettings(limits=Limits(2.0, 1.0, 0.5, dr=3.0), symmetry_angle=0.0,
+                                 R_delta=(0.3, 0.3, 3.0), solver=solver)
+    obstacles = [CircleObstacle((0.4, 0.35), 0.1), SegmentObstacle((0.0, -0.4), (0.6, -0.5)),
+                 PointObstacle((0.8, 0.1))]
+    layer = Replanner(settings, LINE, obstacles, HULL)
+    packed = rti_mpc.pack_obstacles(obstacles, HULL)
+    return settings, layer, (packed.a, packed.b, packed.radius, np.ones(packed.count, bool))
+
+
+def _random_point(settings, layer, seed):
+    rng = np.random.default_rng(seed)
+    N, Nc = settings.horizon, settings.control_horizon
+    ref = np.zeros((N + 1, 3))
+    ref[:, 0] = np.linspace(0.0, 0.9, N + 1) + rng.normal(size=N + 1) * 0.05
+    ref[:, 2] = rng.normal(size=N + 1) * 0.1
+    x_lin = ref + rng.normal(size=(N + 1, 3)) * 0.1
+    w_lin = rng.normal(size=(Nc, 3))
+    x0 = x_lin[0] + rng.normal(size=3) * 0.05
+    nu_prev = np.clip(rng.normal(size=3), -settings.limits.upper, settings.limits.upper)
+    return ref, x_lin, w_lin, x0, nu_prev
+
+
+def _dense_solution(qp: dense_qp.DenseQp) -> np.ndarray:
+    A = sp.csr_matrix(qp.A)
+    eq = qp.l == qp.u
+    up = ~eq & (qp.u < 1e29)
+    lo = ~eq & (qp.l > -1e29)
+    problem = qpsolvers.Problem(
+        sp.csc_matrix(qp.H), qp.q, sp.vstack([A[up], -A[lo]]).tocsc(),
+        np.concatenate([qp.u[up], -qp.l[lo]]), A[eq].tocsc(), qp.l[eq],
+    )
+    solution = qpsolvers.solve_problem(problem, solver="clarabel", tol_feas=1e-12, tol_gap_abs=1e-12,
+                                       tol_gap_rel=1e-12)
+    assert solution.found
+    return solution.x
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("kind", ["tracker", "replanner"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_backend_solution_equals_the_dense_reference_qp(backend, kind, seed):
+    settings, layer, obstacles = _layer(kind, backend)
+    ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, seed)
+    if kind == "tracker":
+        dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
+    else:
+        dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
+    expected = _dense_solution(dense)
+    # the reference QP is not trivial: some box, rate or clearance row is active there
+    Az = dense.A @ expected
+    inequality = dense.l != dense.u
+    active = inequality & ((np.abs(Az - dense.l) < 1e-7) | (np.abs(Az - dense.u) < 1e-7))
+    assert active[3 + 3 * settings.horizon:].any()
+
+    core = layer.core
+    layer.cost.reference[:] = ref
+    core.x_lin[:] = x_lin
+    core.w_lin[:] = w_lin
+    core.qp.u_prev[:] = nu_prev
+    core._linearise(layer.cost)
+    core.qp.x0[:] = x0
+    status = core.backend.feedback(False)
+    assert status is SolverStatus.SOLVED
+    got = core.qp.z
+    scale = max(1.0, float(np.abs(expected).max()))
+    assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
+
+
+def test_backend_soft_rows_become_active_when_the_start_is_inside_an_obstacle():
+    # a start inside an inflated obstacle makes the clearance slacks positive: each
+    # backend must price them exactly like the dense QP
+    for backend in BACKENDS:
+        settings, layer, obstacles = _layer("replanner", backend)
+        ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, 7)
+        x0[:2] = (0.4, 0.33)
+        x_lin[:, :2] = x0[:2]
+        dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
+        expected = _dense_solution(dense)
+        n_states = 3 * (settings.horizon + 1) + 3 * settings.control_horizon
+        assert expected[n_states:].max() > 1e-3  # slacks in use
+        core = layer.core
+        layer.cost.reference[:] = ref
+        core.x_lin[:] = x_lin
+        core.w_lin[:] = w_lin
+        core.qp.u_prev[:] = nu_prev
+        core._linearise(layer.cost)
+        core.qp.x0[:] = x0
+        assert core.backend.feedback(False) is SolverStatus.SOLVED
+        scale = max(1.0, np.abs(expected).max())
+        assert np.max(np.abs(core.qp.z - expected)) <= TOLERANCE[backend] * scale
+
+
+def _with_backend(scenario, backend):
+    def layer(settings):
+        return dataclasses.replace(settings, solver=dataclasses.replace(settings.solver,
+                                                                        backend=backend))
+    return dataclasses.replace(scenario, replanner=layer(scenario.replanner),
+                               tracker=layer(scenario.tracker))
+
+
+def _closed_loop(scenario, split: bool):
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    x = np.array(scenario.initial_state, dtype=float)
+    states = [x]
+    for n in range(scenario.steps):
+        if split:
+            controller.prepare(n * scenario.dt)
+            nu = controller.feedback(x)
+        else:
+            nu = controller.step(x, n * scenario.dt)
+        x = rti_mpc.model.euler_step(x, nu, scenario.dt)
+        states.append(x)
+    return np.array(states)
+
+
+@pytest.mark.parametrize("name", ["circle", "polyline"])
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
+def test_prepare_then_feedback_is_step(backend, name):
+    scenario = _with_backend(rti_mpc.load_scenario(name), backend)
+    scenario = dataclasses.replace(scenario, steps=150)
+    np.testing.assert_array_equal(_closed_loop(scenario, True), _closed_loop(scenario, False))
+
+
+def test_feedback_without_prepare_is_refused():
+    controller = rti_mpc.Controller.from_scenario(rti_mpc.load_scenario("circle"))
+    with pytest.raises(RuntimeError, match="prepare"):
+        controller.feedback([0.0, -5.0, 0.0])
+    controller.prepare(0.0)
+    controller.feedback([0.0, -5.0, 0.0])
+    with pytest.raises(RuntimeError, match="prepare"):
+        controller.feedback([0.0, -5.0, 0.0])
+
+
+@pytest.mark.parametrize("name", ["circle", "polyline"])
+def test_daqp_closed_loop_holds_clearance_without_fallbacks(name):
+    scenario = _with_backend(rti_mpc.load_scenario(name), "daqp")
+    result = simulate(scenario)
+    assert not result["fallback"].any()
+    assert result["clearance"].min() > 0.0
+    assert (np.abs(result["inputs"]).max(axis=0) <= scenario.limits.upper + 1e-12).all()
+
+
+def test_polyline_is_the_first_release_closed_loop():
+    result = simulate(rti_mpc.load_scenario("polyline"))
+    assert np.max(np.abs(result["states"] - RELEASE1["polyline_states"])) <= 1e-9
+
+
+def test_circle_is_the_first_release_closed_loop_up_to_the_affine_term_rounding(monkeypatch):
+    """The circle differs from the first release only by how c_k is rounded.
+
+    The first release wrote the kinematic model's affine term in closed form
+    (``-A02 psi``); the generic core computes ``f(x, u) - A x - B u``, equal up to
+    rounding (1e-16 relative). Put the closed form back and the run is the first
+    release's to the last bit; with the generic term it stays within 1e-6 m (the
+    ADMM solver at its default tolerance and the head-on side choice amplify the
+    rounding, measured: 5.8e-7 m).
+    """
+    generic = simulate(rti_mpc.load_scenario("circle"))
+    assert np.max(np.abs(generic["states"] - RELEASE1["circle_states"])) <= 1e-6
+
+    original = StageQp.linearise_dynamics
+
+    def closed_form_affine_term(self):
+        original(self)
+        u = self.w[np.minimum(np.arange(self.n_stages), self.n_free - 1)]
+        psi = self.x[:-1, 2]
+        c, s = np.cos(psi), np.sin(psi)
+        a02 = self.dt * (-s * u[:, 0] - c * u[:, 1])
+        a12 = self.dt * (c * u[:, 0] - s * u[:, 1])
+        self.dyn_c[:, 0] = -a02 * psi
+        self.dyn_c[:, 1] = -a12 * psi
+        self.dyn_c[:, 2] = 0.0
+
+    monkeypatch.setattr(StageQp, "linearise_dynamics", closed_form_affine_term)
+    exact = simulate(rti_mpc.load_scenario("circle"))
+    np.testing.assert_array_equal(exact["states"], RELEASE1["circle_states"])
+
+
+@pytest.mark.parametrize("name", ["no-such-solver", ""])
+def test_unknown_backends_are_refused_naming_the_field(name):
+    with pytest.raises(ValueError, match=r"SolverSettings\.backend"):
+        Tracker(TrackerSettings(solver=SolverSettings(backend=f"qpsolvers:{name}")))
+    with pytest.raises(ValueError, match=r"SolverSettings\.backend"):
+        SolverSettings(backend="gurobi")
+
+
+def test_each_backend_reports_its_name():
+    for backend in BACKENDS:
+        tracker = Tracker(TrackerSettings(solver=SolverSettings(backend=backend)))
+        plan = np.zeros((10, 3))
+        plan[:, 0] = np.linspace(0.0, 0.45, 10)
+        nu = tracker.step(np.zeros(3), plan)
+        assert tracker.info.backend == backend
+        assert tracker.info.status is SolverStatus.SOLVED
+        assert math.isfinite(tracker.info.objective)
+        assert abs(nu[0] - 1.0) < 0.1
