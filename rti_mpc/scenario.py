@@ -30,7 +30,8 @@ from rti_mpc.geometry import (
 )
 from rti_mpc.settings import BacksteppingSettings, Limits, ReplannerSettings, TrackerSettings
 
-__all__ = ["Scenario", "load_scenario", "scenario_from_dict", "list_builtin_scenarios"]
+__all__ = ["Scenario", "load_scenario", "read_scenario_data", "scenario_from_dict",
+           "list_builtin_scenarios"]
 
 _BUILTIN_PREFIX = "builtin:"
 _REQUIRED = object()  # sentinel: no default, the key must be present
@@ -398,25 +399,28 @@ def list_builtin_scenarios() -> tuple[str, ...]:
     return tuple(sorted(p.name[:-5] for p in _builtin_dir().iterdir() if p.name.endswith(".toml")))
 
 
-def load_scenario(path_or_name: str | os.PathLike[str]) -> Scenario:
-    """Load a scenario file, or a built-in scenario by name.
+def read_scenario_data(path_or_name: str | os.PathLike[str]) -> tuple[dict[str, Any], str]:
+    """Read a scenario file, or a built-in by name, as the parsed TOML, unvalidated.
+
+    For callers that edit keys before :func:`scenario_from_dict` validates them
+    (the campaigns of :mod:`rti_mpc.sweep` set grid factors this way).
 
     Parameters
     ----------
     path_or_name : str or os.PathLike
-        A plain string without a path separator and without a ``.toml`` suffix
-        that names a built-in (see :func:`list_builtin_scenarios`) loads that
-        scenario; anything else is a path to a TOML file.
+        As for :func:`load_scenario`.
 
     Returns
     -------
-    Scenario
-        With ``source`` the path as given, or ``"builtin:<name>"``.
+    data : dict
+        The TOML document as nested dicts and lists.
+    source : str
+        The path as given, or ``"builtin:<name>"``.
 
     Raises
     ------
     ScenarioError
-        If the file cannot be read or parsed (key ``""``) or any key is refused.
+        If the file cannot be read or parsed (key ``""``).
     """
     if _is_name(path_or_name) and path_or_name in list_builtin_scenarios():
         source = _BUILTIN_PREFIX + path_or_name
@@ -440,4 +444,27 @@ def load_scenario(path_or_name: str | os.PathLike[str]) -> Scenario:
         raise ScenarioError(source, "", "invalid TOML: the file is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(source, "", f"invalid TOML: {err}") from None
-    return scenario_from_dict(data, source)
+    return data, source
+
+
+def load_scenario(path_or_name: str | os.PathLike[str]) -> Scenario:
+    """Load a scenario file, or a built-in scenario by name.
+
+    Parameters
+    ----------
+    path_or_name : str or os.PathLike
+        A plain string without a path separator and without a ``.toml`` suffix
+        that names a built-in (see :func:`list_builtin_scenarios`) loads that
+        scenario; anything else is a path to a TOML file.
+
+    Returns
+    -------
+    Scenario
+        With ``source`` the path as given, or ``"builtin:<name>"``.
+
+    Raises
+    ------
+    ScenarioError
+        If the file cannot be read or parsed (key ``""``) or any key is refused.
+    """
+    return scenario_from_dict(*read_scenario_data(path_or_name))
