@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -96,6 +97,7 @@ def _parser() -> argparse.ArgumentParser:
     commands.add_parser("list", help="list the built-in scenarios")
     check = commands.add_parser("check", help="load a scenario and say what it holds")
     check.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
+    _sweep_parser(commands)
     return parser
 
 
@@ -178,6 +180,70 @@ def _bench(args: argparse.Namespace) -> int:
                          "--markdown", str(args.out / "compare.md")])
 
 
+def _sweep_parser(commands: argparse._SubParsersAction) -> None:
+    sweep = commands.add_parser(
+        "sweep", help="run a Monte-Carlo campaign on Dask, write a Parquet table and a summary",
+        description="Run every run of CAMPAIGN (docs/campaign-format.md) as one Dask task, "
+                    "stream the rows into a Parquet table, print a summary per factor level "
+                    "and the worst runs, and draw figures beside the table. Needs "
+                    "pip install \"rti_mpc[campaign]\".",
+    )
+    sweep.add_argument("campaign", help="a campaign file (TOML)")
+    sweep.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="local worker processes (default: the cores)")
+    sweep.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="a running Dask scheduler (tcp://host:8786) instead of a local cluster")
+    sweep.add_argument("--out", type=Path, default=None, metavar="PATH",
+                       help="the Parquet table (default: the campaign's out)")
+    sweep.add_argument("--resume", action="store_true",
+                       help="skip the runs already in the table")
+    sweep.add_argument("--only", default=None, metavar="RUN_ID",
+                       help="replay one run in this process and print its row")
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    # Imported here: Dask, pyarrow and the campaign code are needed by this command only.
+    from . import sweep
+
+    if args.workers is not None and args.workers < 1:
+        return _fail(f"--workers: expected an integer >= 1, got {args.workers}")
+    try:
+        campaign = sweep.load_campaign(args.campaign)
+    except ScenarioError as error:
+        return _fail(str(error))
+    if args.only is not None:
+        runs = {run.run_id: run for run in sweep.expand(campaign)}
+        if args.only not in runs:
+            return _fail(f"--only: {args.campaign} has no run {args.only!r}")
+        row = sweep.execute(runs[args.only], campaign)
+        print(json.dumps(row, indent=2))
+        return 0 if row["status"] == "ok" else 1
+    out = campaign.out if args.out is None else args.out
+    bar = _Progress(campaign.name, sys.stderr, sys.stderr.isatty(), delay=0.0)
+    try:
+        table = sweep.run_campaign(campaign, workers=args.workers, scheduler=args.scheduler,
+                                   out=out, resume=args.resume, progress=bar)
+    except (FileExistsError, ImportError) as error:
+        return _fail(str(error))
+    stats = json.loads(table.schema.metadata[sweep.STATS_KEY])
+    warm = ", ".join(f"{s:.2f}" for s in stats["warm_up_s"].values()) or "-"
+    print(f"{campaign.name}: {stats['runs']} runs, {stats['executed']} executed in "
+          f"{stats['wall_s']:.1f} s; first result after {stats.get('first_result_s', 0):.1f} s; "
+          f"JIT warm-up per worker [s]: {warm}")
+    print(sweep.summary_table(table))
+    print("worst runs (replay one alone with the command):")
+    for worst in sweep.worst_runs(table):
+        print(f"  {worst['run_id']}  {worst['status']}: {worst['why']}\n"
+              f"    rti-mpc sweep {shlex.quote(args.campaign)} --only {worst['run_id']}")
+    try:
+        figures = sweep.save_plots(table, Path(out).parent, _file_stem(campaign.name))
+    except ImportError as error:
+        figures = []
+        print(f"no figures: {error}")
+    print(f"wrote {out} and {len(figures)} figures")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 success, 2 bad input)."""
     parser = _parser()
@@ -186,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args)
     if args.command == "bench":
         return _bench(args)
+    if args.command == "sweep":
+        return _sweep(args)
     if args.command == "list":
         print("\n".join(list_builtin_scenarios()))
         return 0
