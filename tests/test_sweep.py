@@ -332,3 +332,19 @@ def test_missing_extra_says_what_to_install(monkeypatch, tmp_path, missing) -> N
     monkeypatch.setitem(sys.modules, missing, None)  # makes `import missing` fail
     with pytest.raises(ImportError, match=r'pip install "rti_mpc\[campaign\]"'):
         sweep.run_campaign(SMALL, out=tmp_path / "t.parquet")
+
+
+def test_a_scheduler_address_runs_on_its_workers(tmp_path) -> None:
+    distributed = pytest.importorskip("distributed")
+    data = tomllib.loads(GOOD)
+    data["steps"] = 5
+    campaign = sweep.campaign_from_dict(data, "inline")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        table = sweep.run_campaign(campaign, scheduler=cluster.scheduler_address,
+                                   out=tmp_path / "t.parquet")
+    stats = json.loads(table.schema.metadata[sweep.STATS_KEY])
+    assert table.num_rows == campaign.runs == 4
+    assert set(table.column("status").to_pylist()) == {"ok"}
+    # The engine warmed the one worker of the cluster it was pointed at.
+    assert len(stats["warm_up_s"]) == 1
