@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "sweep.json").write_text(json.dumps(report, indent=2))
     lines = [
-        f"# rti-mpc sweep throughput\n",
+        "# rti-mpc sweep throughput\n",
         f"{report['machine']}; circle, {campaign.runs} runs of {campaign.steps} steps, "
         f"median of {args.repeats} repeats (`python bench/sweep_throughput.py`).\n",
         "| configuration | runs/s steady | runs/s end to end | first result [s] | "

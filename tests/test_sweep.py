@@ -3,10 +3,8 @@ after a kill, refusals naming the file and the key, lazy optional dependencies."
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import hashlib
-import io
 import itertools
 import json
 import math
@@ -22,11 +20,13 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from rti_mpc import Disturbances, ScenarioError, cli, scenario_from_dict, simulate
+from rti_mpc import Disturbances, ScenarioError, scenario_from_dict, simulate
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 pytest.importorskip("distributed")
+
+from test_cli import _main  # noqa: E402 - the CLI run in-process, output captured
 
 from rti_mpc import sweep  # noqa: E402 - after the skips: it is for the campaign extra
 
@@ -37,13 +37,6 @@ LONG = CAMPAIGNS / "long.toml"
 ROOT = HERE.parent
 HORIZONS, SPEEDS, SEEDS, STEPS = (0, 5, 8), (2.0, 3.0, 4.0), 2, 40
 TIMED = ("step_median_us", "step_p99_us", "run_time_s")  # wall-clock: differ run to run
-
-
-def _main(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main(argv)
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
