@@ -258,6 +258,13 @@ def test_bad_campaign_files_are_refused_naming_file_and_key(tmp_path, text, key)
     assert code == 2 and stderr.startswith(f"error: {path}: ")
 
 
+def test_grid_keys_may_be_quoted_or_dotted() -> None:
+    quoted = sweep.campaign_from_dict(tomllib.loads(GOOD), "inline")
+    dotted = sweep.campaign_from_dict(tomllib.loads(
+        GOOD.replace('"replanner.horizon"', "replanner.horizon")), "inline")
+    assert quoted.grid == dotted.grid == (("replanner.horizon", (5, 6)),)
+
+
 def test_a_bad_base_scenario_is_refused_naming_its_file_and_key(tmp_path) -> None:
     base = (CAMPAIGNS / "base.toml").read_text().replace("u = 3.0", "u = -3.0")
     (tmp_path / "base.toml").write_text(base)

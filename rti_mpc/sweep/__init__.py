@@ -10,22 +10,10 @@ Dask and pyarrow are needed only to run a campaign::
     pip install "rti_mpc[campaign]"
 """
 
-from .campaign import (
-    METRICS,
-    RANDOM_FACTORS,
-    Campaign,
-    Distribution,
-    Run,
-    build_run,
-    campaign_from_dict,
-    draw_random,
-    execute,
-    expand,
-    load_campaign,
-    make_run_id,
-)
+from .campaign import METRICS, RANDOM_FACTORS, Campaign, Distribution, campaign_from_dict, load_campaign
 from .engine import STATS_KEY, read_results, run_campaign, schema
 from .report import save_plots, summary_table, worst_runs
+from .runs import Run, RunTimeout, build_run, draw_random, execute, expand, make_run_id
 
 __all__ = [
     "METRICS",
@@ -34,6 +22,7 @@ __all__ = [
     "Campaign",
     "Distribution",
     "Run",
+    "RunTimeout",
     "build_run",
     "campaign_from_dict",
     "draw_random",

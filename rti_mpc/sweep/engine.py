@@ -18,7 +18,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .campaign import RANDOM_FACTORS, Campaign, Run, execute, expand, load_campaign
+from .campaign import RANDOM_FACTORS, Campaign, load_campaign
+from .runs import Run, execute, expand
 
 if TYPE_CHECKING:  # pragma: no cover
     import pyarrow as pa
@@ -157,10 +158,9 @@ class _Client:
 
 
 def _error_row(campaign: Campaign, run: Run, error: BaseException) -> dict[str, Any]:
-    row = {"run_id": run.run_id, "index": run.index, "seed_index": run.seed_index,
-           **{f"grid.{key}": level for key, level in run.grid},
-           "status": "error", "error": f"worker failed: {type(error).__name__}: {error}"}
-    return row
+    return {"run_id": run.run_id, "index": run.index, "seed_index": run.seed_index,
+            **{f"grid.{key}": level for key, level in run.grid},
+            "status": "error", "error": f"worker failed: {type(error).__name__}: {error}"}
 
 
 def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | None = None,
