@@ -225,6 +225,11 @@ def _sweep(args: argparse.Namespace) -> int:
                                    out=out, resume=args.resume, progress=bar)
     except (FileExistsError, ImportError) as error:
         return _fail(str(error))
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the finished rows are kept; rti-mpc sweep "
+              f"{shlex.quote(args.campaign)} --out {shlex.quote(str(out))} --resume completes it",
+              file=sys.stderr)
+        return 130
     stats = json.loads(table.schema.metadata[sweep.STATS_KEY])
     warm = ", ".join(f"{s:.2f}" for s in stats["warm_up_s"].values()) or "-"
     print(f"{campaign.name}: {stats['runs']} runs, {stats['executed']} executed in "

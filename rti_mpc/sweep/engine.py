@@ -206,6 +206,7 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
     """
     start = time.perf_counter()
     pa = _pyarrow()
+    distributed = _distributed()  # refuse before touching any file
     if not isinstance(campaign, Campaign):
         campaign = load_campaign(campaign)
     out = Path(campaign.out if out is None else out)
@@ -224,7 +225,6 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
     if progress is not None:
         progress(finished, len(runs))
     if todo:
-        distributed = _distributed()
         session = time.strftime("%Y%m%dT%H%M%S")
         buffer: list[dict[str, Any]] = []
         written = 0
@@ -249,7 +249,11 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
             for future in distributed.as_completed(futures):
                 try:
                     row = future.result()
-                except Exception as err:  # noqa: BLE001 - a dead worker is one run's error
+                except distributed.CancelledError:
+                    continue  # the cluster is going away: no row, so --resume runs it again
+                except Exception as err:  # noqa: BLE001 - a run that kills its worker is a row
+                    # execute() catches what a run raises: this is a worker that died on it
+                    # (dask gave up after its allowed-failures retries).
                     row = _error_row(campaign, by_key[future.key], err)
                 future.release()
                 stats.setdefault("first_result_s", time.perf_counter() - start)
