@@ -1,6 +1,6 @@
 """Dense, plain-numpy assembly of the RTI QP, written from the problem statement.
 
-Independent of the numba kernels and of ``rti_mpc.qp_layout``: only the
+Independent of the numba kernels and of ``rti_mpc.backends.sparse_layout``: only the
 documented variable and row ordering is shared.
 
 Variables (absolute values, not deltas)::

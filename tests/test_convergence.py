@@ -263,7 +263,8 @@ def test_replanner_converges_to_reference_nlp(obstacles, hard, margin, symmetry_
         return
     stationarity, violation = constrained_kkt_residual(problem, W, active_tol=1e-7)
     assert stationarity <= KKT_TOL and violation <= 1e-8
-    slack = replanner.core.z[replanner.core.layout.slack_offset:]
+    slack = replanner.core.qp.z[replanner.core.qp.slack_offset:]
+    assert slack.size == N * len(obstacles)
     assert np.max(np.abs(slack)) <= 1e-8
     margin_left = float(np.min(clearance(replanner.core.x_solution, packed))) - margin
     if active:
@@ -311,7 +312,7 @@ def random_layer_qp(layer, seed):
     obj.cost.reference[:] = ref
     obj.core.x_lin[:] = x_lin
     obj.core.w_lin[:] = w_lin
-    return (*obj.core.qp_matrices(obj.cost, x0, nu_prev), obj.core.layout)
+    return (*obj.core.qp_matrices(obj.cost, x0, nu_prev), obj.core.backend.form.layout)
 
 
 @pytest.mark.filterwarnings("ignore:The default value of raise_error:PendingDeprecationWarning")

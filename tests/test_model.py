@@ -11,10 +11,13 @@ from hypothesis import strategies as st
 
 from rti_mpc import _kernels as K
 from rti_mpc import model
+from rti_mpc.models import check_jacobians, kinematic_model
+from rti_mpc.models.kinematic import kinematic_jacobians, kinematic_step
 
 FD_STEP = 1e-6
 FD_TOL = 1e-6  # central differences of smooth trig terms with |h nu| <~ 10
 SEEDS = range(10)
+KINEMATIC = kinematic_model()
 
 finite = st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
 state = st.tuples(finite, finite, st.floats(-40.0, 40.0)).map(np.array)
@@ -44,9 +47,11 @@ def central_differences(eta, nu, h):
 
 
 def kernel_jacobians(eta, nu, h):
+    """The numba model's Jacobians, into NaN-filled buffers (every entry must be written)."""
     A = np.full((3, 3), np.nan)
     B = np.full((3, 3), np.nan)
-    K.euler_jacobians(eta, nu, h, A, B)
+    kinematic_jacobians(np.ascontiguousarray(eta, dtype=float),
+                        np.ascontiguousarray(nu, dtype=float), float(h), A, B)
     return A, B
 
 
@@ -80,6 +85,27 @@ def test_kernel_jacobians_match_finite_differences(seed):
     np.testing.assert_allclose(B, B_fd, rtol=0, atol=FD_TOL)
 
 
+@pytest.mark.parametrize("seed", SEEDS)
+def test_check_jacobians_accepts_the_kinematic_model(seed):
+    # the library's own check (central differences of the numba step, entries outside
+    # the sparsity pattern counted as inf) must pass on the shipped model
+    eta, nu, h = random_point(seed)
+    assert check_jacobians(KINEMATIC, eta, nu, h) < 1e-6
+
+
+def test_kinematic_model_is_the_paper_model():
+    assert (KINEMATIC.nx, KINEMATIC.nu) == (3, 3)
+    assert KINEMATIC.position_indices == (0, 1)
+    assert KINEMATIC.heading_index == 2
+    assert KINEMATIC.speed_indices == (3, 4)  # u and v in the stage vector [x, y, psi, u, v, r]
+    np.testing.assert_array_equal(KINEMATIC.upper, [8.0, 8.0, 1.0])
+    np.testing.assert_array_equal(KINEMATIC.lower, [-8.0, -8.0, -1.0])
+    # the sparsity patterns cover every entry the Jacobians can have
+    eta, nu, h = random_point(0)
+    A, B = model.euler_jacobians(eta, nu, h)
+    assert not np.any(A[~KINEMATIC.a_pattern]) and not np.any(B[~KINEMATIC.b_pattern])
+
+
 @settings(max_examples=200, deadline=None)
 @given(eta=state, nu=speed, h=step)
 def test_jacobians_hypothesis(eta, nu, h):
@@ -94,6 +120,11 @@ def test_jacobians_hypothesis(eta, nu, h):
     # the kernel writes every entry (it must not rely on pre-zeroed buffers)
     np.testing.assert_allclose(A_k, A_m, rtol=0, atol=1e-14)
     np.testing.assert_allclose(B_k, B_m, rtol=0, atol=1e-14)
+    # and the Model wrapper the core uses gives the same numbers
+    A_w, B_w = KINEMATIC.linearise(eta, nu, h)
+    np.testing.assert_allclose(A_w, A_m, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(B_w, B_m, rtol=0, atol=1e-14)
+    assert check_jacobians(KINEMATIC, eta, nu, h) < 1e-6
 
 
 # ---------------------------------------------------------------- steps and rollouts
@@ -104,8 +135,10 @@ def test_jacobians_hypothesis(eta, nu, h):
 def test_euler_step_kernel_matches_model(eta, nu, h):
     expected = direct_euler(eta, nu, h)
     out = np.full(3, np.nan)
-    K.euler_step(eta, nu, h, out)
+    kinematic_step(np.ascontiguousarray(eta, dtype=float), np.ascontiguousarray(nu, dtype=float),
+                   float(h), out)
     np.testing.assert_allclose(out, expected, rtol=1e-14, atol=1e-13)
+    np.testing.assert_allclose(KINEMATIC.step(eta, nu, h), expected, rtol=1e-14, atol=1e-13)
     np.testing.assert_allclose(model.euler_step(eta, nu, h), expected, rtol=1e-14, atol=1e-13)
     np.testing.assert_allclose(model.eta_dot(eta, nu) * h + eta, expected, rtol=1e-14, atol=1e-13)
 
@@ -122,8 +155,31 @@ def test_rollout_kernel_matches_model(seed, N, Nc):
     for k in range(N):
         expected[k + 1] = model.euler_step(expected[k], w[min(k, Nc - 1)], h)
     out = np.full((N + 1, 3), np.nan)
-    K.rollout(x0, w, h, out)
+    K.rollout(KINEMATIC.kernel_functions[0], x0, np.ascontiguousarray(w), h, out)
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("N, Nc", [(1, 1), (9, 2), (9, 9)])
+def test_linearise_dynamics_kernel_matches_model(seed, N, Nc):
+    """The generic kernel, given the model's functions: A_k, B_k are the numpy Jacobians and
+    the affine model A_k x_k + B_k u_k + c_k is the Euler step at the linearisation point."""
+    rng = np.random.default_rng(1000 + seed)
+    x_lin = np.column_stack([rng.normal(size=(N + 1, 2)) * 5.0, rng.uniform(-10.0, 10.0, N + 1)])
+    w_lin = rng.normal(size=(Nc, 3)) * [3.0, 3.0, 1.0]
+    h = float(rng.uniform(0.01, 0.2))
+    A = np.full((N, 3, 3), np.nan)
+    B = np.full((N, 3, 3), np.nan)
+    c = np.full((N, 3), np.nan)
+    dyn, jac = KINEMATIC.kernel_functions
+    K.linearise_dynamics(dyn, jac, x_lin, w_lin, h, A, B, c, np.zeros(3))
+    for k in range(N):
+        u = w_lin[min(k, Nc - 1)]
+        A_m, B_m = model.euler_jacobians(x_lin[k], u, h)
+        np.testing.assert_allclose(A[k], A_m, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(B[k], B_m, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(A[k] @ x_lin[k] + B[k] @ u + c[k],
+                                   model.euler_step(x_lin[k], u, h), rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------------------ wrap_angle

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -24,6 +25,7 @@ from rti_mpc import (
     ReplannerSettings,
     SegmentObstacle,
     SolverSettings,
+    SolverStatus,
     Tracker,
     TrackerSettings,
 )
@@ -84,7 +86,7 @@ def compare_qp(core, cost, dense: DenseQp, x0, nu_prev, rng) -> tuple:
         z = zbar + rng.normal(size=zbar.size)
         lin = dense.residual + dense.jacobian @ (z - zbar)
         expected = float(lin @ lin)
-        slack = z[core.layout.slack_offset:]
+        slack = z[core.qp.slack_offset:]
         solver = core.solver_settings
         expected += float(solver.slack_weight * slack @ slack)
         expected += float(solver.slack_weight_linear * slack.sum())
@@ -265,7 +267,8 @@ def test_replanner_qp_matches_dense(seed, obstacle_set, hard, obstacle_range, N,
     dense = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
     n_obs = len(packed[2])
     n_hs = n_obs if hard else 0
-    assert replanner.core.layout.n_halfspaces == n_hs
+    assert replanner.core.qp.n_rows == n_hs
+    assert replanner.core.hs_normals.shape == (N, n_hs, 2)
     assert dense.H.shape[0] == 3 * (N + 1) + 3 * Nc + N * n_hs
     compare_qp(replanner.core, replanner.cost, dense, x0, nu_prev, rng)
 
@@ -352,6 +355,70 @@ def test_replanner_cost_at_rollout_matches_reference_nlp(seed, obstacle_range):
     assert abs(got - expected) <= 1e-10 * max(1.0, abs(expected))
 
 
+# ------------------------------------------------------------- the reported objective
+
+
+def _first_qp_objective(layer, x0, nu_prev):
+    """One cold step solving one QP: the reported objective and the solution z."""
+    info = layer.core.info
+    assert info.status is SolverStatus.SOLVED and info.qp_count == 1, (info.status, info.qp_count)
+    assert layer.core.heading_offset == 0.0
+    return info.objective, layer.core.qp.z.copy()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("N, Nc, limits, r_delta, lm", TRACKER_CASES[:3])
+def test_tracker_objective_is_the_dense_model_at_the_solution(seed, N, Nc, limits, r_delta, lm):
+    """``StepInfo.objective`` (``gauss_newton_value``) is the dense QP's model at the solution.
+
+    A cold core linearises at rest at the measurement (x_k = x0, w = 0); with one QP
+    per step the model is evaluated at that QP's solution, whatever its accuracy.
+    """
+    rng = np.random.default_rng(900 + seed)
+    settings = TrackerSettings(
+        horizon=N, control_horizon=Nc, limits=limits, R_delta=r_delta,
+        Q=tuple(rng.uniform(0.5, 20.0, 3)), Q_terminal=tuple(rng.uniform(0.5, 20.0, 3)),
+        R=tuple(rng.uniform(0.001, 0.5, 3)),
+        solver=SolverSettings(input_regularization=lm, first_step_iterations=1),
+    )
+    tracker = Tracker(settings)
+    ref, _, _, x0, nu_prev = random_tracker_point(rng, N, Nc)
+    x0[2] = rng.uniform(-3.0, 3.0)  # on the branch the core keeps (offset 0)
+    nu_prev = np.clip(nu_prev, -limits.upper, limits.upper)  # feasible rate rows
+    tracker.step(x0, ref, nu_prev)
+    objective, z = _first_qp_objective(tracker, x0, nu_prev)
+    dense = tracker_qp(settings, ref, np.tile(x0, (N + 1, 1)), np.zeros((Nc, 3)), x0, nu_prev)
+    expected = dense.model(z)
+    assert abs(objective - expected) <= 1e-9 * max(1.0, abs(expected)), (objective, expected)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("hard", [False, True], ids=["soft", "hard"])
+def test_replanner_objective_is_the_dense_model_at_the_solution(seed, hard):
+    """As for the tracker, with the obstacle potential and (hard) the slack terms."""
+    rng = np.random.default_rng(950 + seed)
+    N, Nc = 9, 2
+    settings, _, packed = make_replanner(
+        "mixed", hard, 0.5, N, Nc, Limits(8, 8, 1), (0.3, 0.3, 3.0), 0.0, rng)
+    settings = dataclasses.replace(
+        settings, solver=dataclasses.replace(settings.solver, first_step_iterations=1,
+                                             max_iter=100000))  # a QP that OSQP solves
+    replanner = Replanner(settings, CircleReference(10.0, 0.5), OBSTACLE_SETS["mixed"], HULL)
+    # 0.2 m from the point obstacle's hull: inside the potential's range
+    angle = rng.uniform(-math.pi, math.pi)
+    x0 = np.array([0.4 + 0.3 * math.cos(angle), 0.3 + 0.3 * math.sin(angle),
+                   rng.uniform(-3.0, 3.0)])
+    nu_prev = rng.normal(size=3)
+    replanner.step(x0, 0.0, nu_prev)
+    objective, z = _first_qp_objective(replanner, x0, nu_prev)
+    ref = replanner.reference.copy()
+    dense = replanner_qp(settings, ref, packed, np.tile(x0, (N + 1, 1)), np.zeros((Nc, 3)), x0,
+                         nu_prev)
+    assert np.any(clearances(np.tile(x0, (N + 1, 1)), packed) < 0.5)  # the potential acts
+    expected = dense.model(z)
+    assert abs(objective - expected) <= 1e-9 * max(1.0, abs(expected)), (objective, expected)
+
+
 # -------------------------------------------------------------- dense self-consistency
 
 
@@ -413,7 +480,7 @@ def test_sparsity_pattern_is_fixed(layer):
         obj.core.w_lin[:] = w_lin
         P, _, A, _, _, _ = obj.core.qp_matrices(obj.cost, x0, nu_prev)
         patterns.append((_pattern(P), _pattern(A), P.nnz, A.nnz))
-    layout = obj.core.layout
+    layout = obj.core.backend.form.layout  # the OSQP backend's fixed sparse pattern
     for (p_pat, a_pat, p_nnz, a_nnz) in patterns:
         assert p_nnz == layout.P.nnz and a_nnz == layout.A.nnz
         for got, want in zip(p_pat, _pattern(layout.P)):

@@ -10,7 +10,7 @@ Faults are injected through the solver's public settings: ``max_iter=1`` (OSQP
 stops after one iteration, MAX_ITER_REACHED) or ``time_limit=1e-6`` (TIME_LIMIT_
 REACHED), either at construction (``dataclasses.replace`` on a built-in
 scenario's layer settings) or for chosen steps only, through OSQP's public
-``update_settings`` on the layer core's solver object.
+``update_settings`` on the OSQP instance of the layer core's backend.
 """
 
 from __future__ import annotations
@@ -406,21 +406,27 @@ def test_permanent_fault_on_both_layers(name, fault, status):
 def _set_fault(ctrl: Controller, layer: str, fault: dict | None) -> None:
     """Switch a fault on (``fault``) or off (None) through OSQP's public update_settings.
 
-    The core's own settings get the fault too, so it persists when the core rebuilds
-    its OSQP instance (a cold restart after ``max_consecutive_failures``), as a real
-    persistent fault would.
+    The OSQP instance is the layer core's backend's (``core.backend._solver``). The
+    backend's settings (which it sets a new OSQP instance up from) and the core's
+    get the fault too, so it persists when the backend rebuilds its OSQP instance (a
+    cold restart after ``max_consecutive_failures``), as a real persistent fault would.
     """
     layers = ("replanner", "tracker") if layer == "both" else (layer,)
     for name in layers:
         core = getattr(ctrl, name).core
+        backend = core.backend
+        assert backend.name == "osqp"
         if not hasattr(core, "_healthy_settings"):
             core._healthy_settings = core.solver_settings
+            assert backend.settings is core.solver_settings
         if fault is None:
-            core.solver_settings = core._healthy_settings
-            core._solver.update_settings(max_iter=DEFAULT_MAX_ITER, time_limit=1e10)
+            settings = core._healthy_settings
+            backend._solver.update_settings(max_iter=DEFAULT_MAX_ITER, time_limit=1e10)
         else:
-            core.solver_settings = dataclasses.replace(core._healthy_settings, **fault)
-            core._solver.update_settings(**fault)
+            settings = dataclasses.replace(core._healthy_settings, **fault)
+            backend._solver.update_settings(**fault)
+        core.solver_settings = settings
+        backend.settings = settings
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -673,7 +679,15 @@ def test_two_overlapping_obstacles_on_the_path(name):
         assert err.max() < 0.2, err.max()
 
 
-BRANCH_TOL = 1e-6
+# The closed loop itself amplifies an ulp of the measured heading: one 1e-15 rad
+# perturbation at step 1 moves the circle's inputs by 8e-7 within 50 steps (measured
+# after the core redesign, which rounds in a different order: 1.05e-6 here, where the
+# first release happened to stay under 1e-6). So the comparison with the plain run
+# allows 1e-5, still five orders below the 0.2-0.8 of a core that lets the branch
+# matter; the rounding itself is pinned down tightly by comparing with a run that
+# measures exactly ``(psi + 2 pi k) - 2 pi k`` (observed <= 1.1e-9 on both scenarios).
+BRANCH_TOL = 1e-5
+ROUNDING_TOL = 1e-8
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -682,17 +696,34 @@ def test_heading_branch_does_not_matter(name):
 
     The core moves the heading to the branch nearest zero before OSQP sees it, so
     the QPs are the same up to the rounding of ``psi + 2 pi k - 2 pi k`` (an ulp of
-    2 pi 50, about 1e-13), which the closed loop carries along: 1e-6 allows that
-    and nothing else (before the core did this, the runs differed by 0.2-0.8).
+    2 pi 50, about 1e-13), which the closed loop carries along (see BRANCH_TOL).
     """
     scenario = rti_mpc.load_scenario(name)
     plain = closed_loop(scenario, 51)
     turned = closed_loop(scenario, 51, heading_offset=lambda n: 2.0 * math.pi * n)
+    # the plain run, but measuring the heading after the round trip through branch k
+    rounded = _rounded_heading_loop(scenario, 51)
     diff = np.abs(turned["inputs"] - plain["inputs"]).max(axis=1)
     first = int(np.argmax(diff > BRANCH_TOL))
     assert diff.max() <= BRANCH_TOL, (
         f"inputs differ by up to {diff.max():.3g} (first at step {first}: "
         f"{turned['inputs'][first]} vs {plain['inputs'][first]})")
+    rounding = np.abs(turned["inputs"] - rounded).max()
+    assert rounding <= ROUNDING_TOL, f"differs from the rounded-heading run by {rounding:.3g}"
+
+
+def _rounded_heading_loop(scenario: rti_mpc.Scenario, steps: int) -> np.ndarray:
+    """Inputs of a closed loop measuring ``(psi + 2 pi n) - 2 pi n`` at step n."""
+    ctrl = Controller.from_scenario(scenario)
+    eta = np.array(scenario.initial_state, dtype=float)
+    inputs = []
+    for n in range(steps):
+        measured = eta.copy()
+        measured[2] = (measured[2] + 2.0 * math.pi * n) - 2.0 * math.pi * n
+        nu = step_ok(ctrl, measured, n * scenario.dt, scenario.limits)
+        inputs.append(nu)
+        eta = euler_step(eta, nu, scenario.dt)
+    return np.asarray(inputs)
 
 
 def test_steps_beyond_the_reference_end():
