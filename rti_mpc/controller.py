@@ -196,8 +196,10 @@ class Controller:
             If ``eta`` has the wrong size or a non-finite entry, or ``t`` is not
             finite or is earlier than the previous call's.
         """
+        # refuse a bad measurement before the preparation changes any state
+        read_state(eta, self._x)
         self.prepare(t)
-        return self.feedback(eta)
+        return self._feedback_checked()
 
     def prepare(self, t: float) -> None:
         """The preparation phase for the sample at time ``t`` [s]: no measurement needed.
@@ -245,10 +247,14 @@ class Controller:
         RuntimeError
             If :meth:`prepare` was not called since the last feedback.
         """
-        t_start = time.perf_counter_ns()
         if not self._prepared:
             raise RuntimeError("Controller.feedback: call prepare(t) first (once per sample)")
         read_state(eta, self._x)
+        return self._feedback_checked()
+
+    def _feedback_checked(self) -> np.ndarray:
+        """:meth:`feedback` on the measurement already checked into ``self._x``."""
+        t_start = time.perf_counter_ns()
         self._prepared = False
         plan = self.replanner._feedback_checked(self._x)
         np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)

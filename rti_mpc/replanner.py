@@ -230,8 +230,9 @@ class Replanner:
             If ``eta`` or ``nu_prev`` has the wrong size or a non-finite entry, or ``t``
             is not a finite number.
         """
+        read_state(eta, self._x)  # refused before the preparation changes any state
         self.prepare(t, nu_prev)
-        return self.feedback(eta)
+        return self._feedback_checked(self._x)
 
     def prepare(self, t: float, nu_prev: np.ndarray) -> None:
         """The preparation phase at time ``t`` [s]: everything that needs no measurement.
@@ -284,9 +285,10 @@ class Replanner:
         cold = core._cold
         if not cold:
             px, py = self.model.position_indices
-            # where the shifted plan puts the vehicle now (the plan's row 1)
-            self._position[0] = core.x_solution[1, px]
-            self._position[1] = core.x_solution[1, py]
+            # where the previous plan puts the vehicle now: its row 1, or row 0 once shifted
+            row = 0 if core._prepared else 1
+            self._position[0] = core.x_solution[row, px]
+            self._position[1] = core.x_solution[row, py]
             self.cost.set_reference(self._position, t)
         core.prepare(self.cost, self._u_prev)
 

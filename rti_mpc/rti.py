@@ -300,7 +300,7 @@ class RtiCore:
         t_start = time.perf_counter_ns()
         qp = self.qp
         qp.u_prev[:] = u_prev
-        if not self._cold:
+        if not self._cold and not self._prepared:
             K.shift_primal(self._dynamics, qp.z, qp.x, qp.w, qp.slack_offset, qp.n_stages,
                            qp.n_rows, self.dt)
             self.backend.shift_duals()
@@ -311,6 +311,8 @@ class RtiCore:
                 if turns != 0:
                     qp.x[:, self._heading] -= turns * _TWO_PI
                     self.heading_offset += turns * _TWO_PI
+        if not self._cold:
+            # a second prepare before the feedback re-linearises (new data) without a second shift
             self._linearise(cost)
         self._prepared = True
         self.info.preparation_time = (time.perf_counter_ns() - t_start) * 1e-9

@@ -151,8 +151,9 @@ class Tracker:
             If ``eta`` or ``nu_prev`` has the wrong size or a non-finite entry, or
             ``eta_plan`` has the wrong shape or a non-finite entry.
         """
+        read_state(eta, self._x)  # refused before the preparation changes any state
         self.prepare(eta_plan, nu_prev)
-        return self.feedback(eta)
+        return self._feedback_checked(self._x)
 
     def prepare(self, eta_plan: np.ndarray, nu_prev: np.ndarray | None = None) -> None:
         """The preparation phase: set the trajectory and linearise (no measurement needed).

@@ -254,3 +254,19 @@ def test_each_backend_reports_its_name():
         assert tracker.info.status is SolverStatus.SOLVED
         assert math.isfinite(tracker.info.objective)
         assert abs(nu[0] - 1.0) < 0.1
+
+
+@pytest.mark.parametrize("mode", ["time", "path"])
+def test_a_repeated_prepare_does_not_shift_twice(mode):
+    scenario = rti_mpc.load_scenario("polyline")
+    scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(scenario.replanner,
+                                                                            reference=mode))
+    once, twice = (rti_mpc.Controller.from_scenario(scenario) for _ in range(2))
+    x = np.array(scenario.initial_state, dtype=float)
+    for n in range(40):
+        t = n * scenario.dt
+        nu = once.step(x, t).copy()
+        twice.prepare(t)
+        twice.prepare(t)
+        np.testing.assert_array_equal(twice.feedback(x), nu)
+        x = rti_mpc.model.euler_step(x, nu, scenario.dt)
