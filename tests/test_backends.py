@@ -256,11 +256,15 @@ def test_each_backend_reports_its_name():
         assert abs(nu[0] - 1.0) < 0.1
 
 
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
 @pytest.mark.parametrize("mode", ["time", "path"])
-def test_a_repeated_prepare_does_not_shift_twice(mode):
-    scenario = rti_mpc.load_scenario("polyline")
+def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
+    scenario = _with_backend(rti_mpc.load_scenario("polyline"), backend)
     scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(scenario.replanner,
                                                                             reference=mode))
+    # OSQP re-scales its data on every update, so a second identical update rounds
+    # differently (measured 8e-8); DAQP keeps no state and repeats itself exactly
+    tolerance = 1e-6 if backend == "osqp" else 0.0
     once, twice = (rti_mpc.Controller.from_scenario(scenario) for _ in range(2))
     x = np.array(scenario.initial_state, dtype=float)
     for n in range(40):
@@ -268,5 +272,5 @@ def test_a_repeated_prepare_does_not_shift_twice(mode):
         nu = once.step(x, t).copy()
         twice.prepare(t)
         twice.prepare(t)
-        np.testing.assert_array_equal(twice.feedback(x), nu)
+        np.testing.assert_allclose(twice.feedback(x), nu, rtol=0.0, atol=tolerance)
         x = rti_mpc.model.euler_step(x, nu, scenario.dt)
