@@ -75,6 +75,20 @@ def _count(owner: str, name: str, value: int, minimum: int) -> int:
     return int(value)
 
 
+BACKENDS = ("osqp", "daqp")
+"""The QP backends named by a plain word; ``"qpsolvers:NAME"`` names any other."""
+QPSOLVERS_PREFIX = "qpsolvers:"
+
+
+def _check_backend(owner: str, value: object) -> None:
+    # Only the spelling is checked: importing qpsolvers here would make settings heavy.
+    if not isinstance(value, str) or not (
+        value in BACKENDS or (value.startswith(QPSOLVERS_PREFIX) and value[len(QPSOLVERS_PREFIX):])
+    ):
+        raise ValueError(f"{owner}.backend: expected 'osqp', 'daqp' or 'qpsolvers:NAME', "
+                         f"got {value!r}")
+
+
 @dataclass(frozen=True)
 class Limits:
     """Box bounds on the body-frame velocity input nu = [u, v, r].
@@ -128,6 +142,12 @@ class SolverSettings:
 
     Parameters
     ----------
+    backend : str
+        Which QP solver the core uses: ``"osqp"``: sparse fixed-pattern ADMM
+        (default); ``"daqp"``: condensed dense active-set, exact;
+        ``"qpsolvers:NAME"``: any solver qpsolvers knows, the slow path for research
+        and cross-checks (``NAME`` non-empty, e.g. ``"qpsolvers:clarabel"``; whether
+        qpsolvers has it is checked when the core is built, not here).
     sqp_iterations : int
         Linearise-and-solve repetitions per sample. 1 is the real-time iteration;
         more converge toward the full NLP solution (used by tests and baselines)
@@ -161,6 +181,7 @@ class SolverSettings:
         ``False`` starts every QP from zero (for comparisons).
     """
 
+    backend: str = "osqp"
     sqp_iterations: int = 1
     first_step_iterations: int = 10
     eps_abs: float = 1e-4
@@ -177,6 +198,7 @@ class SolverSettings:
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
+        _check_backend(owner, self.backend)
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"{owner}.warm_start: expected a bool, got {self.warm_start!r}")
         _count(owner, "sqp_iterations", self.sqp_iterations, 1)

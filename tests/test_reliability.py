@@ -281,6 +281,10 @@ def _cases():
     spec.append(("SolverSettings", "time_limit", _POSITIVE_BAD))  # None: no limit, valid
     for f in ("polishing", "warm_start"):
         spec.append(("SolverSettings", f, _BOOL_BAD))
+    spec.append(("SolverSettings", "backend", [
+        ("unknown", "gurobi"), ("upper-case", "OSQP"), ("empty", ""), ("prefix-only", "qpsolvers:"),
+        ("prefix-without-colon", "qpsolvers"), ("padded", " osqp"), ("None", None), ("int", 1),
+        ("bytes", b"osqp")]))
     for owner in ("TrackerSettings", "ReplannerSettings"):
         for f in ("horizon", "control_horizon"):
             spec.append((owner, f, _COUNT_BAD))
@@ -326,6 +330,16 @@ def test_settings_refuse_bad_combinations(owner, kwargs, field):
     with pytest.raises(ValueError) as err:
         cls(**dict(base, **kwargs))
     assert str(err.value).startswith(f"{owner}.{field}:"), str(err.value)
+
+
+@pytest.mark.parametrize("backend", ["osqp", "daqp", "qpsolvers:clarabel", "qpsolvers:x"])
+def test_solver_backend_accepts_the_documented_spellings(backend):
+    # A qpsolvers NAME is not looked up here (no import of qpsolvers): any non-empty name passes.
+    assert SolverSettings(backend=backend).backend == backend
+
+
+def test_solver_backend_defaults_to_osqp():
+    assert SolverSettings().backend == "osqp"
 
 
 def test_settings_accept_the_edge_values():
