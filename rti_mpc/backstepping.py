@@ -8,10 +8,11 @@ from typing import Sequence
 import numpy as np
 
 from .geometry import Obstacle, Reference
-from .model import read_state, read_time, wrap_angle
+from .model import wrap_angle
 from .replanner import Replanner
 from .rti import StepInfo
 from .settings import BacksteppingSettings, ReplannerSettings
+from .validation import read_state, read_time
 
 __all__ = ["Backstepping"]
 

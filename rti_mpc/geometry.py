@@ -13,6 +13,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from .validation import number_problem, real, real_items
+
 __all__ = [
     "CircleReference",
     "WaypointReference",
@@ -31,25 +33,13 @@ REFERENCE_CIRCLE = 0
 REFERENCE_WAYPOINTS = 1
 
 
-def _real(owner: str, name: str, value: object) -> float:
-    """``value`` as a finite float, refusing bools, strings and non-numbers."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(
-        value, (int, float, np.integer, np.floating)
-    ):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{owner}.{name}: expected a finite number, got {value!r}")
-    return float(value)
-
-
 def _point(owner: str, name: str, value: object) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name}: expected [x, y], got {value!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
+    items = real_items(value, 2)
+    if items is None:
+        raise ValueError(f"{owner}.{name}: expected [x, y], got {value!r}")
+    if not all(math.isfinite(v) for v in items):
         raise ValueError(f"{owner}.{name}: expected finite coordinates, got {value!r}")
-    return (x, y)
+    return items  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -100,14 +90,14 @@ class CircleReference:
 
     def __post_init__(self) -> None:
         owner = "CircleReference"
-        object.__setattr__(self, "radius", _real(owner, "radius", self.radius))
+        object.__setattr__(self, "radius", real(f"{owner}.radius", self.radius))
         if self.radius <= 0:
             raise ValueError(f"{owner}.radius: expected a positive number, got {self.radius}")
-        object.__setattr__(self, "omega", _real(owner, "omega", self.omega))
+        object.__setattr__(self, "omega", real(f"{owner}.omega", self.omega))
         if self.omega == 0:
             raise ValueError(f"{owner}.omega: expected a non-zero number, got {self.omega}")
         object.__setattr__(self, "center", _point(owner, "center", self.center))
-        object.__setattr__(self, "psi0", _real(owner, "psi0", self.psi0))
+        object.__setattr__(self, "psi0", real(f"{owner}.psi0", self.psi0))
         object.__setattr__(self, "goal", _check_goal(owner, self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
@@ -155,10 +145,9 @@ class WaypointReference:
         pts = tuple(_point("WaypointReference", f"points[{i}]", p) for i, p in enumerate(self.points))
         if len(pts) < 2:
             raise ValueError("WaypointReference.points: expected at least two points")
-        try:
-            times = tuple(float(t) for t in self.times)
-        except (TypeError, ValueError):
-            raise ValueError(f"WaypointReference.times: expected numbers, got {self.times!r}") from None
+        times = real_items(self.times)
+        if times is None:
+            raise ValueError(f"WaypointReference.times: expected numbers, got {self.times!r}")
         if len(times) != len(pts):
             raise ValueError(
                 f"WaypointReference.times: expected {len(pts)} times (one per point), got {len(times)}"
@@ -202,7 +191,7 @@ def _check_goal(owner: str, goal: object) -> tuple[float, float, float] | None:
         return None
     if not isinstance(goal, (tuple, list, np.ndarray)) or len(goal) != 3:
         raise ValueError(f"{owner}.goal: expected [x, y, psi] of finite numbers, got {goal!r}")
-    x, y, psi = (_real(owner, "goal", v) for v in goal)
+    x, y, psi = (real(f"{owner}.goal", v) for v in goal)
     return (x, y, psi)
 
 
@@ -291,7 +280,7 @@ class CircleObstacle:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _point("CircleObstacle", "center", self.center))
-        object.__setattr__(self, "radius", _real("CircleObstacle", "radius", self.radius))
+        object.__setattr__(self, "radius", real("CircleObstacle.radius", self.radius))
         if self.radius <= 0:
             raise ValueError(f"CircleObstacle.radius: expected a positive number, got {self.radius}")
 
@@ -352,9 +341,7 @@ def pack_obstacles(obstacles: Sequence[Obstacle], hull_radius: float = 0.0) -> P
         If ``obstacles`` is not a sequence of obstacles or ``hull_radius`` (the
         vehicle radius) is not a non-negative number.
     """
-    if isinstance(hull_radius, (bool, np.bool_)) or not isinstance(
-        hull_radius, (int, float, np.integer, np.floating)
-    ) or not (math.isfinite(hull_radius) and hull_radius >= 0):
+    if number_problem(hull_radius, low=0.0) is not None:
         raise ValueError(f"vehicle_radius: expected a non-negative number, got {hull_radius!r}")
     if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence):
         raise ValueError(f"obstacles: expected a sequence of obstacles, got {obstacles!r}")

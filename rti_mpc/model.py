@@ -11,6 +11,9 @@ import math
 
 import numpy as np
 
+# The hot-path readers live with the other checks; re-exported so `from .model import read_state` works.
+from .validation import read_state, read_time, read_vector
+
 __all__ = ["rotation", "eta_dot", "euler_step", "euler_jacobians", "wrap_angle", "read_state", "read_time",
            "read_vector"]
 
@@ -55,65 +58,3 @@ def euler_jacobians(eta: np.ndarray, nu: np.ndarray, h: float) -> tuple[np.ndarr
     A[0, 2] = h * (-s * u - c * v)
     A[1, 2] = h * (c * u - s * v)
     return A, h * rotation(psi)
-
-
-def _is_real(value: object) -> bool:
-    # bools, strings and complex numbers convert silently with float(): refuse them
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
-
-
-def read_vector(eta: object, out: np.ndarray, name: str = "eta",
-                what: str = "[x, y, psi]") -> np.ndarray:
-    """Copy three finite real numbers into ``out`` (3,) after checking them; return ``out``.
-
-    Cheap enough for the hot path: no array is created for a float64 ndarray input.
-
-    Raises
-    ------
-    ValueError
-        Naming ``name``, if the value is not three finite real numbers of shape (3,).
-    """
-    if isinstance(eta, np.ndarray):
-        shape = eta.shape
-        real = eta.dtype.kind in "fiu"
-    else:
-        shape = np.shape(eta)
-        real = shape != (3,) or all(_is_real(v) for v in eta)  # type: ignore[attr-defined]
-    if shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,) {what}, got shape {shape}")
-    if not real:
-        raise ValueError(f"{name}: expected three real numbers {what}, got {eta!r}")
-    out[0] = eta[0]  # type: ignore[index]
-    out[1] = eta[1]  # type: ignore[index]
-    out[2] = eta[2]  # type: ignore[index]
-    if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
-        raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
-    return out
-
-
-def read_state(eta: object, out: np.ndarray, name: str = "eta") -> np.ndarray:
-    """Copy a state [x, y, psi] into ``out`` (3,) after checking it; return ``out``.
-
-    See :func:`read_vector`.
-    """
-    return read_vector(eta, out, name, "[x, y, psi]")
-
-
-def read_time(t: object, previous: float = -math.inf) -> float:
-    """Return ``t`` [s] as a float after checking it is finite and not before ``previous``.
-
-    Raises
-    ------
-    ValueError
-        Naming ``t``, if it is not a real number, not finite, or earlier than ``previous``.
-    """
-    if not _is_real(t):
-        raise ValueError(f"t: expected a number of seconds, got {t!r}")
-    value = float(t)  # type: ignore[arg-type]
-    if not math.isfinite(value):
-        raise ValueError(f"t: expected a finite time, got {value}")
-    if value < previous:
-        raise ValueError(f"t: time went backwards ({value} after {previous})")
-    return value

@@ -29,6 +29,7 @@ from rti_mpc.geometry import (
     WaypointReference,
 )
 from rti_mpc.settings import BacksteppingSettings, Limits, ReplannerSettings, TrackerSettings
+from rti_mpc.validation import number_problem
 
 __all__ = ["Scenario", "load_scenario", "scenario_from_dict", "list_builtin_scenarios"]
 
@@ -103,26 +104,10 @@ MAX_STEPS = 100_000_000
 """Largest number of closed-loop samples a file may ask for."""
 
 
-def _number_problem(value: object, low: float | None, strict: bool) -> str | None:
-    """Why ``value`` is not a finite number ``> low`` (strict) or ``>= low``; None if it is."""
-    # bool is an int in Python: ``dt = true`` must not read as 1.
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        return f"expected a number, got {_show(value)}"
-    try:
-        finite = math.isfinite(value)
-    except OverflowError:  # a TOML integer too large for a float
-        finite = False
-    if not finite:
-        return f"expected a finite number, got {_show(value)}"
-    if low is not None and (value <= low if strict else value < low):
-        return f"expected a number {'>' if strict else '>='} {low:g}, got {_show(value)}"
-    return None
-
-
 def _number(src: str, key: str, value: object, *, low: float | None = None,
             strict: bool = False) -> float:
     """``value`` as a finite float within its bound, else refuse."""
-    problem = _number_problem(value, low, strict)
+    problem = number_problem(value, low, strict, _show)
     if problem:
         raise ScenarioError(src, key, problem)
     return float(value)  # type: ignore[arg-type]
@@ -149,7 +134,7 @@ def _vector(src: str, key: str, value: object, n: int, low: float | None = None)
     if len(value) != n:  # type: ignore[arg-type]
         raise ScenarioError(src, key, f"expected an array of {n} numbers, got {len(value)}")
     for i, item in enumerate(value):  # type: ignore[arg-type]
-        problem = _number_problem(item, low, False)
+        problem = number_problem(item, low, False, _show)
         if problem:
             # Keep the array's key (``replanner.Q``) and say which element failed.
             raise ScenarioError(src, key, f"element {i}: {problem}")

@@ -13,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 
+from .validation import count, flag, non_negative, positive, vector
+
 __all__ = [
     "Limits",
     "SolverSettings",
@@ -22,57 +24,6 @@ __all__ = [
 ]
 
 Triple = tuple[float, float, float]
-
-
-def _is_number(value: object) -> bool:
-    # bool is an int and a str converts with float(): neither is a number here
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
-
-
-def _triple(owner: str, name: str, value: object, *, positive: bool = False) -> Triple:
-    """Return ``value`` as a tuple of three finite non-negative floats or raise."""
-    if not isinstance(value, (tuple, list, np.ndarray)) or not all(
-        _is_number(v) for v in value
-    ):
-        raise ValueError(f"{owner}.{name}: expected three numbers, got {value!r}")
-    items = tuple(float(v) for v in value)
-    if len(items) != 3:
-        raise ValueError(f"{owner}.{name}: expected three numbers, got {len(items)}")
-    for v in items:
-        if not math.isfinite(v):
-            raise ValueError(f"{owner}.{name}: expected finite numbers, got {value!r}")
-        if v < 0 or (positive and v == 0):
-            word = "positive" if positive else "non-negative"
-            raise ValueError(f"{owner}.{name}: expected {word} numbers, got {value!r}")
-    return items  # type: ignore[return-value]
-
-
-def _positive(owner: str, name: str, value: float, *, allow_inf: bool = False) -> float:
-    if not _is_number(value):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
-    value = float(value)
-    if math.isnan(value) or value <= 0 or (math.isinf(value) and not allow_inf):
-        raise ValueError(f"{owner}.{name}: expected a positive finite number, got {value!r}")
-    return value
-
-
-def _non_negative(owner: str, name: str, value: float) -> float:
-    if not _is_number(value):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"{owner}.{name}: expected a non-negative finite number, got {value!r}")
-    return value
-
-
-def _count(owner: str, name: str, value: int, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{owner}.{name}: expected an integer, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{owner}.{name}: expected an integer >= {minimum}, got {value}")
-    return int(value)
 
 
 BACKENDS = ("osqp", "daqp")
@@ -114,11 +65,11 @@ class Limits:
 
     def __post_init__(self) -> None:
         for name in ("u", "v", "r"):
-            object.__setattr__(self, name, _positive("Limits", name, getattr(self, name)))
+            object.__setattr__(self, name, positive(f"Limits.{name}", getattr(self, name)))
         for name in ("du", "dv", "dr"):
             value = getattr(self, name)
             if value is not None:
-                object.__setattr__(self, name, _positive("Limits", name, value))
+                object.__setattr__(self, name, positive(f"Limits.{name}", value))
 
     @property
     def upper(self) -> np.ndarray:
@@ -199,23 +150,21 @@ class SolverSettings:
     def __post_init__(self) -> None:
         owner = "SolverSettings"
         _check_backend(owner, self.backend)
-        if not isinstance(self.warm_start, bool):
-            raise ValueError(f"{owner}.warm_start: expected a bool, got {self.warm_start!r}")
-        _count(owner, "sqp_iterations", self.sqp_iterations, 1)
-        _count(owner, "first_step_iterations", self.first_step_iterations, 1)
-        _count(owner, "max_iter", self.max_iter, 1)
-        _count(owner, "max_consecutive_failures", self.max_consecutive_failures, 1)
+        flag(f"{owner}.warm_start", self.warm_start)
+        count(f"{owner}.sqp_iterations", self.sqp_iterations, 1)
+        count(f"{owner}.first_step_iterations", self.first_step_iterations, 1)
+        count(f"{owner}.max_iter", self.max_iter, 1)
+        count(f"{owner}.max_consecutive_failures", self.max_consecutive_failures, 1)
         for name in ("eps_abs", "eps_rel"):
-            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
+            object.__setattr__(self, name, non_negative(f"{owner}.{name}", getattr(self, name)))
         if self.eps_abs == 0 and self.eps_rel == 0:
             raise ValueError(f"{owner}.eps_abs: eps_abs and eps_rel cannot both be 0")
         if self.time_limit is not None:
-            object.__setattr__(self, "time_limit", _positive(owner, "time_limit", self.time_limit))
-        if not isinstance(self.polishing, bool):
-            raise ValueError(f"{owner}.polishing: expected a bool, got {self.polishing!r}")
-        object.__setattr__(self, "rho", _positive(owner, "rho", self.rho))
+            object.__setattr__(self, "time_limit", positive(f"{owner}.time_limit", self.time_limit))
+        flag(f"{owner}.polishing", self.polishing)
+        object.__setattr__(self, "rho", positive(f"{owner}.rho", self.rho))
         for name in ("input_regularization", "slack_weight", "slack_weight_linear"):
-            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
+            object.__setattr__(self, name, non_negative(f"{owner}.{name}", getattr(self, name)))
         if self.slack_weight == 0 and self.slack_weight_linear == 0:
             raise ValueError(f"{owner}.slack_weight: a slack needs a positive weight")
 
@@ -231,22 +180,22 @@ class _LayerSettings:
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def _validate_common(self, owner: str) -> None:
-        _count(owner, "horizon", self.horizon, 1)
-        _count(owner, "control_horizon", self.control_horizon, 1)
+        count(f"{owner}.horizon", self.horizon, 1)
+        count(f"{owner}.control_horizon", self.control_horizon, 1)
         if self.control_horizon > self.horizon:
             raise ValueError(
                 f"{owner}.control_horizon: expected 1 <= control_horizon <= horizon "
                 f"({self.horizon}), got {self.control_horizon}"
             )
-        object.__setattr__(self, "dt", _positive(owner, "dt", self.dt))
+        object.__setattr__(self, "dt", positive(f"{owner}.dt", self.dt))
         if not isinstance(self.limits, Limits):
             raise ValueError(f"{owner}.limits: expected a Limits, got {type(self.limits).__name__}")
         if not isinstance(self.solver, SolverSettings):
             raise ValueError(
                 f"{owner}.solver: expected a SolverSettings, got {type(self.solver).__name__}"
             )
-        object.__setattr__(self, "R", _triple(owner, "R", self.R))
-        object.__setattr__(self, "R_delta", _triple(owner, "R_delta", self.R_delta))
+        object.__setattr__(self, "R", vector(f"{owner}.R", self.R, 3))
+        object.__setattr__(self, "R_delta", vector(f"{owner}.R_delta", self.R_delta, 3))
 
 
 @dataclass(frozen=True)
@@ -280,9 +229,9 @@ class TrackerSettings(_LayerSettings):
 
     def __post_init__(self) -> None:
         self._validate_common("TrackerSettings")
-        object.__setattr__(self, "Q", _triple("TrackerSettings", "Q", self.Q))
+        object.__setattr__(self, "Q", vector("TrackerSettings.Q", self.Q, 3))
         object.__setattr__(
-            self, "Q_terminal", _triple("TrackerSettings", "Q_terminal", self.Q_terminal)
+            self, "Q_terminal", vector("TrackerSettings.Q_terminal", self.Q_terminal, 3)
         )
 
 
@@ -344,21 +293,20 @@ class ReplannerSettings(_LayerSettings):
     def __post_init__(self) -> None:
         owner = "ReplannerSettings"
         self._validate_common(owner)
-        object.__setattr__(self, "Q", _triple(owner, "Q", self.Q))
-        object.__setattr__(self, "S_obs", _non_negative(owner, "S_obs", self.S_obs))
-        object.__setattr__(self, "zeta", _positive(owner, "zeta", self.zeta))
+        object.__setattr__(self, "Q", vector(f"{owner}.Q", self.Q, 3))
+        object.__setattr__(self, "S_obs", non_negative(f"{owner}.S_obs", self.S_obs))
+        object.__setattr__(self, "zeta", positive(f"{owner}.zeta", self.zeta))
         object.__setattr__(
             self, "obstacle_range",
-            _positive(owner, "obstacle_range", self.obstacle_range, allow_inf=True),
+            positive(f"{owner}.obstacle_range", self.obstacle_range, allow_inf=True),
         )
         if self.reference not in ("time", "path"):
             raise ValueError(f"{owner}.reference: expected 'time' or 'path', got {self.reference!r}")
-        if not isinstance(self.hard_clearance, bool):
-            raise ValueError(f"{owner}.hard_clearance: expected a bool, got {self.hard_clearance!r}")
+        flag(f"{owner}.hard_clearance", self.hard_clearance)
         object.__setattr__(
-            self, "clearance_margin", _non_negative(owner, "clearance_margin", self.clearance_margin)
+            self, "clearance_margin", non_negative(f"{owner}.clearance_margin", self.clearance_margin)
         )
-        angle = _non_negative(owner, "symmetry_angle", self.symmetry_angle)
+        angle = non_negative(f"{owner}.symmetry_angle", self.symmetry_angle)
         if angle >= math.pi / 2:
             raise ValueError(f"{owner}.symmetry_angle: expected an angle in [0, pi/2), got {angle}")
         object.__setattr__(self, "symmetry_angle", angle)
@@ -379,4 +327,4 @@ class BacksteppingSettings:
 
     def __post_init__(self) -> None:
         for name in ("k1", "k2"):
-            object.__setattr__(self, name, _positive("BacksteppingSettings", name, getattr(self, name)))
+            object.__setattr__(self, name, positive(f"BacksteppingSettings.{name}", getattr(self, name)))

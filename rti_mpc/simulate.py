@@ -15,18 +15,15 @@ from .controller import Controller
 from .geometry import WaypointReference, pack_obstacles
 from .model import eta_dot, euler_step
 from .scenario import Scenario
+from .validation import count, integer, is_finite, is_real, real_items
 
 __all__ = ["Disturbances", "SimResult", "simulate"]
 
 
 def _numbers(name: str, value: object, count: int, non_negative: bool) -> tuple[float, ...]:
     word = "finite numbers >= 0" if non_negative else "finite numbers"
-    try:
-        items = tuple(float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}") from None
-    if len(items) != count or not all(math.isfinite(v) and (v >= 0 or not non_negative)
-                                      for v in items):
+    items = real_items(value, count)
+    if items is None or not all(math.isfinite(v) and (v >= 0 or not non_negative) for v in items):
         raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}")
     return items
 
@@ -65,21 +62,18 @@ class Disturbances:
         object.__setattr__(self, "current", _numbers("current", self.current, 2, False))
         if self.plant not in ("euler", "rk4"):
             raise ValueError(f"Disturbances.plant: expected 'euler' or 'rk4', got {self.plant!r}")
-        if (isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer))
-                or self.substeps < 1):
-            raise ValueError(f"Disturbances.substeps: expected an integer >= 1, got {self.substeps!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-            raise ValueError(f"Disturbances.seed: expected an integer, got {self.seed!r}")
-        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "substeps", count("Disturbances.substeps", self.substeps, 1))
+        object.__setattr__(self, "seed", integer("Disturbances.seed", self.seed))
         if self.obstacle_appear_times is not None:
-            try:
-                times = tuple(None if v is None else float(v) for v in self.obstacle_appear_times)
-            except (TypeError, ValueError):
+            appear = self.obstacle_appear_times
+            if not isinstance(appear, (list, tuple, np.ndarray)) or not all(
+                    v is None or is_real(v) for v in appear):
                 raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 "
-                                 f"or None, got {self.obstacle_appear_times!r}") from None
-            if not all(v is None or (math.isfinite(v) and v >= 0) for v in times):
+                                 f"or None, got {appear!r}")
+            if not all(v is None or (is_finite(v) and v >= 0) for v in appear):
                 raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 or None")
-            object.__setattr__(self, "obstacle_appear_times", times)
+            object.__setattr__(self, "obstacle_appear_times",
+                               tuple(None if v is None else float(v) for v in appear))
 
 
 @dataclass
