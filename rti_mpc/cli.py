@@ -12,6 +12,7 @@ from typing import Sequence, TextIO
 
 from . import __version__, list_builtin_scenarios, load_scenario, metrics
 from .errors import ScenarioError
+from .scenario import scenario_listing
 from .simulate import SimResult, simulate
 
 __all__ = ["main"]
@@ -94,7 +95,10 @@ def _parser() -> argparse.ArgumentParser:
                        help="output directory (default: ./bench/results)")
     bench.add_argument("--no-peers", action="store_true", help="time rti_mpc only")
     commands.add_parser("list", help="list the built-in scenarios")
-    check = commands.add_parser("check", help="load a scenario and say what it holds")
+    check = commands.add_parser("check", help="load a scenario and print the effective value of every key",
+                                description="Load SCENARIO, refuse it as `run` would, and print every key "
+                                            "of the scenario format with the value a run uses: the ones "
+                                            "the file wrote and the defaults of those it left out.")
     check.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
     return parser
 
@@ -194,9 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             scenario = load_scenario(args.scenario)
         except ScenarioError as error:
             return _fail(str(error))
-        print(f"{scenario.name}: {scenario.steps} steps of {scenario.dt} s, "
-              f"{len(scenario.obstacles)} obstacles, re-planner Np={scenario.replanner.horizon}, "
-              f"tracker Np={scenario.tracker.horizon}")
+        print(scenario_listing(scenario), end="")
         return 0
     parser.print_help()
     return 0

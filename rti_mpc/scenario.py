@@ -10,6 +10,9 @@ and never a silent default for a required key.
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+import json
 import math
 import numbers
 import os
@@ -27,11 +30,19 @@ from rti_mpc.geometry import (
     PointObstacle,
     SegmentObstacle,
     WaypointReference,
+    pack_obstacles,
 )
-from rti_mpc.settings import BacksteppingSettings, Limits, ReplannerSettings, TrackerSettings
+from rti_mpc.settings import (
+    BacksteppingSettings,
+    Limits,
+    ReplannerSettings,
+    SolverSettings,
+    TrackerSettings,
+)
 from rti_mpc.validation import number_problem
 
-__all__ = ["Scenario", "load_scenario", "scenario_from_dict", "list_builtin_scenarios"]
+__all__ = ["Scenario", "load_scenario", "scenario_from_dict", "list_builtin_scenarios",
+           "scenario_listing", "file_defaults", "FORMAT_VERSION", "PAPER_PROFILE"]
 
 _BUILTIN_PREFIX = "builtin:"
 _REQUIRED = object()  # sentinel: no default, the key must be present
@@ -70,6 +81,9 @@ class Scenario:
         Gains [1/s] of the backstepping comparison controller.
     source : str
         The file path it was loaded from, or ``"builtin:<name>"``.
+    profile : str or None
+        ``"paper"`` if the file asked for the paper's literal values for the keys it
+        leaves out, else None (the library's defaults).
     """
 
     name: str
@@ -84,6 +98,7 @@ class Scenario:
     tracker: TrackerSettings
     backstepping: BacksteppingSettings
     source: str
+    profile: str | None = None
 
 
 # --------------------------------------------------------------------------- values
@@ -100,9 +115,14 @@ def _show(value: object) -> str:
 
 MAX_HORIZON = 1000
 """Largest horizon a file may ask for (the QP grows linearly; 1000 stages is ~10 ms)."""
-MAX_STEPS = 100_000_000
-"""Largest number of closed-loop samples a file may ask for."""
+MAX_STEPS = 1_000_000
+"""Largest number of closed-loop samples a file may ask for.
 
+A run records about 0.4 KB a sample (the plan of every step dominates), so 10^6
+samples are ~0.4 GB and ~14 h of simulated time at 0.05 s; a larger value is
+almost surely a typo, and is refused before anything is allocated. Longer runs
+belong in ``bench/soak.py``, which records nothing per step.
+"""
 
 def _number(src: str, key: str, value: object, *, low: float | None = None,
             strict: bool = False) -> float:
@@ -214,23 +234,111 @@ def _construct(table: _Table, cls: type, **kwargs: Any) -> Any:
         raise ScenarioError(table.src, key, message or str(err)) from None
 
 
+# --------------------------------------------------------------------------- defaults
+
+FORMAT_VERSION = 2
+"""The scenario format version this loader reads (``format = 2`` at the top of a file)."""
+
+_SOLVER = ("backend", "sqp_iterations", "first_step_iterations", "max_iter", "eps_abs", "eps_rel",
+           "time_limit", "polishing", "warm_start")
+
+# Where each optional key's default lives: the Python field it fills. A file that omits
+# the key gets that field's default, read from the dataclass itself, so file and Python
+# cannot drift apart.
+_OPTIONAL: dict[str, tuple[type, str]] = {
+    "reference.center": (CircleReference, "center"),
+    "reference.psi0": (CircleReference, "psi0"),
+    "reference.goal": (CircleReference, "goal"),
+    **{f"limits.{k}": (Limits, k) for k in ("du", "dv", "dr")},
+    **{f"replanner.{k}": (ReplannerSettings, k) for k in (
+        "zeta", "obstacle_range", "reference", "hard_clearance", "clearance_margin", "R_delta")},
+    "tracker.R_delta": (TrackerSettings, "R_delta"),
+    **{f"solver.{k}": (SolverSettings, k) for k in _SOLVER},
+    **{f"backstepping.{k}": (BacksteppingSettings, k) for k in ("k1", "k2")},
+}
+
+PAPER_ZETA = 0.01
+"""zeta [m^2] of eq. 11 under ``profile = "paper"``.
+
+The paper gives no number: section 3.3.2 (below eq. 11) says only "zeta is a small
+positive number that prevents the denominator from going to zero", and the working
+notes list zeta among what the paper does not give. 0.01 m^2 is our "small": it
+keeps the denominator above (0.1 m)^2 while changing it by under 1 % beyond 1 m.
+"""
+
+PAPER_PROFILE: dict[str, Any] = {
+    # eq. 11 as printed: the potential acts at any distance, the only obstacle term
+    "replanner.obstacle_range": math.inf,
+    "replanner.hard_clearance": False,
+    "replanner.zeta": PAPER_ZETA,
+    # eqs. 6 and 12 weigh the inputs only, not their increments
+    "replanner.R_delta": (0.0, 0.0, 0.0),
+    "tracker.R_delta": (0.0, 0.0, 0.0),
+    # the paper solves each layer with full SQP (section 3): iterate to convergence
+    "solver.sqp_iterations": 20,
+    "solver.first_step_iterations": 20,
+    "solver.eps_abs": 1e-6,
+    "solver.eps_rel": 1e-6,
+    "solver.max_iter": 10000,
+}
+"""The paper's literal values, taken by every key a ``profile = "paper"`` file leaves out."""
+
+
+def _python_default(cls: type, name: str) -> Any:
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    raise KeyError(f"{cls.__name__}.{name}")  # pragma: no cover - a typo in _OPTIONAL
+
+
+def file_defaults(profile: str | None = None) -> dict[str, Any]:
+    """The value each optional key of the format takes when a file omits it.
+
+    Parameters
+    ----------
+    profile : {None, "paper"}
+        None for the library's working defaults (the Python settings' defaults);
+        ``"paper"`` for the paper's literal values where they differ.
+
+    Returns
+    -------
+    dict
+        Dotted key (``"replanner.zeta"``, ``"solver.max_iter"``) to value. The
+        ``[solver]`` keys apply to both layers unless ``[replanner.solver]`` or
+        ``[tracker.solver]`` overrides them. ``vehicle.radius`` is the default hull
+        radius of :func:`~rti_mpc.pack_obstacles`.
+    """
+    if profile not in (None, "paper"):
+        raise ValueError(f"profile: expected None or 'paper', got {profile!r}")
+    values = {key: _python_default(cls, name) for key, (cls, name) in _OPTIONAL.items()}
+    values["vehicle.radius"] = inspect.signature(pack_obstacles).parameters["hull_radius"].default
+    if profile == "paper":
+        values.update(PAPER_PROFILE)
+    return values
+
+
 # --------------------------------------------------------------------------- sections
 
-_TOP = ("name", "dt", "steps", "reference", "vehicle", "limits", "obstacles",
-        "replanner", "tracker", "backstepping")
+_TOP = ("format", "profile", "name", "dt", "steps", "reference", "vehicle", "limits", "obstacles",
+        "replanner", "tracker", "solver", "backstepping", "sensor")
 _REFERENCE = {
     "circle": ("type", "radius", "omega", "center", "psi0", "goal"),
     "waypoints": ("type", "points", "times", "goal"),
 }
+_MOVING = ("velocity", "path", "times")  # version-2 keys of a moving point or circle
 _OBSTACLE = {
-    "point": ("type", "position"),
-    "segment": ("type", "start", "end"),
-    "circle": ("type", "center", "radius"),
+    "point": ("type", "position") + _MOVING + ("appears_at",),
+    "segment": ("type", "start", "end", "appears_at"),
+    "circle": ("type", "center", "radius") + _MOVING + ("appears_at",),
 }
-_LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta")
+_VEHICLE = ("model", "preset", "parameters", "initial_state", "radius")
+_MODELS = ("kinematic", "fossen3dof")
+_LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin")
 _TRACKER = _LAYER + ("Q_terminal",)
+_NOT_YET = ("not supported yet: this release runs the kinematic model with obstacles fixed "
+            "and known from t = 0")
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
@@ -242,17 +350,17 @@ def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]
     return kind, _Table(src, prefix, raw, kinds[kind], what.format(kind))
 
 
-def _reference(top: _Table) -> CircleReference | WaypointReference:
+def _reference(top: _Table, defaults: Mapping[str, Any]) -> CircleReference | WaypointReference:
     kind, ref = _typed(top.src, "reference", top.get("reference", expected="a table"),
                        _REFERENCE, ' for type = "{}"')
-    goal = ref.vector("goal", 3, default=None)
+    goal = ref.vector("goal", 3, default=defaults["reference.goal"])
     if kind == "circle":
         omega = ref.number("omega")
         if omega == 0:
             raise ref.error("omega", "expected a non-zero number, got 0")
         return _construct(ref, CircleReference, radius=ref.number("radius", low=0, strict=True),
-                          omega=omega, center=ref.vector("center", 2, default=(0.0, 0.0)),
-                          psi0=ref.number("psi0", default=0.0), goal=goal)
+                          omega=omega, center=ref.vector("center", 2, default=defaults["reference.center"]),
+                          psi0=ref.number("psi0", default=defaults["reference.psi0"]), goal=goal)
     points = ref.get("points", expected="an array of [x, y]")
     if not _is_array(points) or len(points) < 2:
         raise ref.error("points", f"expected an array of at least two [x, y], got {_show(points)}")
@@ -271,6 +379,9 @@ def _reference(top: _Table) -> CircleReference | WaypointReference:
 
 def _obstacle(src: str, index: int, raw: object) -> Obstacle:
     kind, obs = _typed(src, f"obstacles[{index}]", raw, _OBSTACLE, " for a {} obstacle")
+    for name in _MOVING + ("appears_at",):
+        if name in obs.data:
+            raise obs.error(name, f"{_NOT_YET} (moving and late obstacles come later)")
     if kind == "point":
         return _construct(obs, PointObstacle, position=obs.vector("position", 2))
     if kind == "segment":
@@ -281,16 +392,51 @@ def _obstacle(src: str, index: int, raw: object) -> Obstacle:
                       radius=obs.number("radius", low=0, strict=True))
 
 
-def _layer(table: _Table) -> dict[str, Any]:
-    """Read and validate the keys both MPC layers share."""
+def _solver_keys(table: _Table | None) -> dict[str, Any]:
+    """The solver keys a ``[solver]`` table writes, each checked on its own."""
+    if table is None:
+        return {}
+    values: dict[str, Any] = {}
+    for name in table.data:
+        if name == "backend":
+            values[name] = table.string(name)
+        elif name in ("sqp_iterations", "first_step_iterations", "max_iter"):
+            values[name] = table.integer(name, 1)
+        elif name in ("eps_abs", "eps_rel"):
+            values[name] = table.number(name, low=0)
+        elif name == "time_limit":
+            values[name] = table.number(name, low=0, strict=True)
+        else:
+            values[name] = table.boolean(name, default=False)
+    _construct(table, SolverSettings, **values)  # the settings' own rules (backend spelling)
+    return values
+
+
+def _layer(table: _Table, defaults: Mapping[str, Any], shared: Mapping[str, Any]) -> dict[str, Any]:
+    """Read and validate the keys both MPC layers share, their solver included."""
     horizon = table.integer("horizon", 1, MAX_HORIZON)
+    solver_table = table.table("solver", _SOLVER, default=None)
+    # key by key: the layer's own [<layer>.solver] over the shared [solver] over the defaults
+    solver = {name: defaults[f"solver.{name}"] for name in _SOLVER}
+    solver.update(shared)
+    solver.update(_solver_keys(solver_table))
     return dict(
         horizon=horizon,
         control_horizon=table.integer("control_horizon", 1, horizon),
         Q=table.vector("Q", 3, low=0),
         R=table.vector("R", 3, low=0),
-        R_delta=table.vector("R_delta", 3, default=(0.0, 0.0, 0.0), low=0),
+        R_delta=table.vector("R_delta", 3, default=defaults[table.key("R_delta")], low=0),
+        solver=_construct(solver_table or table, SolverSettings, **solver),
     )
+
+
+def _format_and_profile(top: _Table) -> str | None:
+    if "format" in top.data:
+        value = top.data["format"]
+        if isinstance(value, bool) or not isinstance(value, int) or value != FORMAT_VERSION:
+            raise top.error("format", f"expected {FORMAT_VERSION} (the version this loader reads), "
+                                      f"got {_show(value)}")
+    return top.string("profile", ("paper",)) if "profile" in top.data else None
 
 
 def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
@@ -311,22 +457,32 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     ------
     ScenarioError
         Naming ``source`` and the dotted key at fault. Optional keys take the
-        defaults of the format; an optional ``[backstepping]`` table, when
-        present, must give both gains.
+        values of :func:`file_defaults` (the Python settings' defaults, or the
+        paper's with ``profile = "paper"``); an optional ``[backstepping]`` table,
+        when present, must give both gains. Version-2 keys this release cannot run
+        yet (a vehicle model other than ``"kinematic"``, a preset, moving or late
+        obstacles, ``[sensor]``) are refused as "not supported yet".
     """
     top = _Table(source, "", data, _TOP)
+    profile = _format_and_profile(top)
+    defaults = file_defaults(profile)
     name = top.string("name")
     dt = top.number("dt", low=0, strict=True)
     steps = top.integer("steps", 1, MAX_STEPS)
-    reference = _reference(top)
+    reference = _reference(top, defaults)
 
-    vehicle = top.table("vehicle", ("initial_state", "radius"))
+    vehicle = top.table("vehicle", _VEHICLE)
+    if vehicle.string("model", _MODELS, default="kinematic") != "kinematic":
+        raise vehicle.error("model", f"{_NOT_YET} (expected \"kinematic\")")
+    for key in ("preset", "parameters"):
+        if key in vehicle.data:
+            raise vehicle.error(key, f"{_NOT_YET} (the kinematic model has no parameters)")
     initial_state = vehicle.vector("initial_state", 3)
-    vehicle_radius = vehicle.number("radius", default=0.0, low=0)
+    vehicle_radius = vehicle.number("radius", default=defaults["vehicle.radius"], low=0)
 
     lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr"))
     limits = _construct(lim, Limits, **{
-        k: lim.number(k, default=None if k.startswith("d") else _REQUIRED, low=0, strict=True)
+        k: lim.number(k, default=defaults.get(f"limits.{k}", _REQUIRED), low=0, strict=True)
         for k in ("u", "v", "r", "du", "dv", "dr")
     })
 
@@ -335,34 +491,130 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         raise top.error("obstacles", f"expected an array of tables ([[obstacles]]), "
                                      f"got {_show(raw_obstacles)}")
     obstacles = tuple(_obstacle(source, i, raw) for i, raw in enumerate(raw_obstacles))
+    if "sensor" in top.data:
+        raise top.error("sensor", f"{_NOT_YET} (a sensor range comes later)")
 
+    shared = _solver_keys(top.table("solver", _SOLVER, default=None))
     rep = top.table("replanner", _REPLANNER)
     replanner = _construct(
-        rep, ReplannerSettings, dt=dt, limits=limits, **_layer(rep),
+        rep, ReplannerSettings, dt=dt, limits=limits, **_layer(rep, defaults, shared),
         S_obs=rep.number("S_obs", low=0),
-        zeta=rep.number("zeta", low=0, strict=True),
-        obstacle_range=rep.number("obstacle_range", default=math.inf, low=0, strict=True),
-        reference=rep.string("reference", ("time", "path"), default="time"),
-        hard_clearance=rep.boolean("hard_clearance", default=True),
-        clearance_margin=rep.number("clearance_margin", default=0.1, low=0),
+        zeta=rep.number("zeta", default=defaults["replanner.zeta"], low=0, strict=True),
+        obstacle_range=rep.number("obstacle_range", default=defaults["replanner.obstacle_range"],
+                                  low=0, strict=True),
+        reference=rep.string("reference", ("time", "path"), default=defaults["replanner.reference"]),
+        hard_clearance=rep.boolean("hard_clearance", default=defaults["replanner.hard_clearance"]),
+        clearance_margin=rep.number("clearance_margin", default=defaults["replanner.clearance_margin"],
+                                    low=0),
     )
     if replanner.reference == "path" and reference.goal is None:
         raise ScenarioError(source, "reference.goal", 'replanner.reference = "path" needs a '
                                                       "goal: expected [x, y, psi] in [reference]")
 
     trk = top.table("tracker", _TRACKER)
-    tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits, **_layer(trk),
+    tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits, **_layer(trk, defaults, shared),
                          Q_terminal=trk.vector("Q_terminal", 3, low=0))
 
     bs = top.table("backstepping", ("k1", "k2"), default=None)
-    backstepping = BacksteppingSettings() if bs is None else _construct(
-        bs, BacksteppingSettings, k1=bs.number("k1", low=0, strict=True),
-        k2=bs.number("k2", low=0, strict=True))
+    backstepping = BacksteppingSettings(defaults["backstepping.k1"], defaults["backstepping.k2"]) \
+        if bs is None else _construct(bs, BacksteppingSettings, k1=bs.number("k1", low=0, strict=True),
+                                      k2=bs.number("k2", low=0, strict=True))
 
     return Scenario(name=name, dt=dt, steps=steps, reference=reference,
                     initial_state=initial_state, vehicle_radius=vehicle_radius, limits=limits,
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
-                    backstepping=backstepping, source=source)
+                    backstepping=backstepping, source=source, profile=profile)
+
+
+# --------------------------------------------------------------------------- listing
+
+
+def _toml(value: Any) -> str:
+    """``value`` in TOML's spelling (``inf`` for an unlimited range)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, float):
+        return ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value)
+
+
+def _lines(values: Mapping[str, Any], unset: Mapping[str, str] | None = None) -> list[str]:
+    lines = []
+    for key, value in values.items():
+        if value is None:  # TOML has no null: say what leaving the key out means
+            lines.append(f"# {key} not set: {(unset or {}).get(key, 'none')}")
+        else:
+            lines.append(f"{key} = {_toml(value)}")
+    return lines
+
+
+def _solver_lines(header: str, solver: SolverSettings) -> list[str]:
+    values = {k: getattr(solver, k) for k in _SOLVER}
+    return ["", header, *_lines(values, {"time_limit": "no time limit"})]
+
+
+def scenario_listing(scenario: Scenario) -> str:
+    """Every key of the format with the value ``scenario`` runs with, as TOML-like text.
+
+    What ``rti-mpc check FILE`` prints: the keys a file wrote and those it left
+    out alike, each with its effective value, including both layers' solver
+    settings in full (as ``[replanner.solver]`` and ``[tracker.solver]``). A key
+    whose value is "not set" (no goal, no rate bound, no time limit) is a comment.
+    Without such a value the text loads back as the same scenario, except that an
+    unlimited obstacle range is written ``inf``, which a file may not write.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to list.
+
+    Returns
+    -------
+    str
+        The listing, lines joined by newlines, ending in a newline.
+    """
+    ref = scenario.reference
+    rep, trk = scenario.replanner, scenario.tracker
+    lines = [f"# {scenario.name} ({scenario.source}): {scenario.steps} steps of {scenario.dt} s, "
+             f"{len(scenario.obstacles)} obstacles; every key with its effective value",
+             f"format = {FORMAT_VERSION}"]
+    if scenario.profile is not None:
+        lines.append(f"profile = {_toml(scenario.profile)}")
+    lines += _lines({"name": scenario.name, "dt": scenario.dt, "steps": scenario.steps})
+    if isinstance(ref, CircleReference):
+        reference = {"type": "circle", "radius": ref.radius, "omega": ref.omega,
+                     "center": ref.center, "psi0": ref.psi0}
+    else:
+        reference = {"type": "waypoints", "points": ref.points, "times": ref.times}
+    lines += ["", "[reference]", *_lines({**reference, "goal": ref.goal}, {"goal": "no goal"})]
+    lines += ["", "[vehicle]", 'model = "kinematic"',
+              *_lines({"initial_state": scenario.initial_state, "radius": scenario.vehicle_radius})]
+    lim = scenario.limits
+    lines += ["", "[limits]", *_lines({k: getattr(lim, k) for k in ("u", "v", "r", "du", "dv", "dr")},
+                                      {k: "no rate bound" for k in ("du", "dv", "dr")})]
+    for obstacle in scenario.obstacles:
+        if isinstance(obstacle, PointObstacle):
+            keys = {"type": "point", "position": obstacle.position}
+        elif isinstance(obstacle, SegmentObstacle):
+            keys = {"type": "segment", "start": obstacle.start, "end": obstacle.end}
+        else:
+            keys = {"type": "circle", "center": obstacle.center, "radius": obstacle.radius}
+        lines += ["", "[[obstacles]]", *_lines(keys)]
+    for header, layer, extra in (
+        ("replanner", rep, ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
+                            "clearance_margin")),
+        ("tracker", trk, ("Q_terminal",)),
+    ):
+        keys = ("horizon", "control_horizon", "Q", "R", "R_delta") + extra
+        lines += ["", f"[{header}]", *_lines({k: getattr(layer, k) for k in keys})]
+        lines += _solver_lines(f"[{header}.solver]", layer.solver)
+    bs = scenario.backstepping
+    lines += ["", "[backstepping]", *_lines({"k1": bs.k1, "k2": bs.k2})]
+    return "\n".join(lines) + "\n"
 
 
 # --------------------------------------------------------------------------- files

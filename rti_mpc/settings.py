@@ -255,7 +255,8 @@ class ReplannerSettings(_LayerSettings):
         at that stage. The potential is shifted so it falls continuously (with zero
         slope) to zero at the range. Default 0.5 m, what works (see the README);
         ``math.inf`` is the paper's literal potential, which taxes speed everywhere.
-        (A scenario file that omits the key gets ``inf``, as the format says.) The
+        (A scenario file that omits the key gets this default too; ``inf`` with
+        ``profile = "paper"``.) The
         clearance rows below ignore the range: they bind only near an obstacle.
     reference : {"time", "path"}
         ``"time"`` (default) plans against eta_ref(t + i dt), the reference every

@@ -9,6 +9,7 @@ import io
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -206,7 +207,27 @@ def test_bad_steps(tmp_path, capsys, steps) -> None:
 def test_check(capsys) -> None:
     assert cli.main(["check", "circle"]) == 0
     out = capsys.readouterr().out
-    assert out.strip() == "circle: 300 steps of 0.05 s, 4 obstacles, re-planner Np=9, tracker Np=9"
+    assert out.splitlines()[0] == ("# circle (builtin:circle): 300 steps of 0.05 s, 4 obstacles; "
+                                   "every key with its effective value")
+    # every key with its value: the listing is TOML that loads back as the same scenario
+    listed = tomllib.loads(out)
+    assert rti_mpc.scenario_from_dict(listed, "builtin:circle") == rti_mpc.load_scenario("circle")
+    assert listed["replanner"]["obstacle_range"] == 0.5
+    assert listed["tracker"]["solver"]["backend"] == "osqp"
+    assert "# time_limit not set: no time limit" in out
+
+
+def test_check_lists_the_defaults_a_file_leaves_out(tmp_path, capsys) -> None:
+    text = (Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text()
+    path = tmp_path / "paper.toml"
+    path.write_text('profile = "paper"\n' + text.replace("obstacle_range = 0.5", "")
+                    .replace("zeta = 1.0", ""))
+    assert cli.main(["check", str(path)]) == 0
+    listed = tomllib.loads(capsys.readouterr().out)
+    assert listed["profile"] == "paper"
+    assert listed["replanner"]["obstacle_range"] == float("inf")
+    assert listed["replanner"]["zeta"] == 0.01
+    assert listed["replanner"]["solver"]["sqp_iterations"] == 20
 
 
 # --------------------------------------------------------------------------- help and list

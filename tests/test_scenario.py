@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import inspect
 import json
 import math
 import re
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rti_mpc import Controller
 from rti_mpc.errors import ScenarioError
 from rti_mpc.geometry import (
     CircleObstacle,
@@ -23,14 +25,25 @@ from rti_mpc.geometry import (
     pack_obstacles,
 )
 from rti_mpc.scenario import (
+    MAX_HORIZON,
+    MAX_STEPS,
+    PAPER_PROFILE,
     Scenario,
     _construct,
     _Table,
+    file_defaults,
     list_builtin_scenarios,
     load_scenario,
     scenario_from_dict,
+    scenario_listing,
 )
-from rti_mpc.settings import BacksteppingSettings, Limits
+from rti_mpc.settings import (
+    BacksteppingSettings,
+    Limits,
+    ReplannerSettings,
+    SolverSettings,
+    TrackerSettings,
+)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "scenarios"
 INF, NAN = math.inf, math.nan
@@ -206,7 +219,7 @@ REFUSALS = [
         "limits.r", "obstacles[0].type", "obstacles[0].position", "obstacles[1].start",
         "obstacles[1].end", "obstacles[2].center", "obstacles[2].radius", "replanner",
         "replanner.horizon", "replanner.control_horizon", "replanner.Q", "replanner.R",
-        "replanner.S_obs", "replanner.zeta", "tracker", "tracker.horizon",
+        "replanner.S_obs", "tracker", "tracker.horizon",
         "tracker.control_horizon", "tracker.Q", "tracker.Q_terminal", "tracker.R",
         "backstepping.k1", "backstepping.k2")],
     case("reference.radius", CIRCLE, ("reference.radius", DELETE), id="missing-circle-radius"),
@@ -310,6 +323,43 @@ REFUSALS = [
     case("reference.type", ("reference.type", "spiral"), id="unknown-reference-type"),
     case("obstacles[1].type", ("obstacles[1].type", "polygon"), id="unknown-obstacle-type"),
     case("replanner.reference", ("replanner.reference", "goal"), id="unknown-replanner-ref"),
+    # version 2: format, profile, solver sections
+    *[case("format", ("format", v), id=f"format-{v!r}") for v in (1, 3, "2", 2.0, True)],
+    *[case("profile", ("profile", v), id=f"profile-{v!r}") for v in ("Paper", "library", 1)],
+    case("solver", ("solver", 1), id="solver-not-table"),
+    case("solver.foo", ("solver", {"foo": 1}), id="unknown-solver-key"),
+    case("replanner.solver.tol", ("replanner.solver", {"tol": 1e-3}), id="unknown-layer-solver"),
+    case("tracker.solver.rho", ("tracker.solver", {"rho": 0.1}), id="solver-key-not-in-files"),
+    case("solver.backend", ("solver", {"backend": "cplex"}), id="unknown-backend"),
+    case("solver.backend", ("solver", {"backend": 1}), id="type-backend"),
+    case("replanner.solver.backend", ("replanner.solver", {"backend": "qpsolvers:"}),
+         id="backend-without-name"),
+    case("solver.sqp_iterations", ("solver", {"sqp_iterations": 0}), id="zero-sqp-iterations"),
+    case("tracker.solver.max_iter", ("tracker.solver", {"max_iter": 10.0}), id="float-max-iter"),
+    case("solver.eps_abs", ("solver", {"eps_abs": -1e-4}), id="negative-eps"),
+    case("solver.eps_abs", ("solver", {"eps_abs": 0.0, "eps_rel": 0.0}), id="both-eps-zero"),
+    case("replanner.solver.eps_abs", ("solver", {"eps_rel": 0.0}),
+         ("replanner.solver", {"eps_abs": 0.0}), id="both-eps-zero-merged"),
+    case("solver.time_limit", ("solver", {"time_limit": 0.0}), id="zero-time-limit"),
+    case("solver.time_limit", ("solver", {"time_limit": INF}), id="inf-time-limit"),
+    case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
+    # version 2 keys this release refuses as not supported yet
+    case("vehicle.model", ("vehicle.model", "fossen3dof"), id="model-fossen3dof"),
+    case("vehicle.model", ("vehicle.model", "submarine"), id="model-unknown"),
+    case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset"),
+    case("vehicle.parameters", ("vehicle.parameters", {"m": 1.0}), id="parameters"),
+    case("obstacles[0].velocity", ("obstacles[0].velocity", [1.0, 0.0]), id="moving-point"),
+    case("obstacles[2].path", ("obstacles[2].path", [[1.0, 3.0], [2.0, 3.0]]),
+         ("obstacles[2].times", [0.0, 1.0]), id="moving-circle-path"),
+    case("obstacles[2].times", ("obstacles[2].times", [0.0, 1.0]), id="path-times-alone"),
+    case("obstacles[1].appears_at", ("obstacles[1].appears_at", 4.0), id="late-segment"),
+    case("obstacles[1].velocity", ("obstacles[1].velocity", [1.0, 0.0]), id="moving-segment-unknown"),
+    case("sensor", ("sensor", {"range": 8.0}), id="sensor"),
+    # caps, checked before anything is built
+    case("steps", ("steps", 10**8), id="steps-1e8"),
+    case("steps", ("steps", MAX_STEPS + 1), id="steps-above-cap"),
+    case("replanner.horizon", ("replanner.horizon", 10**8), id="horizon-1e8"),
+    case("tracker.horizon", ("tracker.horizon", MAX_HORIZON + 1), id="horizon-above-cap"),
 ]
 
 
@@ -427,21 +477,152 @@ def test_valid_file_loads_every_key(tmp_path):
 
 
 OPTIONAL = ["vehicle.radius", "limits.du", "limits.dv", "limits.dr", "obstacles",
-            "replanner.obstacle_range", "replanner.reference", "replanner.hard_clearance",
-            "replanner.clearance_margin", "replanner.R_delta", "tracker.R_delta", "backstepping",
-            "reference.goal"]
+            "replanner.zeta", "replanner.obstacle_range", "replanner.reference",
+            "replanner.hard_clearance", "replanner.clearance_margin", "replanner.R_delta",
+            "tracker.R_delta", "backstepping", "reference.goal"]
+REQUIRED_ONLY = mutate(VALID, [(k, DELETE) for k in OPTIONAL])
+LIMITS = Limits(3.0, 2.0, 1.0)
+# what VALID's required keys say, as Python arguments
+REPLANNER_REQUIRED = dict(horizon=9, control_horizon=2, dt=0.05, limits=LIMITS, Q=(10.0, 10.0, 0.1),
+                          R=(0.01, 0.01, 0.01), S_obs=200.0)
+TRACKER_REQUIRED = dict(horizon=8, control_horizon=3, dt=0.05, limits=LIMITS, Q=(10.0, 10.0, 1.0),
+                        Q_terminal=(20.0, 20.0, 2.0), R=(0.02, 0.02, 0.02))
 
 
-def test_optional_keys_take_the_format_defaults(tmp_path):
-    s = load_scenario(write(tmp_path, mutate(VALID, [(k, DELETE) for k in OPTIONAL]), "ok.toml"))
-    assert s.vehicle_radius == 0.0
-    assert s.limits == Limits(3.0, 2.0, 1.0) and not s.limits.has_rate_limits
+def test_optional_keys_take_the_python_defaults(tmp_path):
+    """Version 2: a file that leaves a key out runs exactly as Python code that leaves the
+    argument out, for every optional key (the settings compared whole, solver included)."""
+    s = load_scenario(write(tmp_path, REQUIRED_ONLY, "ok.toml"))
+    assert s.limits == LIMITS and not s.limits.has_rate_limits
     assert s.obstacles == () and s.reference.goal is None
-    rep = s.replanner
-    assert rep.obstacle_range == math.inf and rep.reference == "time"
-    assert rep.hard_clearance is True and rep.clearance_margin == 0.1
-    assert rep.R_delta == (0.0, 0.0, 0.0) and s.tracker.R_delta == (0.0, 0.0, 0.0)
-    assert s.backstepping == BacksteppingSettings(12.0, 12.0)
+    assert s.vehicle_radius == inspect.signature(Controller).parameters["vehicle_radius"].default
+    assert s.replanner == ReplannerSettings(**REPLANNER_REQUIRED)
+    assert s.tracker == TrackerSettings(**TRACKER_REQUIRED)
+    assert s.replanner.solver == s.tracker.solver == SolverSettings()
+    assert s.backstepping == BacksteppingSettings()
+    assert s.profile is None
+    # the library's working range, not the paper's unlimited one (the version 1 trap)
+    assert s.replanner.obstacle_range == 0.5
+
+
+def test_file_defaults_are_the_dataclass_defaults():
+    defaults = file_defaults()
+    python = {**{f"replanner.{f.name}": f.default for f in dataclasses.fields(ReplannerSettings)},
+              **{f"tracker.{f.name}": f.default for f in dataclasses.fields(TrackerSettings)},
+              **{f"solver.{f.name}": f.default for f in dataclasses.fields(SolverSettings)},
+              **{f"limits.{f.name}": f.default for f in dataclasses.fields(Limits)},
+              **{f"backstepping.{f.name}": f.default for f in dataclasses.fields(BacksteppingSettings)},
+              **{f"reference.{f.name}": f.default for f in dataclasses.fields(CircleReference)},
+              "vehicle.radius": inspect.signature(Controller).parameters["vehicle_radius"].default}
+    for key, value in defaults.items():
+        assert value == python[key], key
+
+
+PAPER = {"obstacle_range": INF, "hard_clearance": False, "zeta": 0.01, "R_delta": (0.0, 0.0, 0.0)}
+PAPER_SOLVER = dict(sqp_iterations=20, first_step_iterations=20, eps_abs=1e-6, eps_rel=1e-6,
+                    max_iter=10000)
+
+
+def test_paper_profile_fills_the_omitted_keys_with_the_papers_values(tmp_path):
+    s = load_scenario(write(tmp_path, mutate(REQUIRED_ONLY, [("profile", "paper")]), "ok.toml"))
+    assert s.profile == "paper"
+    assert s.replanner == ReplannerSettings(**REPLANNER_REQUIRED, **PAPER,
+                                            solver=SolverSettings(**PAPER_SOLVER))
+    assert s.tracker == TrackerSettings(**TRACKER_REQUIRED, solver=SolverSettings(**PAPER_SOLVER))
+    # what the paper does not fix keeps the library's value
+    assert s.vehicle_radius == 0.0 and s.backstepping == BacksteppingSettings()
+    assert set(PAPER_PROFILE) == {f"replanner.{k}" for k in PAPER} | {"tracker.R_delta"} | {
+        f"solver.{k}" for k in PAPER_SOLVER}
+
+
+def test_keys_in_the_file_win_over_the_paper_profile(tmp_path):
+    data = mutate(VALID, [("profile", "paper"), ("replanner.zeta", 0.5),
+                          ("solver", {"sqp_iterations": 3}), ("tracker.solver", {"eps_abs": 1e-3})])
+    s = load_scenario(write(tmp_path, data, "ok.toml"))
+    rep, trk = s.replanner, s.tracker
+    assert (rep.zeta, rep.obstacle_range, rep.hard_clearance) == (0.5, 4.0, False)
+    assert rep.R_delta == (0.1, 0.2, 1.0) and trk.R_delta == (0.3, 0.3, 3.0)
+    assert rep.solver == SolverSettings(**{**PAPER_SOLVER, "sqp_iterations": 3})
+    assert trk.solver == SolverSettings(**{**PAPER_SOLVER, "sqp_iterations": 3, "eps_abs": 1e-3})
+
+
+def test_format_2_is_read_like_a_file_without_it(tmp_path):
+    with_format = load_scenario(write(tmp_path, {"format": 2, **VALID}, "v2.toml"))
+    assert dataclasses.replace(with_format, source="x") == dataclasses.replace(
+        load_scenario(write(tmp_path, VALID, "v.toml")), source="x")
+
+
+def test_solver_sections_override_key_by_key(tmp_path):
+    data = mutate(VALID, [("solver", {"backend": "daqp", "max_iter": 50, "eps_abs": 1e-5}),
+                          ("replanner.solver", {"max_iter": 70, "time_limit": 0.01}),
+                          ("tracker.solver", {"backend": "qpsolvers:clarabel", "warm_start": False,
+                                              "polishing": True, "first_step_iterations": 4})])
+    s = load_scenario(write(tmp_path, data, "ok.toml"))
+    assert s.replanner.solver == SolverSettings(backend="daqp", max_iter=70, eps_abs=1e-5,
+                                                time_limit=0.01)
+    assert s.tracker.solver == SolverSettings(backend="qpsolvers:clarabel", max_iter=50, eps_abs=1e-5,
+                                              warm_start=False, polishing=True,
+                                              first_step_iterations=4)
+
+
+@pytest.mark.parametrize("changes, key", [
+    ([("vehicle.model", "fossen3dof")], "vehicle.model"),
+    ([("vehicle.preset", "otter")], "vehicle.preset"),
+    ([("obstacles[0].velocity", [0.5, 0.0])], "obstacles[0].velocity"),
+    ([("obstacles[2].appears_at", 1.0)], "obstacles[2].appears_at"),
+    ([("sensor", {"range": 8.0})], "sensor"),
+], ids=lambda v: v if isinstance(v, str) else None)
+def test_version_2_keys_not_run_yet_say_so(tmp_path, changes, key):
+    err = assert_refused(write(tmp_path, mutate(VALID, changes)), key)
+    assert "not supported yet" in str(err)
+
+
+def test_kinematic_model_is_accepted(tmp_path):
+    s = load_scenario(write(tmp_path, mutate(VALID, [("vehicle.model", "kinematic")]), "ok.toml"))
+    assert s == load_scenario(write(tmp_path, VALID, "ok.toml"))
+
+
+def test_largest_steps_and_horizon_are_accepted(tmp_path):
+    data = mutate(VALID, [("steps", MAX_STEPS), ("replanner.horizon", MAX_HORIZON)])
+    s = load_scenario(write(tmp_path, data, "ok.toml"))
+    assert (s.steps, s.replanner.horizon) == (MAX_STEPS, MAX_HORIZON)
+
+
+@pytest.mark.parametrize("data", [
+    pytest.param(VALID, id="every-key"),
+    pytest.param(REQUIRED_ONLY, id="required-only"),
+    pytest.param(mutate(VALID, [CIRCLE, ("solver", {"backend": "daqp", "time_limit": 0.02})]),
+                 id="circle-and-solver"),
+])
+def test_listing_loads_back_as_the_same_scenario(data):
+    s = scenario_from_dict(data, "in-code")
+    text = scenario_listing(s)
+    assert scenario_from_dict(tomllib.loads(text), "in-code") == s
+
+
+def test_listing_of_a_builtin_loads_back_as_the_builtin():
+    for name in list_builtin_scenarios():
+        s = load_scenario(name)
+        assert scenario_from_dict(tomllib.loads(scenario_listing(s)), s.source) == s
+
+
+def test_listing_names_every_optional_key_with_its_value():
+    s = scenario_from_dict(mutate(REQUIRED_ONLY, [("profile", "paper")]), "in-code")
+    text = scenario_listing(s)
+    listed = tomllib.loads(text)
+    assert listed["profile"] == "paper" and listed["format"] == 2
+    assert listed["replanner"]["obstacle_range"] == INF
+    for key, value in file_defaults("paper").items():
+        section, name = key.split(".")
+        if key in ("reference.center", "reference.psi0"):  # keys of a circle; this is waypoints
+            continue
+        tables = ([listed["replanner"]["solver"], listed["tracker"]["solver"]] if section == "solver"
+                  else [listed[section]])
+        for table in tables:
+            if value is None:  # TOML has no null: a comment says it is not set
+                assert name not in table and re.search(rf"^# {name} not set", text, re.M), key
+            else:
+                assert table[name] == (list(value) if isinstance(value, tuple) else value), key
 
 
 def test_circle_reference_defaults(tmp_path):
@@ -492,7 +673,7 @@ def test_zero_length_segment_is_a_point(tmp_path):
     "data",
     [
         pytest.param(VALID, id="every-key"),
-        pytest.param(mutate(VALID, [(k, DELETE) for k in OPTIONAL]), id="required-only"),
+        pytest.param(REQUIRED_ONLY, id="required-only"),
         pytest.param(mutate(VALID, [CIRCLE]), id="circle"),
         pytest.param(mutate(VALID, [("dt", 1), ("limits.u", 8)]), id="ints"),
     ],
@@ -557,3 +738,23 @@ def test_shared_scenario_files_load(name):
     assert s.name == name and s.source == str(path)
     # The built-in is the shared file shipped with the package.
     assert dataclasses.replace(load_scenario(name), source=str(path)) == s
+
+
+def _doc_value(text: str) -> object:
+    if text == "not set":
+        return None
+    if text == "same":
+        return "same"
+    return tomllib.loads(f"v = {text}")["v"]
+
+
+def test_the_shipped_format_documents_the_exact_defaults_and_paper_values():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "scenario-format.md").read_text()
+    rows = re.findall(r"^\| `([\w.]+)` \| `([^`]*)` \| (?:`([^`]*)`|(same)) \|$", doc, re.M)
+    table = {key: (_doc_value(default), _doc_value(paper or same)) for key, default, paper, same in rows}
+    defaults, paper = file_defaults(), file_defaults("paper")
+    assert set(table) == set(defaults)
+    for key, (default, paper_value) in table.items():
+        as_toml = [list(v) if isinstance(v, tuple) else v for v in (defaults[key], paper[key])]
+        assert default == as_toml[0], key
+        assert (as_toml[0] if paper_value == "same" else paper_value) == as_toml[1], key
