@@ -1,6 +1,7 @@
 """Closed-loop requirements of the re-planner + tracker on the paper's scenarios.
 
-Each scenario (the two shared fixture files and the two built-ins) is run once
+Each scenario (the two shared fixture files, copied into tests/fixtures, and the two
+built-ins) is run once
 on the Euler plant (``closed_loop.run`` caches the runs) and checked for:
 clearance, input bounds, return to the reference after the obstacles, no
 chatter, no fallbacks, closeness of the one-QP-per-step loop to the converged
@@ -23,7 +24,8 @@ from rti_mpc.geometry import CircleObstacle, PointObstacle, WaypointReference
 from rti_mpc.model import wrap_angle
 from rti_mpc.settings import Limits, SolverSettings
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "scenarios"
+# the shared scenario files (/work/shared/scenarios), shipped with the tests
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 # The polyline reference stops dead at its last waypoint at t = 15 s, the end of its
 # 300-step run: run 1 s longer so the vehicle settles there, and check the last second.
@@ -47,10 +49,7 @@ SCENARIOS = [
 
 
 def _shared(name: str) -> rti_mpc.Scenario:
-    path = SHARED / f"{name}.toml"
-    if not path.is_file():
-        pytest.skip(f"shared scenario fixture missing: {path}")
-    return rti_mpc.load_scenario(path)
+    return rti_mpc.load_scenario(FIXTURES / f"{name}.toml")
 
 
 def _load(kind: str, name: str) -> rti_mpc.Scenario:

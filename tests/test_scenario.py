@@ -45,7 +45,8 @@ from rti_mpc.settings import (
     TrackerSettings,
 )
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "scenarios"
+# the shared scenario files (/work/shared/scenarios), shipped with the tests
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 INF, NAN = math.inf, math.nan
 DELETE = object()
 
@@ -731,9 +732,7 @@ def test_builtin_polyline():
 
 @pytest.mark.parametrize("name", ["circle", "polyline"])
 def test_shared_scenario_files_load(name):
-    path = SHARED / f"{name}.toml"
-    if not path.exists():
-        pytest.skip(f"{path} not present")
+    path = FIXTURES / f"{name}.toml"
     s = load_scenario(path)
     assert s.name == name and s.source == str(path)
     # The built-in is the shared file shipped with the package.
