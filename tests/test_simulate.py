@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from rti_mpc import load_scenario, metrics
+from rti_mpc import Controller, load_scenario, metrics
 from rti_mpc.geometry import pack_obstacles
 from rti_mpc.model import euler_step, rotation
 from rti_mpc.simulate import Disturbances, SimResult, simulate
@@ -159,11 +159,15 @@ def test_clearance_equals_recomputation(run) -> None:
         np.testing.assert_allclose(result.clearance[k], by_hand, rtol=0, atol=1e-12)
 
 
-def test_plans_start_at_the_measured_state(run) -> None:
-    # Replanner.step documents "eta_plan, row 0 equal to eta" (the measured state).
-    _, result = run
-    gap = np.abs(result.plans[:, 0] - result.measurements).max()
-    assert gap <= 1e-9, f"plan row 0 differs from the measured state by up to {gap:.3g}"
+def test_recorded_plans_and_inputs_are_those_of_each_step(run) -> None:
+    # Replay the recorded measurements through a fresh controller: step k must give the
+    # plan and input recorded at row k (not the next step's, not a buffer seen later).
+    scenario, result = run
+    controller = Controller.from_scenario(scenario)
+    for k in range(result.steps):
+        nu = controller.step(result.measurements[k], result.time[k])
+        assert np.array_equal(nu, result.inputs[k]), f"input of step {k}"
+        assert np.array_equal(controller.plan, result.plans[k]), f"plan of step {k}"
 
 
 def test_deterministic(scenarios, mpc_runs) -> None:
