@@ -101,7 +101,13 @@ class CircleReference:
         object.__setattr__(self, "goal", _check_goal(owner, self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
-        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
+        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time or times [s].
+        """
         t = np.asarray(t, dtype=float)
         wt = self.omega * t
         out = np.stack(
@@ -163,7 +169,13 @@ class WaypointReference:
         object.__setattr__(self, "goal", _check_goal("WaypointReference", self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
-        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
+        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time or times [s].
+        """
         pts = np.asarray(self.points)
         times = np.asarray(self.times)
         t_arr = np.atleast_1d(np.asarray(t, dtype=float))
@@ -243,7 +255,13 @@ def path_reference_time(reference: Reference, position: Sequence[float], t: floa
 
 @dataclass(frozen=True)
 class PointObstacle:
-    """A point obstacle at ``position`` [m] (inflated by the hull radius)."""
+    """A point obstacle at ``position`` [m] (inflated by the hull radius).
+
+    Parameters
+    ----------
+    position : tuple of 2 float
+        Where it is, [x, y] [m].
+    """
 
     position: tuple[float, float]
 
@@ -257,7 +275,13 @@ class PointObstacle:
 
 @dataclass(frozen=True)
 class SegmentObstacle:
-    """A line obstacle from ``start`` to ``end`` [m]; a zero-length one acts as a point."""
+    """A line obstacle from ``start`` to ``end`` [m]; a zero-length one acts as a point.
+
+    Parameters
+    ----------
+    start, end : tuple of 2 float
+        Its ends, [x, y] [m].
+    """
 
     start: tuple[float, float]
     end: tuple[float, float]
@@ -273,7 +297,15 @@ class SegmentObstacle:
 
 @dataclass(frozen=True)
 class CircleObstacle:
-    """A disc obstacle of ``radius`` [m] > 0 around ``center`` [m]."""
+    """A disc obstacle of ``radius`` [m] > 0 around ``center`` [m].
+
+    Parameters
+    ----------
+    center : tuple of 2 float
+        Its centre, [x, y] [m].
+    radius : float
+        Its own radius [m], > 0 (the hull radius is added when packed).
+    """
 
     center: tuple[float, float]
     radius: float
@@ -334,6 +366,17 @@ class PackedObstacles:
 
 def pack_obstacles(obstacles: Sequence[Obstacle], hull_radius: float = 0.0) -> PackedObstacles:
     """Pack ``obstacles`` for the kernels, inflated by the vehicle's ``hull_radius`` [m].
+
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+        Point, segment and circle obstacles.
+    hull_radius : float
+        The vehicle's radius [m], >= 0, added to every obstacle's own radius.
+
+    Returns
+    -------
+    PackedObstacles
 
     Raises
     ------

@@ -148,7 +148,13 @@ class SimResult:
         return int(self.inputs.shape[0])
 
     def save_npz(self, path: str | os.PathLike) -> None:
-        """Write every field to the compressed ``.npz`` file ``path``."""
+        """Write every field to the compressed ``.npz`` file ``path``.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to write.
+        """
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
         np.savez_compressed(path, **arrays)
 
@@ -167,6 +173,11 @@ class SimResult:
 
         Columns: time, state, input, reference, step time, statuses, fallback and
         the clearance to each obstacle.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to write.
         """
         header = ["t", "x", "y", "psi", "u", "v", "r", "x_ref", "y_ref", "psi_ref",
                   "step_time_s", "replanner_status", "tracker_status", "fallback"]

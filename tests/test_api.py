@@ -1,20 +1,67 @@
 """The public API stays documented: every exported name has a docstring, and every
-parameter of an exported callable (and of its public methods) is named in it."""
+parameter of an exported callable (and of its public methods) has its own line in the
+numpydoc ``Parameters`` section (numpydoc is not a dependency: a small parser here)."""
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
+import re
 
 import pytest
 
 import rti_mpc
 
 PUBLIC = [name for name in rti_mpc.__all__ if name != "__version__"]
+SECTION_RULE = re.compile(r"^-{3,}$")
+# one "name : type" line of a numpydoc section, or several names sharing a description
+PARAMETER_LINE = re.compile(r"^(\*{0,2}[A-Za-z_]\w*(?:\s*,\s*\*{0,2}[A-Za-z_]\w*)*)\s*(?::.*)?$")
+
+
+def numpydoc_section(doc: str, title: str) -> list[str]:
+    """The names a numpydoc section documents (``a, b : float`` gives ``a`` and ``b``)."""
+    lines = doc.splitlines()
+    names: list[str] = []
+    for start in range(len(lines) - 1):
+        if lines[start].strip() != title or not SECTION_RULE.match(lines[start + 1].strip()):
+            continue
+        indent = len(lines[start]) - len(lines[start].lstrip())
+        for k in range(start + 2, len(lines)):
+            line = lines[k]
+            if k + 1 < len(lines) and SECTION_RULE.match(lines[k + 1].strip()) and line.strip():
+                break  # the next section's title
+            if not line.strip() or len(line) - len(line.lstrip()) > indent:
+                continue  # a description line
+            match = PARAMETER_LINE.match(line.strip())
+            if match:
+                names += [n.strip().lstrip("*") for n in match.group(1).split(",")]
+    return names
+
+
+def test_the_parser_reads_numpydoc_parameter_lines():
+    doc = inspect.cleandoc("""Summary.
+
+    Parameters
+    ----------
+    a, b : float
+        Two numbers [m]; the line ``c : int`` here is a description.
+    c : int, optional
+    d
+        No type.
+    *args, **kwargs
+        Passed on.
+
+    Returns
+    -------
+    e : float
+    """)
+    assert numpydoc_section(doc, "Parameters") == ["a", "b", "c", "d", "args", "kwargs"]
+    assert numpydoc_section(doc, "Returns") == ["e"]
+    assert numpydoc_section("Summary only.", "Parameters") == []
 
 
 def _documented_parameters(obj) -> list[tuple[str, str]]:
-    """(callable name, parameter) pairs whose parameter its docstring never names."""
+    """(callable name, parameter) pairs its numpydoc Parameters section does not name."""
     missing = []
     targets = [(obj.__name__, obj)]
     if inspect.isclass(obj):
@@ -24,17 +71,20 @@ def _documented_parameters(obj) -> list[tuple[str, str]]:
         ]
     for label, target in targets:
         doc = inspect.getdoc(target) or ""
+        sections = ["Parameters"]
         if inspect.isclass(target):
             if dataclasses.is_dataclass(target):
                 params = [f.name for f in dataclasses.fields(target) if not f.name.startswith("_")]
+                sections.append("Attributes")  # a record's fields may be documented as attributes
             elif "__init__" in vars(target):
                 params = list(inspect.signature(target.__init__).parameters)[1:]
             else:  # an inherited constructor (exceptions, enums) is documented upstream
                 params = []
-            doc = doc + (inspect.getdoc(target.__init__) or "")
+            doc = doc + "\n\n" + (inspect.getdoc(target.__init__) or "")
         else:
             params = [p for p in inspect.signature(target).parameters if p not in ("self", "cls")]
-        missing += [(label, p) for p in params if p not in doc]
+        documented = {name for section in sections for name in numpydoc_section(doc, section)}
+        missing += [(label, p) for p in params if p not in documented]
     return missing
 
 
@@ -44,9 +94,26 @@ def test_exported_name_has_a_docstring(name):
     assert inspect.getdoc(obj), f"rti_mpc.{name} has no docstring"
 
 
-@pytest.mark.parametrize("name", [n for n in PUBLIC if callable(getattr(rti_mpc, n))])
+# Undocumented today, in the modules the solver-core rewrite owns (controller.py,
+# replanner.py, rti.py): listed so the test still fails on anything new, and checked to
+# be still missing, so the list shrinks as they are documented.
+PENDING = {
+    ("Controller.set_obstacle_active", "index"), ("Controller.set_obstacle_active", "active"),
+    ("Replanner.set_obstacle_active", "index"), ("Replanner.set_obstacle_active", "active"),
+    ("RtiCore.qp_matrices", "cost"), ("RtiCore.qp_matrices", "x0"),
+    ("RtiCore.qp_matrices", "nu_prev"),
+}
+CALLABLE = [n for n in PUBLIC if callable(getattr(rti_mpc, n))]
+
+
+@pytest.mark.parametrize("name", CALLABLE)
 def test_every_parameter_is_documented(name):
-    assert _documented_parameters(getattr(rti_mpc, name)) == []
+    assert set(_documented_parameters(getattr(rti_mpc, name))) - PENDING == set()
+
+
+def test_the_pending_list_holds_only_what_is_still_undocumented():
+    missing = {pair for name in CALLABLE for pair in _documented_parameters(getattr(rti_mpc, name))}
+    assert PENDING <= missing, f"documented now, drop from PENDING: {sorted(PENDING - missing)}"
 
 
 def test_all_lists_only_what_exists_and_version_is_set():
