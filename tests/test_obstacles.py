@@ -3,8 +3,9 @@
 Every kernel of ``rti_mpc._kernels`` that the re-planner uses for geometry is
 checked against an independent computation: nearest points and clearances
 against dense sampling of each obstacle (refined to ~1e-12 around the best
-sample), the potential against finite differences, and the reference kernels
-against the plain-numpy classes of ``rti_mpc.geometry``.
+sample), the potential against finite differences, the reference kernels against the
+plain-numpy classes of ``rti_mpc.geometry``, and the clearance half-planes
+(with the tilt of their normals) against the documented rule written here by angles.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from rti_mpc import _kernels as K
 from rti_mpc.geometry import (
@@ -514,3 +517,110 @@ def test_path_reference_time_on_a_circle_takes_the_lap_nearest_t():
 def test_path_reference_time_needs_a_goal():
     with pytest.raises(ValueError, match="goal"):
         path_reference_time(CircleReference(radius=1.0, omega=1.0), (0.0, 0.0), 0.0)
+
+
+# ---------------------------------------------------------------------------
+# clearance half-planes and the tilt of their normals
+# ---------------------------------------------------------------------------
+
+SAFE = 1e-7  # keep generated cases this far from a decision's threshold
+
+
+def _expected_halfspace(p, travel, a, b, radius, margin, sin_tilt):
+    """The documented rule in plain numpy, by angles: normal, rhs, and whether it was tilted.
+
+    The normal points from the obstacle's nearest core point to the stage position. When
+    it lies within asin(sin_tilt) of the reverse travel direction and the nearest point is
+    a point or a segment's end, it is turned to exactly that angle from the reverse travel
+    direction, on the side it already leans to (left of travel when exactly centred).
+    """
+    p, a, b = (np.asarray(v, dtype=float) for v in (p, a, b))
+    d = b - a
+    s = 0.0 if d @ d == 0 else float(np.clip((p - a) @ d / (d @ d), 0.0, 1.0))
+    nearest = a + s * d
+    normal = (p - nearest) / np.linalg.norm(p - nearest)
+    t = np.asarray(travel, dtype=float) / np.linalg.norm(travel)
+    back = -t
+    # signed angle from the reverse travel direction to the normal, positive to the left of travel
+    left = np.array([-t[1], t[0]])
+    angle = math.atan2(normal @ left, normal @ back)
+    limit = math.asin(sin_tilt)
+    at_end = s in (0.0, 1.0)
+    tilted = sin_tilt > 0 and at_end and abs(angle) < limit
+    if tilted:
+        turned = limit if angle >= 0 else -limit
+        normal = math.cos(turned) * back + math.sin(turned) * left
+    return normal, radius + margin + normal @ nearest, (s, angle, limit, at_end)
+
+
+coordinate = st.floats(-20.0, 20.0)
+
+
+@st.composite
+def _stage_and_obstacle(draw):
+    p = np.array([draw(coordinate), draw(coordinate)])
+    heading = draw(st.floats(-math.pi, math.pi))
+    travel = np.array([math.cos(heading), math.sin(heading)]) * draw(st.floats(0.01, 2.0))
+    # the obstacle's nearest point ahead (often within the tilt cone), beside or behind
+    bearing = heading + draw(st.one_of(st.floats(-0.6, 0.6), st.floats(-math.pi, math.pi)))
+    distance = draw(st.floats(0.05, 5.0))
+    core = p + distance * np.array([math.cos(bearing), math.sin(bearing)])
+    kind = draw(st.sampled_from(["point", "end", "segment"]))
+    if kind == "point":
+        a = b = core
+    else:
+        direction = draw(st.floats(-math.pi, math.pi))
+        length = draw(st.floats(0.1, 4.0))
+        e = np.array([math.cos(direction), math.sin(direction)])
+        a, b = (core, core + length * e) if kind == "end" else (core - length * e, core + length * e)
+    return p, travel, a, b, draw(st.floats(0.0, 1.0)), draw(st.booleans())
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_stage_and_obstacle(), min_size=1, max_size=4), st.floats(0.0, 0.5),
+       st.floats(0.0, 0.9), st.data())
+def test_clearance_normals_follow_the_documented_tilt_rule(cases, margin, sin_tilt, data):
+    n_obs = len(cases)
+    # one stage per case, each stage seeing every obstacle; the reference gives the travel
+    stages = len(cases)
+    x_lin = np.zeros((stages + 1, 3))
+    ref = np.zeros((stages + 1, 3))
+    for k, (p, travel, *_ignored) in enumerate(cases, start=1):
+        x_lin[k, :2] = p
+        ref[k, :2] = ref[k - 1, :2] + travel
+    obs_a = np.array([c[2] for c in cases])
+    obs_b = np.array([c[3] for c in cases])
+    radius = np.array([c[4] for c in cases])
+    active = np.array([c[5] for c in cases])
+    normals = np.full((stages, n_obs, 2), np.nan)
+    rhs = np.full((stages, n_obs), np.nan)
+    K.clearance_halfspaces(x_lin, ref, obs_a, obs_b, radius, active, margin, sin_tilt, normals, rhs)
+    for k in range(1, stages + 1):
+        travel = ref[k, :2] - ref[k - 1, :2]
+        for o in range(n_obs):
+            if not active[o]:
+                assert np.array_equal(normals[k - 1, o], [0.0, 0.0]) and rhs[k - 1, o] == -K.OSQP_INF
+                continue
+            normal, bound, (s, angle, limit, at_end) = _expected_halfspace(
+                x_lin[k, :2], travel, obs_a[o], obs_b[o], radius[o], margin, sin_tilt)
+            # cases on a threshold could go either way in rounding: keep clear of them
+            assume(abs(abs(angle) - limit) > SAFE and (at_end or SAFE < s < 1 - SAFE))
+            # exactly centred (the left rule) is a rounding matter here: the test below pins it
+            assume(abs(angle) > SAFE and abs(abs(angle) - math.pi) > SAFE)
+            assume(np.linalg.norm(x_lin[k, :2] - (obs_a[o] + s * (obs_b[o] - obs_a[o]))) > 1e-6)
+            np.testing.assert_allclose(normals[k - 1, o], normal, rtol=0, atol=1e-12,
+                                       err_msg=f"stage {k}, obstacle {o}: s {s}, angle {angle}, "
+                                               f"p {x_lin[k, :2]}, travel {travel}")
+            np.testing.assert_allclose(rhs[k - 1, o], bound, rtol=0, atol=1e-12 * (1 + abs(bound)))
+
+
+def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
+    # travelling +x with a point obstacle exactly ahead: the normal (pointing back, -x) is
+    # turned to asin(0.5) = 30 degrees toward the left of travel (+y)
+    x_lin = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    ref = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
+    K.clearance_halfspaces(x_lin, ref, np.array([[3.0, 0.0]]), np.array([[3.0, 0.0]]),
+                           np.array([0.5]), np.array([True]), 0.1, 0.5, normals, rhs)
+    np.testing.assert_allclose(normals[0, 0], [-math.sqrt(3) / 2, 0.5], atol=1e-15)
+    np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
