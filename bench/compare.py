@@ -2,6 +2,7 @@
 
 import sys
 
-from rti_mpc.bench.compare import main
+# the script's folder is on sys.path, so the development package beside it imports
+from rti_bench.compare import main
 
 sys.exit(main())

@@ -2,6 +2,7 @@
 
 import sys
 
-from rti_mpc.bench.step_time import main
+# the script's folder is on sys.path, so the development package beside it imports
+from rti_bench.step_time import main
 
 sys.exit(main())

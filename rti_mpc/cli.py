@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 import sys
@@ -85,8 +86,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Time Controller.step and each layer (python bench/step_time.py), then "
                     "run the peers on the same problem in one process (python "
                     "bench/compare.py): SciPy SLSQP, CasADi IPOPT and sqpmethod/qrqp, cvxpy. "
-                    "Peers not installed are skipped; pip install \"rti_mpc[bench]\" installs "
-                    "them. Writes JSON, markdown and a scaling plot into the output directory.",
+                    "Runs from a source checkout (the benchmark code is not installed) and needs "
+                    "the bench extra (pip install -e \".[bench]\"), or --no-peers. Writes JSON, "
+                    "markdown and a scaling plot into the output directory.",
     )
     bench.add_argument("--steps", type=int, default=None,
                        help="closed-loop steps per run (default: 600 for timing, the "
@@ -169,11 +171,31 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+_BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
+"""Where the development-only benchmark package ``rti_bench`` sits in a source checkout."""
+_BENCH_EXTRA = ("casadi", "cvxpy")
+"""The peers' packages (the ``bench`` extra)."""
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 1:
         return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
-    from .bench import compare, step_time
+    # The benchmark is not installed with rti_mpc: it runs from a source checkout only.
+    if not (_BENCH_DIR / "rti_bench" / "__init__.py").is_file():
+        return _fail(f"the benchmark code is not installed with rti_mpc: run rti-mpc bench from a "
+                     f"source checkout (looked for {_BENCH_DIR / 'rti_bench'})")
+    missing = [name for name in _BENCH_EXTRA if importlib.util.find_spec(name) is None]
+    if missing and not args.no_peers:
+        return _fail(f"the bench extra is missing ({', '.join(missing)}): "
+                     f"pip install -e \".[bench]\" from the checkout, or pass --no-peers")
+    if str(_BENCH_DIR) not in sys.path:
+        sys.path.insert(0, str(_BENCH_DIR))
+    from rti_bench import compare, step_time
 
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return _fail(f"--out: cannot create {args.out}: {error.strerror}")
     steps = [] if args.steps is None else ["--steps", str(args.steps)]
     code = step_time.main([*steps, "--json", str(args.out / "step_time.json")])
     if code or args.no_peers:

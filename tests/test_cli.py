@@ -318,3 +318,40 @@ def test_a_scenario_name_is_made_safe_for_file_names(tmp_path, name, stem) -> No
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [f"{stem}_mpc.npz", f"{stem}_mpc.csv", "summary.json"])
     assert not (tmp_path / "up_mpc.npz").exists()
+
+
+# --------------------------------------------------------------------------- bench
+
+
+def test_bench_without_the_bench_code_fails_in_one_line(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(cli, "_BENCH_DIR", tmp_path / "no-checkout")
+    assert cli.main(["bench", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the benchmark code is not installed") and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_bench_without_the_bench_extra_fails_in_one_line(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(cli, "_BENCH_EXTRA", ("casadi", "no_such_peer_package_xyz"))
+    assert cli.main(["bench", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the bench extra is missing") and len(err.splitlines()) == 1
+    assert "no_such_peer_package_xyz" in err and "--no-peers" in err
+
+
+def test_bench_writes_into_a_new_folder(tmp_path, monkeypatch) -> None:
+    # The timing itself takes minutes: stub the measurements, keep the order of writes.
+    from rti_bench import step_time
+
+    for name in ("bench_tracker", "bench_obstacles", "bench_horizon", "bench_memory"):
+        monkeypatch.setattr(step_time, name, lambda steps: {})
+    monkeypatch.setattr(step_time, "run_controller", lambda *a, **k: {})
+    monkeypatch.setattr(step_time, "bench_jit", lambda: {})
+    monkeypatch.setattr(step_time, "markdown", lambda results: "")
+    # the plot is written beside the JSON, like savefig: it needs the folder to exist
+    monkeypatch.setattr(step_time, "plot_scaling", lambda results, path: path.write_bytes(b"png"))
+    out = tmp_path / "new" / "folder"
+    assert cli.main(["bench", "--no-peers", "--steps", "1", "--out", str(out)]) == 0
+    assert (out / "scaling.png").read_bytes() == b"png"
+    assert json.loads((out / "step_time.json").read_text())["controller"] == {
+        name: {} for name in rti_mpc.list_builtin_scenarios()}

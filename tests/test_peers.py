@@ -1,4 +1,4 @@
-"""The benchmark's peer controllers (bench/peers.py) solve rti_mpc's problem and run.
+"""The benchmark's peer controllers (bench/rti_bench/peers.py) solve rti_mpc's problem and run.
 
 Fast: a 40-step polyline run per available peer, and single-problem checks that
 the peers' NLPs are one and the same problem (SLSQP against IPOPT, the CasADi
@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 import pytest
+from rti_bench import peers
 
 import rti_mpc
-from rti_mpc.bench import peers
 from rti_mpc.model import euler_step
 
 STEPS = 40

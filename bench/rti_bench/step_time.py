@@ -296,8 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     results["obstacles"] = bench_obstacles(args.steps)
     results["horizon"] = bench_horizon(args.steps)
     results["memory"] = bench_memory(args.steps)
-    plot_scaling(results, args.json.with_name("scaling.png"))
+    # the folder first: the plot is written beside the JSON
     args.json.parent.mkdir(parents=True, exist_ok=True)
+    plot_scaling(results, args.json.with_name("scaling.png"))
     args.json.write_text(json.dumps(results, indent=2))
     print(markdown(results))
     return 0
