@@ -360,21 +360,29 @@ def plot_step_times(results: SimResult | Sequence[SimResult]) -> "Figure":
     -------
     matplotlib.figure.Figure
         One axes, log time scale [ms]: every run's whole step, for MPC runs also
-        the re-planner and tracker parts, and the sample time ``dt``.
+        the re-planner and tracker parts, and the sample time ``dt``. The first
+        step is left out of the curves: it includes the numba JIT compilation (or
+        loading its cache), seconds that say nothing about the deadline of later
+        steps; the legend says so and gives its time.
     """
     items = _as_list(results)
     fig = _figure(figsize=(9.0, 4.5))
     ax = fig.add_subplot()
     for i, result in enumerate(items):
-        t = result.time[: result.steps]
+        # from the second step on: the first one pays the JIT (see the docstring)
+        t = result.time[1: result.steps]
         color = _color(result, i)
-        ax.plot(t, 1e3 * result.step_time, color=color, linewidth=1.2,
+        ax.plot(t, 1e3 * result.step_time[1:], color=color, linewidth=1.2,
                 label=f"{_label(result)} step")
         if result.controller == "mpc":
-            ax.plot(t, 1e3 * result.replanner_time, color=color, linewidth=0.8,
+            ax.plot(t, 1e3 * result.replanner_time[1:], color=color, linewidth=0.8,
                     linestyle="--", alpha=0.8, label=f"{_label(result)} re-planner")
-            ax.plot(t, 1e3 * result.tracker_time, color=color, linewidth=0.8,
+            ax.plot(t, 1e3 * result.tracker_time[1:], color=color, linewidth=0.8,
                     linestyle=":", alpha=0.8, label=f"{_label(result)} tracker")
+        if result.steps:
+            ax.plot([], [], linestyle="none",  # a legend entry only
+                    label=f"{_label(result)} first step left out (JIT compile included): "
+                          f"{1e3 * result.step_time[0]:.1f} ms")
     ax.axhline(1e3 * items[0].dt, color="tab:red", linewidth=1.2,
                label=f"sample time dt = {1e3 * items[0].dt:g} ms")
     ax.set_yscale("log")

@@ -177,6 +177,19 @@ def test_step_times_log_scale_and_sample_time(results) -> None:
     assert {"MPC step", "MPC re-planner", "MPC tracker", "backstepping step"} <= labels
 
 
+def test_step_times_leave_out_the_first_step_and_say_so(results) -> None:
+    # a first step that paid a 4 s JIT compile must not be drawn as a missed deadline
+    slow_start = [dataclasses.replace(r, step_time=np.r_[4.0, r.step_time[1:]]) for r in results]
+    fig = plotting.plot_step_times(slow_start)
+    ax = fig.axes[0]
+    for line in ax.get_lines():
+        if line.get_label().endswith(" step"):
+            assert line.get_xdata()[0] == results[0].time[1]
+            assert max(line.get_ydata()) < 4000.0
+    legend = " ".join(_legend_texts(fig))
+    assert legend.count("first step left out (JIT compile included): 4000.0 ms") == 2
+
+
 def test_single_result_accepted(results) -> None:
     fig = plotting.plot_tracking(results[1])
     assert "backstepping" in " ".join(_legend_texts(fig))
