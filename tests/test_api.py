@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
+import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -120,3 +122,10 @@ def test_all_lists_only_what_exists_and_version_is_set():
     for name in rti_mpc.__all__:
         assert hasattr(rti_mpc, name), name
     assert rti_mpc.__version__ == "0.1.0"
+
+
+def test_readme_names_the_python_the_package_requires():
+    root = Path(__file__).resolve().parents[1]
+    required = tomllib.loads((root / "pyproject.toml").read_text())["project"]["requires-python"]
+    assert required == ">=3.11"
+    assert "Python >= 3.11" in (root / "README.md").read_text()
