@@ -14,7 +14,7 @@ from typing import Sequence, TextIO
 from . import __version__, list_builtin_scenarios, load_scenario, metrics
 from .errors import ScenarioError
 from .scenario import scenario_listing
-from .simulate import SimResult, simulate
+from .simulate import SimResult, obstacles_containing_start, simulate
 
 __all__ = ["main"]
 
@@ -144,6 +144,11 @@ def _run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         return _fail(f"--out: cannot create {out}: {error.strerror}")
+    for index, clearance in obstacles_containing_start(scenario):
+        # the controller still runs (it steers out), but the user should know the file is odd
+        print(f"warning: {scenario.source}: the initial state is inside obstacles[{index}] "
+              f"(inflated by the vehicle radius {scenario.vehicle_radius:g} m): clearance "
+              f"{clearance:.3f} m", file=sys.stderr)
     controllers = ("mpc", "backstepping") if args.controller == "both" else (args.controller,)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     results: list[SimResult] = []
@@ -205,7 +210,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 success, 2 bad input)."""
+    """Run the CLI; returns the exit code (0 success, 2 bad input or no command)."""
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command == "run":
@@ -222,8 +227,9 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(str(error))
         print(scenario_listing(scenario), end="")
         return 0
-    parser.print_help()
-    return 0
+    # no command: say what there is, and fail like any other usage error
+    parser.print_help(sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

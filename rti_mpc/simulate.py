@@ -17,7 +17,7 @@ from .model import eta_dot, euler_step
 from .scenario import Scenario
 from .validation import count, integer, is_finite, is_real, real_items
 
-__all__ = ["Disturbances", "SimResult", "simulate"]
+__all__ = ["Disturbances", "SimResult", "simulate", "obstacles_containing_start"]
 
 
 def _numbers(name: str, value: object, count: int, non_negative: bool) -> tuple[float, ...]:
@@ -209,6 +209,29 @@ def _rk4(eta: np.ndarray, nu: np.ndarray, dt: float, substeps: int,
         k4 = f(x + h * k3)
         x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
+
+
+def obstacles_containing_start(scenario: Scenario) -> tuple[tuple[int, float], ...]:
+    """The obstacles whose inflated shape holds the scenario's initial state.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run to check.
+
+    Returns
+    -------
+    tuple of (int, float)
+        ``(index, clearance)`` per such obstacle: its index in ``scenario.obstacles``
+        and the (negative) clearance [m] of the initial position to it, inflated by
+        the vehicle radius. Empty when the start is clear (a start on the boundary,
+        clearance 0, is clear).
+    """
+    packed = pack_obstacles(scenario.obstacles, scenario.vehicle_radius)
+    if not packed.count:
+        return ()
+    clearance = packed.nearest(scenario.initial_state)[1]
+    return tuple((i, float(c)) for i, c in enumerate(clearance) if c < 0)
 
 
 def simulate(

@@ -355,3 +355,38 @@ def test_bench_writes_into_a_new_folder(tmp_path, monkeypatch) -> None:
     assert (out / "scaling.png").read_bytes() == b"png"
     assert json.loads((out / "step_time.json").read_text())["controller"] == {
         name: {} for name in rti_mpc.list_builtin_scenarios()}
+
+
+# --------------------------------------------------------------------------- small fixes
+
+
+def test_no_command_prints_the_help_and_exits_2() -> None:
+    code, out, err = _main([])
+    assert code == 2 and out == ""
+    assert err.startswith("usage: rti-mpc") and all(c in err for c in ("run", "check", "bench"))
+
+
+def test_no_command_as_a_process_exits_2() -> None:
+    done = subprocess.run([sys.executable, "-m", "rti_mpc"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "usage: rti-mpc" in done.stderr
+
+
+def test_run_warns_when_the_start_is_inside_an_obstacle(tmp_path) -> None:
+    text = (Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text()
+    path = tmp_path / "inside.toml"
+    # 0.1 m from the point obstacle at (5, 2), inflated by the hull radius 0.2 m
+    path.write_text(text.replace("initial_state = [1.0, 1.0,", "initial_state = [5.1, 2.0,"))
+    code, out, err = _main(["run", str(path), "--steps", "3", "--no-plots", "--controller", "mpc",
+                            "--out", str(tmp_path / "out")])
+    assert code == 0
+    warnings = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1, err
+    assert "obstacles[0]" in warnings[0] and "clearance -0.100 m" in warnings[0]
+    assert str(path) in warnings[0]
+
+
+def test_run_of_a_clear_start_prints_no_warning(tmp_path) -> None:
+    code, _, err = _main(["run", "polyline", "--steps", "3", "--no-plots", "--controller", "mpc",
+                          "--out", str(tmp_path)])
+    assert code == 0 and "warning" not in err

@@ -17,7 +17,7 @@ import pytest
 from rti_mpc import Controller, load_scenario, metrics
 from rti_mpc.geometry import pack_obstacles
 from rti_mpc.model import euler_step, rotation
-from rti_mpc.simulate import Disturbances, SimResult, simulate
+from rti_mpc.simulate import Disturbances, SimResult, obstacles_containing_start, simulate
 
 BUILTINS = ("circle", "polyline")
 BOUND_TOL = 1e-9          # |nu| <= bound * (1 + BOUND_TOL)
@@ -423,3 +423,20 @@ def test_late_obstacle_times_must_match_the_obstacles(scenarios) -> None:
 def test_invalid_disturbances_name_the_field(field_name, value) -> None:
     with pytest.raises(ValueError, match=f"Disturbances.{field_name}"):
         Disturbances(**{field_name: value})
+
+
+@pytest.mark.parametrize("start, inside", [
+    ((5.1, 2.0), [(0, 0.1 - 0.2)]),     # 0.1 m from the point obstacle, hull radius 0.2 m
+    ((5.2, 2.0), []),                   # on the inflated boundary: clear
+    ((1.0, 1.0), []),                   # the scenario's own start
+    ((9.0, 4.0), [(1, -0.2)]),          # on the segment itself
+])
+def test_obstacles_containing_start(scenarios, start, inside) -> None:
+    scenario = dataclasses.replace(scenarios["polyline"], initial_state=(*start, 0.0))
+    found = obstacles_containing_start(scenario)
+    assert [i for i, _ in found] == [i for i, _ in inside]
+    packed = pack_obstacles(scenario.obstacles, scenario.vehicle_radius)
+    for (i, clearance), (_, expected) in zip(found, inside):
+        by_hand = _clearance_by_hand(np.array(start), packed.a[i], packed.b[i], packed.radius[i])
+        assert clearance == pytest.approx(by_hand, abs=1e-12)
+        assert clearance == pytest.approx(expected, abs=1e-12)
