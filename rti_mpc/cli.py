@@ -13,7 +13,7 @@ from typing import Sequence, TextIO
 
 from . import __version__, list_builtin_scenarios, load_scenario, metrics
 from .errors import ScenarioError
-from .scenario import scenario_listing
+from .scenario import MAX_STEPS, scenario_listing
 from .simulate import SimResult, obstacles_containing_start, simulate
 
 __all__ = ["main"]
@@ -127,8 +127,9 @@ def _table(rows: Sequence[dict]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.steps is not None and args.steps < 1:
-        return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
+    if args.steps is not None and not 1 <= args.steps <= MAX_STEPS:
+        # the file's cap, for the same reason: refuse before the run allocates its record
+        return _fail(f"--steps: expected an integer in [1, {MAX_STEPS}], got {args.steps}")
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as error:

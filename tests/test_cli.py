@@ -195,7 +195,7 @@ def test_unknown_builtin_name(capsys) -> None:
     assert err.startswith("error: ") and "circle" in err and "polyline" in err
 
 
-@pytest.mark.parametrize("steps", ["0", "-4"])
+@pytest.mark.parametrize("steps", ["0", "-4", "100000000"])
 def test_bad_steps(tmp_path, capsys, steps) -> None:
     code = cli.main(["run", "circle", "--out", str(tmp_path / "out"), "--steps", steps])
     captured = capsys.readouterr()

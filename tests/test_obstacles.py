@@ -538,8 +538,10 @@ def _expected_halfspace(p, travel, a, b, radius, margin, sin_tilt):
     d = b - a
     s = 0.0 if d @ d == 0 else float(np.clip((p - a) @ d / (d @ d), 0.0, 1.0))
     nearest = a + s * d
-    normal = (p - nearest) / np.linalg.norm(p - nearest)
     t = np.asarray(travel, dtype=float) / np.linalg.norm(travel)
+    dist = np.linalg.norm(p - nearest)
+    # on the core itself the normal is undefined (the test leaves such cases out)
+    normal = (p - nearest) / dist if dist > 0 else -t
     back = -t
     # signed angle from the reverse travel direction to the normal, positive to the left of travel
     left = np.array([-t[1], t[0]])
