@@ -274,7 +274,8 @@ PAPER_PROFILE: dict[str, Any] = {
     # eqs. 6 and 12 weigh the inputs only, not their increments
     "replanner.R_delta": (0.0, 0.0, 0.0),
     "tracker.R_delta": (0.0, 0.0, 0.0),
-    # the paper solves each layer with full SQP (section 3): iterate to convergence
+    # the paper solves each layer "by the SQP optimisation method" (section 3.2, after eq. 9):
+    # iterate to convergence
     "solver.sqp_iterations": 20,
     "solver.first_step_iterations": 20,
     "solver.eps_abs": 1e-6,
