@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 import shlex
@@ -13,7 +14,8 @@ from typing import Sequence, TextIO
 
 from . import __version__, list_builtin_scenarios, load_scenario, metrics
 from .errors import ScenarioError
-from .simulate import SimResult, simulate
+from .scenario import MAX_STEPS, scenario_listing
+from .simulate import SimResult, obstacles_containing_start, simulate
 
 __all__ = ["main"]
 
@@ -85,8 +87,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Time Controller.step and each layer (python bench/step_time.py), then "
                     "run the peers on the same problem in one process (python "
                     "bench/compare.py): SciPy SLSQP, CasADi IPOPT and sqpmethod/qrqp, cvxpy. "
-                    "Peers not installed are skipped; pip install \"rti_mpc[bench]\" installs "
-                    "them. Writes JSON, markdown and a scaling plot into the output directory.",
+                    "Runs from a source checkout (the benchmark code is not installed) and needs "
+                    "the bench extra (pip install -e \".[bench]\"), or --no-peers. Writes JSON, "
+                    "markdown and a scaling plot into the output directory.",
     )
     bench.add_argument("--steps", type=int, default=None,
                        help="closed-loop steps per run (default: 600 for timing, the "
@@ -95,7 +98,10 @@ def _parser() -> argparse.ArgumentParser:
                        help="output directory (default: ./bench/results)")
     bench.add_argument("--no-peers", action="store_true", help="time rti_mpc only")
     commands.add_parser("list", help="list the built-in scenarios")
-    check = commands.add_parser("check", help="load a scenario and say what it holds")
+    check = commands.add_parser("check", help="load a scenario and print the effective value of every key",
+                                description="Load SCENARIO, refuse it as `run` would, and print every key "
+                                            "of the scenario format with the value a run uses: the ones "
+                                            "the file wrote and the defaults of those it left out.")
     check.add_argument("scenario", help=f"a built-in scenario ({names}) or a path to a TOML file")
     _sweep_parser(commands)
     return parser
@@ -123,8 +129,9 @@ def _table(rows: Sequence[dict]) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.steps is not None and args.steps < 1:
-        return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
+    if args.steps is not None and not 1 <= args.steps <= MAX_STEPS:
+        # the file's cap, for the same reason: refuse before the run allocates its record
+        return _fail(f"--steps: expected an integer in [1, {MAX_STEPS}], got {args.steps}")
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as error:
@@ -140,6 +147,11 @@ def _run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         return _fail(f"--out: cannot create {out}: {error.strerror}")
+    for index, clearance in obstacles_containing_start(scenario):
+        # the controller still runs (it steers out), but the user should know the file is odd
+        print(f"warning: {scenario.source}: the initial state is inside obstacles[{index}] "
+              f"(inflated by the vehicle radius {scenario.vehicle_radius:g} m): clearance "
+              f"{clearance:.3f} m", file=sys.stderr)
     controllers = ("mpc", "backstepping") if args.controller == "both" else (args.controller,)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     results: list[SimResult] = []
@@ -167,11 +179,31 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+_BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
+"""Where the development-only benchmark package ``rti_bench`` sits in a source checkout."""
+_BENCH_EXTRA = ("casadi", "cvxpy")
+"""The peers' packages (the ``bench`` extra)."""
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.steps is not None and args.steps < 1:
         return _fail(f"--steps: expected an integer >= 1, got {args.steps}")
-    from .bench import compare, step_time
+    # The benchmark is not installed with rti_mpc: it runs from a source checkout only.
+    if not (_BENCH_DIR / "rti_bench" / "__init__.py").is_file():
+        return _fail(f"the benchmark code is not installed with rti_mpc: run rti-mpc bench from a "
+                     f"source checkout (looked for {_BENCH_DIR / 'rti_bench'})")
+    missing = [name for name in _BENCH_EXTRA if importlib.util.find_spec(name) is None]
+    if missing and not args.no_peers:
+        return _fail(f"the bench extra is missing ({', '.join(missing)}): "
+                     f"pip install -e \".[bench]\" from the checkout, or pass --no-peers")
+    if str(_BENCH_DIR) not in sys.path:
+        sys.path.insert(0, str(_BENCH_DIR))
+    from rti_bench import compare, step_time
 
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return _fail(f"--out: cannot create {args.out}: {error.strerror}")
     steps = [] if args.steps is None else ["--steps", str(args.steps)]
     code = step_time.main([*steps, "--json", str(args.out / "step_time.json")])
     if code or args.no_peers:
@@ -250,7 +282,7 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 success, 2 bad input)."""
+    """Run the CLI; returns the exit code (0 success, 2 bad input or no command)."""
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command == "run":
@@ -267,12 +299,11 @@ def main(argv: list[str] | None = None) -> int:
             scenario = load_scenario(args.scenario)
         except ScenarioError as error:
             return _fail(str(error))
-        print(f"{scenario.name}: {scenario.steps} steps of {scenario.dt} s, "
-              f"{len(scenario.obstacles)} obstacles, re-planner Np={scenario.replanner.horizon}, "
-              f"tracker Np={scenario.tracker.horizon}")
+        print(scenario_listing(scenario), end="")
         return 0
-    parser.print_help()
-    return 0
+    # no command: say what there is, and fail like any other usage error
+    parser.print_help(sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

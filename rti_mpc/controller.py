@@ -165,7 +165,15 @@ class Controller:
         self.info.steps = 0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
-        """Switch obstacle ``index`` on or off (``active``), e.g. when it comes into sensor view."""
+        """Switch an obstacle on or off, e.g. when it comes into sensor view.
+
+        Parameters
+        ----------
+        index : int
+            Index into the constructor's obstacle list.
+        active : bool
+            Whether the obstacle counts from the next step on.
+        """
         self.replanner.set_obstacle_active(index, active)
 
     def step(self, eta: Sequence[float] | np.ndarray, t: float) -> np.ndarray:

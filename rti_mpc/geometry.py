@@ -13,6 +13,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
+from .validation import number_problem, real, real_items
+
 __all__ = [
     "CircleReference",
     "WaypointReference",
@@ -31,25 +33,13 @@ REFERENCE_CIRCLE = 0
 REFERENCE_WAYPOINTS = 1
 
 
-def _real(owner: str, name: str, value: object) -> float:
-    """``value`` as a finite float, refusing bools, strings and non-numbers."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(
-        value, (int, float, np.integer, np.floating)
-    ):
-        raise ValueError(f"{owner}.{name}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ValueError(f"{owner}.{name}: expected a finite number, got {value!r}")
-    return float(value)
-
-
 def _point(owner: str, name: str, value: object) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise ValueError(f"{owner}.{name}: expected [x, y], got {value!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
+    items = real_items(value, 2)
+    if items is None:
+        raise ValueError(f"{owner}.{name}: expected [x, y], got {value!r}")
+    if not all(math.isfinite(v) for v in items):
         raise ValueError(f"{owner}.{name}: expected finite coordinates, got {value!r}")
-    return (x, y)
+    return items  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -100,18 +90,24 @@ class CircleReference:
 
     def __post_init__(self) -> None:
         owner = "CircleReference"
-        object.__setattr__(self, "radius", _real(owner, "radius", self.radius))
+        object.__setattr__(self, "radius", real(f"{owner}.radius", self.radius))
         if self.radius <= 0:
             raise ValueError(f"{owner}.radius: expected a positive number, got {self.radius}")
-        object.__setattr__(self, "omega", _real(owner, "omega", self.omega))
+        object.__setattr__(self, "omega", real(f"{owner}.omega", self.omega))
         if self.omega == 0:
             raise ValueError(f"{owner}.omega: expected a non-zero number, got {self.omega}")
         object.__setattr__(self, "center", _point(owner, "center", self.center))
-        object.__setattr__(self, "psi0", _real(owner, "psi0", self.psi0))
+        object.__setattr__(self, "psi0", real(f"{owner}.psi0", self.psi0))
         object.__setattr__(self, "goal", _check_goal(owner, self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
-        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
+        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time or times [s].
+        """
         t = np.asarray(t, dtype=float)
         wt = self.omega * t
         out = np.stack(
@@ -155,10 +151,9 @@ class WaypointReference:
         pts = tuple(_point("WaypointReference", f"points[{i}]", p) for i, p in enumerate(self.points))
         if len(pts) < 2:
             raise ValueError("WaypointReference.points: expected at least two points")
-        try:
-            times = tuple(float(t) for t in self.times)
-        except (TypeError, ValueError):
-            raise ValueError(f"WaypointReference.times: expected numbers, got {self.times!r}") from None
+        times = real_items(self.times)
+        if times is None:
+            raise ValueError(f"WaypointReference.times: expected numbers, got {self.times!r}")
         if len(times) != len(pts):
             raise ValueError(
                 f"WaypointReference.times: expected {len(pts)} times (one per point), got {len(times)}"
@@ -174,7 +169,13 @@ class WaypointReference:
         object.__setattr__(self, "goal", _check_goal("WaypointReference", self.goal))
 
     def evaluate(self, t: float | np.ndarray) -> np.ndarray:
-        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3)."""
+        """Reference pose [x, y, psi] at time(s) t [s]; shape (3,) or (len(t), 3).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time or times [s].
+        """
         pts = np.asarray(self.points)
         times = np.asarray(self.times)
         t_arr = np.atleast_1d(np.asarray(t, dtype=float))
@@ -202,7 +203,7 @@ def _check_goal(owner: str, goal: object) -> tuple[float, float, float] | None:
         return None
     if not isinstance(goal, (tuple, list, np.ndarray)) or len(goal) != 3:
         raise ValueError(f"{owner}.goal: expected [x, y, psi] of finite numbers, got {goal!r}")
-    x, y, psi = (_real(owner, "goal", v) for v in goal)
+    x, y, psi = (real(f"{owner}.goal", v) for v in goal)
     return (x, y, psi)
 
 
@@ -254,7 +255,13 @@ def path_reference_time(reference: Reference, position: Sequence[float], t: floa
 
 @dataclass(frozen=True)
 class PointObstacle:
-    """A point obstacle at ``position`` [m] (inflated by the hull radius)."""
+    """A point obstacle at ``position`` [m] (inflated by the hull radius).
+
+    Parameters
+    ----------
+    position : tuple of 2 float
+        Where it is, [x, y] [m].
+    """
 
     position: tuple[float, float]
 
@@ -268,7 +275,13 @@ class PointObstacle:
 
 @dataclass(frozen=True)
 class SegmentObstacle:
-    """A line obstacle from ``start`` to ``end`` [m]; a zero-length one acts as a point."""
+    """A line obstacle from ``start`` to ``end`` [m]; a zero-length one acts as a point.
+
+    Parameters
+    ----------
+    start, end : tuple of 2 float
+        Its ends, [x, y] [m].
+    """
 
     start: tuple[float, float]
     end: tuple[float, float]
@@ -284,14 +297,22 @@ class SegmentObstacle:
 
 @dataclass(frozen=True)
 class CircleObstacle:
-    """A disc obstacle of ``radius`` [m] > 0 around ``center`` [m]."""
+    """A disc obstacle of ``radius`` [m] > 0 around ``center`` [m].
+
+    Parameters
+    ----------
+    center : tuple of 2 float
+        Its centre, [x, y] [m].
+    radius : float
+        Its own radius [m], > 0 (the hull radius is added when packed).
+    """
 
     center: tuple[float, float]
     radius: float
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _point("CircleObstacle", "center", self.center))
-        object.__setattr__(self, "radius", _real("CircleObstacle", "radius", self.radius))
+        object.__setattr__(self, "radius", real("CircleObstacle.radius", self.radius))
         if self.radius <= 0:
             raise ValueError(f"CircleObstacle.radius: expected a positive number, got {self.radius}")
 
@@ -346,15 +367,24 @@ class PackedObstacles:
 def pack_obstacles(obstacles: Sequence[Obstacle], hull_radius: float = 0.0) -> PackedObstacles:
     """Pack ``obstacles`` for the kernels, inflated by the vehicle's ``hull_radius`` [m].
 
+    Parameters
+    ----------
+    obstacles : sequence of Obstacle
+        Point, segment and circle obstacles.
+    hull_radius : float
+        The vehicle's radius [m], >= 0, added to every obstacle's own radius.
+
+    Returns
+    -------
+    PackedObstacles
+
     Raises
     ------
     ValueError
         If ``obstacles`` is not a sequence of obstacles or ``hull_radius`` (the
         vehicle radius) is not a non-negative number.
     """
-    if isinstance(hull_radius, (bool, np.bool_)) or not isinstance(
-        hull_radius, (int, float, np.integer, np.floating)
-    ) or not (math.isfinite(hull_radius) and hull_radius >= 0):
+    if number_problem(hull_radius, low=0.0) is not None:
         raise ValueError(f"vehicle_radius: expected a non-negative number, got {hull_radius!r}")
     if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence):
         raise ValueError(f"obstacles: expected a sequence of obstacles, got {obstacles!r}")

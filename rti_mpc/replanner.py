@@ -199,7 +199,15 @@ class Replanner:
         self._plan[:] = 0.0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
-        """Switch obstacle ``index`` (into the constructor's list) on or off (``active``)."""
+        """Switch an obstacle on or off.
+
+        Parameters
+        ----------
+        index : int
+            Index into the constructor's obstacle list.
+        active : bool
+            Whether the obstacle counts from the next step on.
+        """
         count = self.cost.obstacle_active.shape[0]
         if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)) or not (
             0 <= index < count
@@ -259,7 +267,12 @@ class Replanner:
         self._prepare_checked(t, self._u_prev)
 
     def feedback(self, eta: np.ndarray) -> np.ndarray:
-        """The feedback phase: re-plan from the measured state ``eta`` (shape (nx,)).
+        """The feedback phase: re-plan from the measured state.
+
+        Parameters
+        ----------
+        eta : ndarray, shape (nx,)
+            Measured state.
 
         Returns
         -------

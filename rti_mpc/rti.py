@@ -245,10 +245,18 @@ class RtiCore:
     ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray, float]:
         """The sparse QP the next solve would see at the current linearisation point.
 
-        For inspection and tests: linearises ``cost`` and the model at ``x_lin``/``w_lin``
-        as they are now (no shift), pins the initial state to ``x0`` (shape (nx,)),
-        starts the increments from ``u_prev`` (shape (nu,)) and returns copies of the
-        sparse form (whatever the backend).
+        For inspection and tests: linearises the cost and the model at
+        ``x_lin``/``w_lin`` as they are now (no shift) and returns copies of the sparse
+        form (whatever the backend).
+
+        Parameters
+        ----------
+        cost : Cost
+            The layer's cost.
+        x0 : ndarray, shape (nx,)
+            The state the initial-state rows pin.
+        u_prev : ndarray, shape (nu,)
+            The last applied input (increments and rate rows start from it).
 
         Returns
         -------

@@ -15,18 +15,15 @@ from .controller import Controller
 from .geometry import WaypointReference, pack_obstacles
 from .model import eta_dot, euler_step
 from .scenario import Scenario
+from .validation import count, integer, is_finite, is_real, real_items
 
-__all__ = ["Disturbances", "SimResult", "simulate"]
+__all__ = ["Disturbances", "SimResult", "simulate", "obstacles_containing_start"]
 
 
 def _numbers(name: str, value: object, count: int, non_negative: bool) -> tuple[float, ...]:
     word = "finite numbers >= 0" if non_negative else "finite numbers"
-    try:
-        items = tuple(float(v) for v in value)  # type: ignore[attr-defined]
-    except (TypeError, ValueError):
-        raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}") from None
-    if len(items) != count or not all(math.isfinite(v) and (v >= 0 or not non_negative)
-                                      for v in items):
+    items = real_items(value, count)
+    if items is None or not all(math.isfinite(v) and (v >= 0 or not non_negative) for v in items):
         raise ValueError(f"Disturbances.{name}: expected {count} {word}, got {value!r}")
     return items
 
@@ -65,21 +62,18 @@ class Disturbances:
         object.__setattr__(self, "current", _numbers("current", self.current, 2, False))
         if self.plant not in ("euler", "rk4"):
             raise ValueError(f"Disturbances.plant: expected 'euler' or 'rk4', got {self.plant!r}")
-        if (isinstance(self.substeps, bool) or not isinstance(self.substeps, (int, np.integer))
-                or self.substeps < 1):
-            raise ValueError(f"Disturbances.substeps: expected an integer >= 1, got {self.substeps!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-            raise ValueError(f"Disturbances.seed: expected an integer, got {self.seed!r}")
-        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "substeps", count("Disturbances.substeps", self.substeps, 1))
+        object.__setattr__(self, "seed", integer("Disturbances.seed", self.seed))
         if self.obstacle_appear_times is not None:
-            try:
-                times = tuple(None if v is None else float(v) for v in self.obstacle_appear_times)
-            except (TypeError, ValueError):
+            appear = self.obstacle_appear_times
+            if not isinstance(appear, (list, tuple, np.ndarray)) or not all(
+                    v is None or is_real(v) for v in appear):
                 raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 "
-                                 f"or None, got {self.obstacle_appear_times!r}") from None
-            if not all(v is None or (math.isfinite(v) and v >= 0) for v in times):
+                                 f"or None, got {appear!r}")
+            if not all(v is None or (is_finite(v) and v >= 0) for v in appear):
                 raise ValueError("Disturbances.obstacle_appear_times: expected times >= 0 or None")
-            object.__setattr__(self, "obstacle_appear_times", times)
+            object.__setattr__(self, "obstacle_appear_times",
+                               tuple(None if v is None else float(v) for v in appear))
 
 
 @dataclass
@@ -154,7 +148,13 @@ class SimResult:
         return int(self.inputs.shape[0])
 
     def save_npz(self, path: str | os.PathLike) -> None:
-        """Write every field to the compressed ``.npz`` file ``path``."""
+        """Write every field to the compressed ``.npz`` file ``path``.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to write.
+        """
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
         np.savez_compressed(path, **arrays)
 
@@ -173,6 +173,11 @@ class SimResult:
 
         Columns: time, state, input, reference, step time, statuses, fallback and
         the clearance to each obstacle.
+
+        Parameters
+        ----------
+        path : str or os.PathLike
+            The file to write.
         """
         header = ["t", "x", "y", "psi", "u", "v", "r", "x_ref", "y_ref", "psi_ref",
                   "step_time_s", "replanner_status", "tracker_status", "fallback"]
@@ -204,6 +209,29 @@ def _rk4(eta: np.ndarray, nu: np.ndarray, dt: float, substeps: int,
         k4 = f(x + h * k3)
         x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
+
+
+def obstacles_containing_start(scenario: Scenario) -> tuple[tuple[int, float], ...]:
+    """The obstacles whose inflated shape holds the scenario's initial state.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run to check.
+
+    Returns
+    -------
+    tuple of (int, float)
+        ``(index, clearance)`` per such obstacle: its index in ``scenario.obstacles``
+        and the (negative) clearance [m] of the initial position to it, inflated by
+        the vehicle radius. Empty when the start is clear (a start on the boundary,
+        clearance 0, is clear).
+    """
+    packed = pack_obstacles(scenario.obstacles, scenario.vehicle_radius)
+    if not packed.count:
+        return ()
+    clearance = packed.nearest(scenario.initial_state)[1]
+    return tuple((i, float(c)) for i, c in enumerate(clearance) if c < 0)
 
 
 def simulate(

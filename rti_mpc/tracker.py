@@ -187,7 +187,12 @@ class Tracker:
         self._prepare_checked(self._u_prev)
 
     def feedback(self, eta: np.ndarray) -> np.ndarray:
-        """The feedback phase: solve from the measured state ``eta`` (shape (nx,)).
+        """The feedback phase: solve from the measured state.
+
+        Parameters
+        ----------
+        eta : ndarray, shape (nx,)
+            Measured state.
 
         Returns
         -------

@@ -256,15 +256,17 @@ def test_each_backend_reports_its_name():
         assert abs(nu[0] - 1.0) < 0.1
 
 
-@pytest.mark.parametrize("backend", ["osqp", "daqp"])
-@pytest.mark.parametrize("mode", ["time", "path"])
+@pytest.mark.parametrize("mode, backend", [("time", "osqp"), ("time", "daqp"), ("path", "daqp")])
 def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
     scenario = _with_backend(rti_mpc.load_scenario("polyline"), backend)
     scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(scenario.replanner,
                                                                             reference=mode))
-    # OSQP re-scales its data on every update, so a second identical update rounds
-    # differently (measured 8e-8); DAQP keeps no state and repeats itself exactly
-    tolerance = 1e-6 if backend == "osqp" else 0.0
+    # OSQP re-scales its data on every update and keeps adapting rho, so a second
+    # identical update is not a no-op (measured up to 6.4e-5 m/s over 40 steps; a second
+    # shift would move the inputs by tenths); DAQP keeps no state and repeats itself exactly.
+    # In path mode OSQP's difference grows through the reference point (0.025 m/s in 40
+    # steps), so the path case is checked on DAQP, where it must be exact.
+    tolerance = 1e-3 if backend == "osqp" else 0.0
     once, twice = (rti_mpc.Controller.from_scenario(scenario) for _ in range(2))
     x = np.array(scenario.initial_state, dtype=float)
     for n in range(40):

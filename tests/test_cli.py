@@ -9,6 +9,7 @@ import io
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -194,7 +195,7 @@ def test_unknown_builtin_name(capsys) -> None:
     assert err.startswith("error: ") and "circle" in err and "polyline" in err
 
 
-@pytest.mark.parametrize("steps", ["0", "-4"])
+@pytest.mark.parametrize("steps", ["0", "-4", "100000000"])
 def test_bad_steps(tmp_path, capsys, steps) -> None:
     code = cli.main(["run", "circle", "--out", str(tmp_path / "out"), "--steps", steps])
     captured = capsys.readouterr()
@@ -206,7 +207,27 @@ def test_bad_steps(tmp_path, capsys, steps) -> None:
 def test_check(capsys) -> None:
     assert cli.main(["check", "circle"]) == 0
     out = capsys.readouterr().out
-    assert out.strip() == "circle: 300 steps of 0.05 s, 4 obstacles, re-planner Np=9, tracker Np=9"
+    assert out.splitlines()[0] == ("# circle (builtin:circle): 300 steps of 0.05 s, 4 obstacles; "
+                                   "every key with its effective value")
+    # every key with its value: the listing is TOML that loads back as the same scenario
+    listed = tomllib.loads(out)
+    assert rti_mpc.scenario_from_dict(listed, "builtin:circle") == rti_mpc.load_scenario("circle")
+    assert listed["replanner"]["obstacle_range"] == 0.5
+    assert listed["tracker"]["solver"]["backend"] == "osqp"
+    assert "# time_limit not set: no time limit" in out
+
+
+def test_check_lists_the_defaults_a_file_leaves_out(tmp_path, capsys) -> None:
+    text = (Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text()
+    path = tmp_path / "paper.toml"
+    path.write_text('profile = "paper"\n' + text.replace("obstacle_range = 0.5", "")
+                    .replace("zeta = 1.0", ""))
+    assert cli.main(["check", str(path)]) == 0
+    listed = tomllib.loads(capsys.readouterr().out)
+    assert listed["profile"] == "paper"
+    assert listed["replanner"]["obstacle_range"] == float("inf")
+    assert listed["replanner"]["zeta"] == 0.01
+    assert listed["replanner"]["solver"]["sqp_iterations"] == 20
 
 
 # --------------------------------------------------------------------------- help and list
@@ -297,3 +318,75 @@ def test_a_scenario_name_is_made_safe_for_file_names(tmp_path, name, stem) -> No
     assert sorted(p.name for p in out.iterdir()) == sorted(
         [f"{stem}_mpc.npz", f"{stem}_mpc.csv", "summary.json"])
     assert not (tmp_path / "up_mpc.npz").exists()
+
+
+# --------------------------------------------------------------------------- bench
+
+
+def test_bench_without_the_bench_code_fails_in_one_line(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(cli, "_BENCH_DIR", tmp_path / "no-checkout")
+    assert cli.main(["bench", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the benchmark code is not installed") and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_bench_without_the_bench_extra_fails_in_one_line(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setattr(cli, "_BENCH_EXTRA", ("casadi", "no_such_peer_package_xyz"))
+    assert cli.main(["bench", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the bench extra is missing") and len(err.splitlines()) == 1
+    assert "no_such_peer_package_xyz" in err and "--no-peers" in err
+
+
+def test_bench_writes_into_a_new_folder(tmp_path, monkeypatch) -> None:
+    # The timing itself takes minutes: stub the measurements, keep the order of writes.
+    from rti_bench import step_time
+
+    for name in ("bench_tracker", "bench_obstacles", "bench_horizon", "bench_memory"):
+        monkeypatch.setattr(step_time, name, lambda steps: {})
+    monkeypatch.setattr(step_time, "run_controller", lambda *a, **k: {})
+    monkeypatch.setattr(step_time, "bench_jit", lambda: {})
+    monkeypatch.setattr(step_time, "markdown", lambda results: "")
+    # the plot is written beside the JSON, like savefig: it needs the folder to exist
+    monkeypatch.setattr(step_time, "plot_scaling", lambda results, path: path.write_bytes(b"png"))
+    out = tmp_path / "new" / "folder"
+    assert cli.main(["bench", "--no-peers", "--steps", "1", "--out", str(out)]) == 0
+    assert (out / "scaling.png").read_bytes() == b"png"
+    assert json.loads((out / "step_time.json").read_text())["controller"] == {
+        name: {} for name in rti_mpc.list_builtin_scenarios()}
+
+
+# --------------------------------------------------------------------------- small fixes
+
+
+def test_no_command_prints_the_help_and_exits_2() -> None:
+    code, out, err = _main([])
+    assert code == 2 and out == ""
+    assert err.startswith("usage: rti-mpc") and all(c in err for c in ("run", "check", "bench"))
+
+
+def test_no_command_as_a_process_exits_2() -> None:
+    done = subprocess.run([sys.executable, "-m", "rti_mpc"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 2 and "usage: rti-mpc" in done.stderr
+
+
+def test_run_warns_when_the_start_is_inside_an_obstacle(tmp_path) -> None:
+    text = (Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text()
+    path = tmp_path / "inside.toml"
+    # 0.1 m from the point obstacle at (5, 2), inflated by the hull radius 0.2 m
+    path.write_text(text.replace("initial_state = [1.0, 1.0,", "initial_state = [5.1, 2.0,"))
+    code, out, err = _main(["run", str(path), "--steps", "3", "--no-plots", "--controller", "mpc",
+                            "--out", str(tmp_path / "out")])
+    assert code == 0
+    warnings = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1, err
+    assert "obstacles[0]" in warnings[0] and "clearance -0.100 m" in warnings[0]
+    assert str(path) in warnings[0]
+
+
+def test_run_of_a_clear_start_prints_no_warning(tmp_path) -> None:
+    code, _, err = _main(["run", "polyline", "--steps", "3", "--no-plots", "--controller", "mpc",
+                          "--out", str(tmp_path)])
+    assert code == 0 and "warning" not in err
