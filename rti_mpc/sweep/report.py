@@ -178,7 +178,9 @@ def save_plots(table: "pa.Table", folder: str | os.PathLike[str],
             ax.bar([label for label, _ in levels], [100 * collided[m].mean() for _, m in levels])
             ax.set_xlabel(grid[0].split(".", 1)[1])
         ax.set_ylabel("collision rate [%]")
-        ax.set_ylim(bottom=0)
+        # A fixed floor of the scale, so that "no collisions" reads as a flat line at 0.
+        ax.set_ylim(0, max(10.0, 1.1 * 100 * collided.mean() if collided.size else 0.0,
+                           *(ax.get_ylim()[1:])))
         ax.set_title("collision rate (finished runs)")
         save(fig, "collision_rate")
     if "min_clearance_m" in table.column_names:
@@ -197,9 +199,13 @@ def save_plots(table: "pa.Table", folder: str | os.PathLike[str],
     if times and ok.any():
         fig = _figure(figsize=(6, 3.5))
         ax = fig.add_subplot()
-        for name in times:
-            values = _column(table, name)[ok]
-            ax.hist(values, bins=20, alpha=0.6, label=name.replace("_us", "").replace("_", " "))
+        values = {name: _column(table, name)[ok] for name in times}
+        every = np.concatenate(list(values.values()))
+        # Median and p99 differ by an order of magnitude or more: shared bins on a log scale.
+        edges = np.geomspace(every.min(), every.max() * 1.001 + 1e-9, 30)
+        for name, column in values.items():
+            ax.hist(column, bins=edges, alpha=0.6, label=name.replace("_us", "").replace("_", " "))
+        ax.set_xscale("log")
         ax.set_xlabel("step time per run [us]")
         ax.set_ylabel("runs")
         ax.legend()
