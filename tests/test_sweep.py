@@ -348,3 +348,19 @@ def test_a_scheduler_address_runs_on_its_workers(tmp_path) -> None:
     assert set(table.column("status").to_pylist()) == {"ok"}
     # The engine warmed the one worker of the cluster it was pointed at.
     assert len(stats["warm_up_s"]) == 1
+
+
+def test_worst_runs_rank_failures_then_collisions_then_clearance() -> None:
+    table = pa.Table.from_pylist([
+        {"run_id": "fine", "status": "ok", "error": None, "collisions": 0,
+         "min_clearance_m": 0.9, "rms_error_m": 0.1},
+        {"run_id": "close", "status": "ok", "error": None, "collisions": 0,
+         "min_clearance_m": 0.05, "rms_error_m": 0.1},
+        {"run_id": "hit", "status": "ok", "error": None, "collisions": 3,
+         "min_clearance_m": -0.1, "rms_error_m": 0.1},
+        {"run_id": "failed", "status": "error", "error": "ScenarioError: x", "collisions": None,
+         "min_clearance_m": None, "rms_error_m": None},
+    ])
+    worst = sweep.worst_runs(table, count=3)
+    assert [w["run_id"] for w in worst] == ["failed", "hit", "close"]
+    assert worst[0]["why"] == "ScenarioError: x" and "collisions = 3" in worst[1]["why"]
