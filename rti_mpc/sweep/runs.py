@@ -26,6 +26,7 @@ from .campaign import RANDOM_FACTORS, Campaign, _parse_key, _set_key
 
 __all__ = ["Run", "RunTimeout", "build_run", "draw_random", "execute", "expand", "make_run_id"]
 
+
 @dataclass(frozen=True)
 class Run:
     """One run of a campaign.
