@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=HERE / "results")
     args = parser.parse_args(argv)
     campaign = _campaign(args.runs, args.steps)
+    # The machine may be shared: its load average says how far to trust the numbers.
+    load_before = os.getloadavg()
     results: dict = {"engine": {1: [], 2: []}, "plain": []}
     for repeat in range(args.repeats):
         for workers in (1, 2):
@@ -110,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     one = summary["1 worker"]
     report = {
         "machine": f"{os.cpu_count()}-core {platform.machine()} VM, Python {platform.python_version()}",
+        "load_average_1min": {"before": load_before[0], "after": os.getloadavg()[0]},
         "campaign": {"scenario": "circle", "runs": campaign.runs, "steps": campaign.steps,
                      "repeats": args.repeats},
         "plain_loop": {"runs_per_s": _median(results["plain"], "runs_per_s"),
@@ -125,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# rti-mpc sweep throughput\n",
         f"{report['machine']}; circle, {campaign.runs} runs of {campaign.steps} steps, "
-        f"median of {args.repeats} repeats (`python bench/sweep_throughput.py`).\n",
+        f"median of {args.repeats} repeats (`python bench/sweep_throughput.py`); load average "
+        f"{report['load_average_1min']['before']:.2f} before, "
+        f"{report['load_average_1min']['after']:.2f} after.\n",
         "| configuration | runs/s steady | runs/s end to end | first result [s] | "
         "cluster start [s] | JIT warm-up per worker [s] |",
         "|---|---|---|---|---|---|",
