@@ -145,8 +145,12 @@ class _Client:
             count = workers or max(1, min(os.cpu_count() or 1, runs))
             # One thread per process: numba's dispatchers and each run's OSQP instances then
             # live in one process each, and runs never contend for a GIL.
-            self.cluster = distributed.LocalCluster(n_workers=count, threads_per_worker=1,
-                                                    processes=True, dashboard_address=None)
+            # No dashboard; the scheduler's small HTTP server (health routes) on a free port
+            # rather than 8787, which another cluster on the machine may hold (Dask would
+            # then warn on every campaign).
+            self.cluster = distributed.LocalCluster(
+                n_workers=count, threads_per_worker=1, processes=True, dashboard_address=None,
+                scheduler_kwargs={"dashboard_address": ":0"})
             self.client = distributed.Client(self.cluster)
         else:
             self.client = distributed.Client(scheduler)
