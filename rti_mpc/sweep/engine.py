@@ -135,6 +135,24 @@ def _warm_up(campaign: Campaign) -> float:
     return time.perf_counter() - start
 
 
+def _warm_up_all(client: Any, campaign: Campaign) -> dict[str, float]:
+    """Warm every worker up once; returns seconds per worker address."""
+    from urllib.parse import urlsplit
+
+    # First one worker per host, then the others: the first compiles and fills numba's
+    # on-disk cache, the others load from it. With a cold cache on the 2-core VM, two
+    # workers compiling side by side took 13 s each; one after the other 6.5 s + 0.2 s.
+    first: dict[str, str] = {}
+    addresses = list(client.scheduler_info(n_workers=-1)["workers"])
+    for address in addresses:
+        first.setdefault(urlsplit(address).hostname or address, address)
+    seconds = client.run(_warm_up, campaign, workers=list(first.values()))
+    rest = [a for a in addresses if a not in seconds]
+    if rest:
+        seconds.update(client.run(_warm_up, campaign, workers=rest))
+    return seconds
+
+
 class _Client:
     """A Dask client on a scheduler address, or on a local cluster it owns."""
 
@@ -245,7 +263,7 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
         engine = _Client(workers, scheduler, len(todo))
         try:
             stats["cluster_start_s"] = time.perf_counter() - start
-            stats["warm_up_s"] = engine.client.run(_warm_up, campaign)
+            stats["warm_up_s"] = _warm_up_all(engine.client, campaign)
             futures = engine.client.map(execute, todo, campaign=campaign,
                                         key=[f"rti-mpc-run-{run.run_id}" for run in todo])
             by_key = {future.key: run for future, run in zip(futures, todo)}
