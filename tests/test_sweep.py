@@ -340,7 +340,8 @@ def test_a_scheduler_address_runs_on_its_workers(tmp_path) -> None:
     data["steps"] = 5
     campaign = sweep.campaign_from_dict(data, "inline")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": ":0"}) as cluster:
         table = sweep.run_campaign(campaign, scheduler=cluster.scheduler_address,
                                    out=tmp_path / "t.parquet")
     stats = json.loads(table.schema.metadata[sweep.STATS_KEY])
