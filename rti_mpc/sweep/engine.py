@@ -162,7 +162,7 @@ class _Client:
         if scheduler is None:
             count = workers or max(1, min(os.cpu_count() or 1, runs))
             # One thread per process: numba's dispatchers and each run's OSQP instances then
-            # live in one process each, and runs never contend for a GIL.
+            # live in one process each, and no two runs share a GIL.
             # No dashboard; the scheduler's small HTTP server (health routes) on a free port
             # rather than 8787, which another cluster on the machine may hold (Dask would
             # then warn on every campaign).
@@ -268,22 +268,29 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
                                         key=[f"rti-mpc-run-{run.run_id}" for run in todo])
             by_key = {future.key: run for future, run in zip(futures, todo)}
             last_flush = time.perf_counter()
-            for future in distributed.as_completed(futures):
-                try:
-                    row = future.result()
-                except distributed.CancelledError:
-                    continue  # the cluster is going away: no row, so --resume runs it again
-                except Exception as err:  # noqa: BLE001 - a run that kills its worker is a row
-                    # execute() catches what a run raises: this is a worker that died on it
-                    # (dask gave up after its allowed-failures retries).
-                    row = _error_row(campaign, by_key[future.key], err)
-                future.release()
-                stats.setdefault("first_result_s", time.perf_counter() - start)
-                buffer.append(row)
-                finished += 1
-                if progress is not None:
-                    progress(finished, len(runs))
-                if time.perf_counter() - last_flush >= flush_seconds:
+            arrived = distributed.as_completed(futures)
+            while not arrived.is_empty():
+                # Poll rather than block, so that finished rows reach the disk on time even
+                # while the next run takes minutes.
+                batch = arrived.next_batch(block=False)
+                if not batch:
+                    time.sleep(0.02)
+                for future in batch:
+                    try:
+                        row = future.result()
+                    except distributed.CancelledError:
+                        continue  # the cluster is going away: no row, so --resume runs it again
+                    except Exception as err:  # noqa: BLE001 - a run that kills its worker is a row
+                        # execute() catches what a run raises: this is a worker that died on it
+                        # (dask gave up after its allowed-failures retries).
+                        row = _error_row(campaign, by_key[future.key], err)
+                    future.release()
+                    stats.setdefault("first_result_s", time.perf_counter() - start)
+                    buffer.append(row)
+                    finished += 1
+                    if progress is not None:
+                        progress(finished, len(runs))
+                if buffer and time.perf_counter() - last_flush >= flush_seconds:
                     flush()
                     last_flush = time.perf_counter()
         finally:
