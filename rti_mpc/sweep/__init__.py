@@ -11,12 +11,13 @@ Dask and pyarrow are needed only to run a campaign::
 """
 
 from .campaign import METRICS, RANDOM_FACTORS, Campaign, Distribution, campaign_from_dict, load_campaign
-from .engine import STATS_KEY, read_results, run_campaign, schema
+from .engine import QUIET_WORKERS, STATS_KEY, read_results, run_campaign, schema
 from .report import save_plots, summary_table, worst_runs
 from .runs import Run, RunTimeout, build_run, draw_random, execute, expand, make_run_id
 
 __all__ = [
     "METRICS",
+    "QUIET_WORKERS",
     "RANDOM_FACTORS",
     "STATS_KEY",
     "Campaign",

@@ -24,11 +24,22 @@ from .runs import Run, execute, expand
 if TYPE_CHECKING:  # pragma: no cover
     import pyarrow as pa
 
-__all__ = ["STATS_KEY", "read_results", "run_campaign", "schema"]
+__all__ = ["QUIET_WORKERS", "STATS_KEY", "read_results", "run_campaign", "schema"]
 
 STATS_KEY = b"rti_mpc.sweep.stats"
 """Schema metadata key of :func:`run_campaign`'s timings (JSON)."""
 _INSTALL = 'pip install "rti_mpc[campaign]"'
+QUIET_WORKERS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+"""Dask settings of the local cluster's workers: fewer wake-ups of their own threads."""
+# A worker's statistical profiler (every 10 ms), event-loop tick (20 ms) and monitors
+# wake threads that take the GIL from the run's thread. Measured on the 2-core VM, a
+# batch of 300-step circle runs took 70 ms a run in a plain process, 103 ms in a
+# default worker and 74 ms in a worker with these settings (median of 3 clusters).
 _INTS = ("index", "seed_index", "noise_seed", "collisions", "fallbacks")
 
 
@@ -166,9 +177,12 @@ class _Client:
             # No dashboard; the scheduler's small HTTP server (health routes) on a free port
             # rather than 8787, which another cluster on the machine may hold (Dask would
             # then warn on every campaign).
-            self.cluster = distributed.LocalCluster(
-                n_workers=count, threads_per_worker=1, processes=True, dashboard_address=None,
-                scheduler_kwargs={"dashboard_address": ":0"})
+            import dask
+
+            with dask.config.set(QUIET_WORKERS):  # the nanny hands its config to the worker
+                self.cluster = distributed.LocalCluster(
+                    n_workers=count, threads_per_worker=1, processes=True,
+                    dashboard_address=None, scheduler_kwargs={"dashboard_address": ":0"})
             self.client = distributed.Client(self.cluster)
         else:
             self.client = distributed.Client(scheduler)
