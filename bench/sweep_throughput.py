@@ -144,6 +144,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{report['plain_loop']['ms_per_run']:.0f} ms): "
                   f"{report['overhead_ms_per_run_1_worker']:.1f} ms. "
                   f"2 workers against 1, steady: {report['speed_up_2_workers_steady']:.2f}x."]
+    lines += ["", "Steady rates exclude the cluster's start and the JIT warm-up (both in the time "
+                  "to the first result); end-to-end rates include them and the shutdown, so short "
+                  "campaigns are dominated by the ~2 s of start-up. A run in a worker is slower "
+                  "than in a plain loop: the worker's own threads (event loop, monitors) take the "
+                  "GIL from it; the local cluster quiets them (`rti_mpc.sweep.QUIET_WORKERS`). "
+                  "The VM may be shared: see the load average above."]
     (args.out / "sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
