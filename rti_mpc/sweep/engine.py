@@ -24,11 +24,22 @@ from .runs import Run, execute, expand
 if TYPE_CHECKING:  # pragma: no cover
     import pyarrow as pa
 
-__all__ = ["STATS_KEY", "read_results", "run_campaign", "schema"]
+__all__ = ["QUIET_WORKERS", "STATS_KEY", "read_results", "run_campaign", "schema"]
 
 STATS_KEY = b"rti_mpc.sweep.stats"
 """Schema metadata key of :func:`run_campaign`'s timings (JSON)."""
 _INSTALL = 'pip install "rti_mpc[campaign]"'
+QUIET_WORKERS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+"""Dask settings of the local cluster's workers: fewer wake-ups of their own threads."""
+# A worker's statistical profiler (every 10 ms), event-loop tick (20 ms) and monitors
+# wake threads that take the GIL from the run's thread. Measured on the 2-core VM, a
+# batch of 300-step circle runs took 70 ms a run in a plain process, 103 ms in a
+# default worker and 74 ms in a worker with these settings (median of 3 clusters).
 _INTS = ("index", "seed_index", "noise_seed", "collisions", "fallbacks")
 
 
@@ -162,13 +173,16 @@ class _Client:
         if scheduler is None:
             count = workers or max(1, min(os.cpu_count() or 1, runs))
             # One thread per process: numba's dispatchers and each run's OSQP instances then
-            # live in one process each, and runs never contend for a GIL.
+            # live in one process each, and no two runs share a GIL.
             # No dashboard; the scheduler's small HTTP server (health routes) on a free port
             # rather than 8787, which another cluster on the machine may hold (Dask would
             # then warn on every campaign).
-            self.cluster = distributed.LocalCluster(
-                n_workers=count, threads_per_worker=1, processes=True, dashboard_address=None,
-                scheduler_kwargs={"dashboard_address": ":0"})
+            import dask
+
+            with dask.config.set(QUIET_WORKERS):  # the nanny hands its config to the worker
+                self.cluster = distributed.LocalCluster(
+                    n_workers=count, threads_per_worker=1, processes=True,
+                    dashboard_address=None, scheduler_kwargs={"dashboard_address": ":0"})
             self.client = distributed.Client(self.cluster)
         else:
             self.client = distributed.Client(scheduler)
@@ -268,22 +282,29 @@ def run_campaign(campaign: Campaign | str | os.PathLike[str], *, workers: int | 
                                         key=[f"rti-mpc-run-{run.run_id}" for run in todo])
             by_key = {future.key: run for future, run in zip(futures, todo)}
             last_flush = time.perf_counter()
-            for future in distributed.as_completed(futures):
-                try:
-                    row = future.result()
-                except distributed.CancelledError:
-                    continue  # the cluster is going away: no row, so --resume runs it again
-                except Exception as err:  # noqa: BLE001 - a run that kills its worker is a row
-                    # execute() catches what a run raises: this is a worker that died on it
-                    # (dask gave up after its allowed-failures retries).
-                    row = _error_row(campaign, by_key[future.key], err)
-                future.release()
-                stats.setdefault("first_result_s", time.perf_counter() - start)
-                buffer.append(row)
-                finished += 1
-                if progress is not None:
-                    progress(finished, len(runs))
-                if time.perf_counter() - last_flush >= flush_seconds:
+            arrived = distributed.as_completed(futures)
+            while not arrived.is_empty():
+                # Poll rather than block, so that finished rows reach the disk on time even
+                # while the next run takes minutes.
+                batch = arrived.next_batch(block=False)
+                if not batch:
+                    time.sleep(0.02)
+                for future in batch:
+                    try:
+                        row = future.result()
+                    except distributed.CancelledError:
+                        continue  # the cluster is going away: no row, so --resume runs it again
+                    except Exception as err:  # noqa: BLE001 - a run that kills its worker is a row
+                        # execute() catches what a run raises: this is a worker that died on it
+                        # (dask gave up after its allowed-failures retries).
+                        row = _error_row(campaign, by_key[future.key], err)
+                    future.release()
+                    stats.setdefault("first_result_s", time.perf_counter() - start)
+                    buffer.append(row)
+                    finished += 1
+                    if progress is not None:
+                        progress(finished, len(runs))
+                if buffer and time.perf_counter() - last_flush >= flush_seconds:
                     flush()
                     last_flush = time.perf_counter()
         finally:
