@@ -24,6 +24,9 @@ def condense(
 ):
     """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
 
+    ``v = [w, s]`` when H has room for the slacks (n = Nc nu + N nh): then each soft
+    row carries its slack explicitly; with ``v = w`` (n = Nc nu) the soft rows are
+    written without slacks, for a solver that prices their violation itself.
     ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
     (rate rows, then soft position rows); the position rows' lower bound still lacks
     ``- Bx x0`` (Bx (N nh, nx)). ``M`` (N+1, nx, nx), ``G`` (N+1, nx, n_w), ``e``
@@ -160,7 +163,8 @@ def condense(
             r = row + k * n_rows + o
             for m in range(n_w):
                 A[r, m] = nx_ * G[k + 1, position_x, m] + ny_ * G[k + 1, position_y, m]
-            A[r, n_w + k * n_rows + o] = 1.0
+            if n_var > n_w:
+                A[r, n_w + k * n_rows + o] = 1.0
             for p in range(nx):
                 Bx[k * n_rows + o, p] = nx_ * M[k + 1, position_x, p] + ny_ * M[k + 1, position_y, p]
             if rhs[k, o] <= -INF:
@@ -191,10 +195,14 @@ def condensed_feedback(f0, F, lower0, Bx, x0, first_position_row, f, lower):
 
 
 @njit(cache=True)
-def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, w_out, slack_out, x_out):
-    """Split ``v = [w, s]`` into ``w_out`` (Nc, nu), ``slack_out`` (N, nh) and roll the states out.
+def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_out, slack_out,
+                     x_out):
+    """Split the solution ``v`` into ``w_out`` (Nc, nu) and ``slack_out`` (N, nh), roll the states out.
 
-    The states ``x_out`` (N+1, nx) follow the linearised dynamics from ``x0`` exactly.
+    With explicit slacks (``v = [w, s]``) they are read off ``v``; otherwise each is
+    the violation of its soft row, ``max(0, lower - A w)``, which is what the slack
+    of that row is at the optimum. The states ``x_out`` (N+1, nx) follow the
+    linearised dynamics from ``x0`` exactly.
     """
     n_free, nu = w_out.shape
     n_w = n_free * nu
@@ -202,24 +210,36 @@ def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, w_out, slack_out, x_out):
         for i in range(nu):
             w_out[j, i] = v[nu * j + i]
     n_stages, n_rows = slack_out.shape
+    n_var = v.shape[0]
+    first_row = first_position_row - n_var
     for k in range(n_stages):
         for o in range(n_rows):
-            slack_out[k, o] = v[n_w + k * n_rows + o]
+            if n_var > n_w:
+                slack_out[k, o] = v[n_w + k * n_rows + o]
+                continue
+            r = first_row + k * n_rows + o
+            value = 0.0
+            for m in range(n_w):
+                value += A[r, m] * v[m]
+            bound = lower[first_position_row + k * n_rows + o]
+            slack_out[k, o] = max(0.0, bound - value) if bound > -INF else 0.0
     linear_rollout(x0, w_out, dyn_A, dyn_B, dyn_c, x_out)
 
 
 @njit(cache=True)
-def guess_active_set(w, slack, A, lower, upper, tolerance, sense):
-    """DAQP's warm start: mark the constraints active at the warm-start point ``[w, s]``.
+def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense):
+    """DAQP's warm start: mark the constraints active at the warm-start point.
 
     ``sense`` (n + m,) gets 3 (active at the lower bound), 1 (active at the upper
     bound) or 0 per simple bound and general row, from the shifted previous
-    solution; DAQP corrects a wrong guess itself, a good one saves most iterations.
+    solution ``[w, s]`` (``s`` only where the slacks are variables); entries from
+    ``first_soft`` on are soft rows and keep DAQP's soft flag (8). DAQP corrects a
+    wrong guess itself; a good one saves most iterations.
     """
     n_free, nu = w.shape
     n_w = n_free * nu
     n_stages, n_rows = slack.shape
-    n_var = n_w + n_stages * n_rows
+    n_var = lower.shape[0] - A.shape[0]
     for i in range(n_var + A.shape[0]):
         if i < n_var:
             if i < n_w:
@@ -234,9 +254,10 @@ def guess_active_set(w, slack, A, lower, upper, tolerance, sense):
                 if a != 0.0:
                     value += a * (w[m // nu, m % nu] if m < n_w
                                   else slack[(m - n_w) // n_rows, (m - n_w) % n_rows])
+        flag = 8 if i >= first_soft else 0
         if lower[i] > -INF and value <= lower[i] + tolerance:
-            sense[i] = 3
+            sense[i] = flag | 3
         elif upper[i] < INF and value >= upper[i] - tolerance:
-            sense[i] = 1
+            sense[i] = flag | 1
         else:
-            sense[i] = 0
+            sense[i] = flag

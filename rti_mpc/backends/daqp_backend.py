@@ -21,6 +21,8 @@ from .base import SolverStatus
 
 __all__ = ["DaqpBackend"]
 
+_SOFT = 8  # DAQP's sense flag of a soft constraint
+
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
 _STATUS = {
     1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED,  # 2: optimal with soft constraints
@@ -31,7 +33,13 @@ _STATUS = {
 
 
 class DaqpBackend:
-    """Condensed dense QP solved by DAQP in :meth:`feedback`.
+    """Condensed dense QP solved by DAQP; the clearance rows are DAQP soft constraints.
+
+    A soft row's violation ``s`` costs ``slack_quadratic s^2 + slack_linear s``, which
+    DAQP prices itself (its per-row reciprocal quadratic and linear weights), so the
+    slacks need no variables: the QP keeps only the Nc nu free inputs, and its
+    solution is the stage QP's (each slack at the optimum equals its row's
+    violation). With ``slack_quadratic = 0`` the slacks are explicit variables.
 
     Parameters
     ----------
@@ -49,7 +57,8 @@ class DaqpBackend:
         self.settings = settings
         N, Nc, nh, nx, nu, nz = qp.n_stages, qp.n_free, qp.n_rows, qp.nx, qp.nu, qp.nz
         self.n_w = Nc * nu
-        self.n_var = self.n_w + N * nh
+        self.explicit_slacks = qp.slack_quadratic <= 0.0 and nh > 0
+        self.n_var = self.n_w + (N * nh if self.explicit_slacks else 0)
         self.n_rate_rows = self.n_w if qp.has_rates else 0
         n_general = self.n_rate_rows + N * nh
         self.first_position_row = self.n_var + self.n_rate_rows
@@ -69,15 +78,33 @@ class DaqpBackend:
         self.lower = self.lower0.copy()
         self.Bx = np.zeros((N * nh, nx))
         self.sense = np.zeros(self.n_var + n_general, dtype=np.int32)
-        self.v = np.zeros(self.n_var)
-        self._options = {"iter_limit": settings.max_iter}
-        if settings.time_limit is not None:
-            self._options["time_limit"] = settings.time_limit
+        self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
+        self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
         self.solve_time = 0.0
+        self._setup()
+
+    def _setup(self) -> None:
+        qp, settings = self.qp, self.settings
+        # a positive definite placeholder: the real H arrives with each prepare
+        self.H[:] = np.eye(self.n_var)
+        model = daqp.Model()
+        model.setup(self.H, self.f, self.A, self.upper0, self.lower, self.sense)
+        options = {"iter_limit": settings.max_iter}
+        if settings.time_limit is not None:
+            options["time_limit"] = settings.time_limit
+        model.settings = options
+        if not self.explicit_slacks and self.sense.shape[0] > self.first_soft:
+            count = self.sense.shape[0]
+            rho = np.full(count, 1.0)
+            linear = np.zeros(count)
+            rho[self.first_soft:] = 1.0 / (2.0 * qp.slack_quadratic)
+            linear[self.first_soft:] = qp.slack_linear
+            model.soft_weights(rho_l=rho, w_l=linear)
+        self._model = model
 
     def prepare(self) -> None:
-        """Condense the stage QP (everything but the measurement's terms)."""
+        """Condense the stage QP and hand H and A to DAQP (everything but the measurement's terms)."""
         qp = self.qp
         px, py = qp.position_indices
         condense(
@@ -87,6 +114,10 @@ class DaqpBackend:
             qp.u_upper, self._M, self._G, self._e, self._T, self._HM, self._lin,
             self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx,
         )
+        if self.A.shape[0]:
+            self._model.update(H=self.H, A=self.A)
+        else:  # DAQP refuses an empty A in an update: only simple bounds here
+            self._model.update(H=self.H)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
@@ -94,13 +125,15 @@ class DaqpBackend:
         condensed_feedback(self.f0, self.F, self.lower0, self.Bx, qp.x0,
                            self.first_position_row, self.f, self.lower)
         if warm_start:
-            guess_active_set(qp.w, qp.slack, self.A, self.lower, self.upper0, 1e-9, self.sense)
+            guess_active_set(qp.w, qp.slack, self.A, self.lower, self.upper0, self.first_soft,
+                             1e-9, self.sense)
         else:
             self.sense[:] = 0
+            self.sense[self.first_soft:] = _SOFT
         t0 = time.perf_counter_ns()
-        x, fval, exitflag, info = daqp.solve(
-            self.H, self.f, self.A, self.upper0, self.lower, self.sense, **self._options
-        )
+        model = self._model
+        model.update(f=self.f, bupper=self.upper0, blower=self.lower, sense=self.sense)
+        x, fval, exitflag, info = model.solve()
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
         self.iterations = int(info["iterations"])
         status = _STATUS.get(int(exitflag), SolverStatus.UNSOLVED)
@@ -108,7 +141,8 @@ class DaqpBackend:
             return status
         if not all_finite(x):
             return SolverStatus.NON_FINITE_SOLUTION
-        expand_condensed(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.w, qp.slack, qp.x)
+        expand_condensed(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower,
+                         self.first_position_row, qp.w, qp.slack, qp.x)
         return status
 
     def shift_duals(self) -> None:
@@ -118,4 +152,6 @@ class DaqpBackend:
         """Nothing to forget: no duals are kept."""
 
     def reset(self, cold: bool) -> None:
-        """Nothing to forget: DAQP keeps no state between solves."""
+        """``cold`` sets DAQP's workspace up anew; otherwise nothing is kept between solves."""
+        if cold:
+            self._setup()
