@@ -41,6 +41,14 @@ CONVERGED = SolverSettings(
     sqp_iterations=50, first_step_iterations=50, eps_abs=1e-9, eps_rel=1e-9,
     max_iter=100000, polishing=True,
 )
+BACKENDS = ["osqp", "daqp"]
+
+
+def converged(backend: str) -> SolverSettings:
+    """CONVERGED on ``backend`` (DAQP is exact: the OSQP tolerances do not apply)."""
+    return dataclasses.replace(CONVERGED, backend=backend)
+
+
 W_TOL = 1e-4  # library solution vs the SLSQP reference
 KKT_TOL = 1e-6  # the reference's KKT residual at the library's solution
 
@@ -97,10 +105,11 @@ def assert_consistent_prediction(core, eta, dt):
 
 
 @pytest.mark.parametrize("seed, Nc, limits, r_delta, active", TRACKER_PROBLEMS)
-def test_tracker_converges_to_reference_nlp(seed, Nc, limits, r_delta, active):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tracker_converges_to_reference_nlp(seed, Nc, limits, r_delta, active, backend):
     rng = np.random.default_rng(seed)
     settings = TrackerSettings(horizon=9, control_horizon=Nc, limits=limits, R_delta=r_delta,
-                               solver=CONVERGED)
+                               solver=converged(backend))
     eta = np.array([*rng.normal(size=2), rng.uniform(-7.0, 7.0)])
     plan = smooth_plan(rng, eta, settings.horizon, settings.dt, np.array([1.5, 0.5, 0.5]))
     nu_prev = np.clip(rng.normal(size=3) * 0.5, -limits.upper, limits.upper)
@@ -152,10 +161,11 @@ def test_input_regularization_removes_the_two_cycle():
     (10, Limits(8, 8, 1, du=2.0, dv=2.0, dr=1.0)),
     (11, Limits(1.0, 1.0, 0.5, du=5.0, dr=3.0)),
 ])
-def test_tracker_with_rate_bounds_converges_to_reference_nlp(seed, limits):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tracker_with_rate_bounds_converges_to_reference_nlp(seed, limits, backend):
     rng = np.random.default_rng(seed)
     settings = TrackerSettings(horizon=9, control_horizon=3, limits=limits,
-                               R_delta=(0.01, 0.01, 0.01), solver=CONVERGED)
+                               R_delta=(0.01, 0.01, 0.01), solver=converged(backend))
     eta = np.array([*rng.normal(size=2), rng.uniform(-7.0, 7.0)])
     plan = smooth_plan(rng, eta, settings.horizon, settings.dt, np.array([1.5, 0.5, 0.5]))
     nu_prev = np.clip(rng.normal(size=3) * 0.5, -limits.upper, limits.upper)
@@ -229,11 +239,12 @@ def tilt_would_trigger(x, ref, packed, sin_tilt):
 
 
 @pytest.mark.parametrize("obstacles, hard, margin, symmetry_angle, active", REPLANNER_PROBLEMS)
-def test_replanner_converges_to_reference_nlp(obstacles, hard, margin, symmetry_angle, active):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_replanner_converges_to_reference_nlp(obstacles, hard, margin, symmetry_angle, active, backend):
     rng = np.random.default_rng(len(obstacles) + 10 * int(hard) + int(100 * margin))
     settings = ReplannerSettings(
         R=(0.001, 0.001, 0.001), R_delta=(0.3, 0.3, 3.0), hard_clearance=hard,
-        clearance_margin=margin, symmetry_angle=symmetry_angle, solver=CONVERGED,
+        clearance_margin=margin, symmetry_angle=symmetry_angle, solver=converged(backend),
     )
     N, Nc, dt = settings.horizon, settings.control_horizon, settings.dt
     eta = rng.normal(size=3) * [0.03, 0.03, 0.05]
