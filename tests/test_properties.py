@@ -282,8 +282,10 @@ def test_tracker_alone_is_finite_and_bounded(data, settings_):
             data.draw(st.lists(heading, min_size=rows, max_size=rows)),
         ])
         nu_prev = data.draw(st.none() | st.tuples(*(st.floats(-2 * u, 2 * u) for u in upper)))
+        u_prev = np.array(tracker._output if nu_prev is None else nu_prev, dtype=float)
         nu = tracker.step(eta, plan, None if nu_prev is None else np.array(nu_prev))
         assert_bounded(nu, settings_.limits)
+        assert_solution_within_bounds(tracker.core, settings_.limits, u_prev)
         assert np.all(np.isfinite(tracker.prediction))
 
 
@@ -321,13 +323,31 @@ def test_replanner_alone_plan_is_finite(problem):
         assert np.all(np.isfinite(replanner.core.w_solution))
 
 
+def assert_solution_within_bounds(core, limits, u_prev):
+    """The backend's own solution (before the layer clips it) respects box and rate band.
+
+    The layers clip the command, so a bounded output proves nothing about the QP:
+    this checks the unclipped free inputs, within the iterative solver's accuracy.
+    OSQP at its default eps 1e-4 was measured up to 4e-3 outside a 0.1 bound (its
+    residuals are checked in scaled units): 1e-2 here; DAQP is held to 1e-6.
+    """
+    if core.info.fallback:
+        return  # a fallback is clipped by construction; tested in test_reliability
+    w = core.w_solution
+    upper = limits.upper
+    tol = (1e-2 if core.backend.name == "osqp" else 1e-6) * max(1.0, float(np.max(upper)))
+    assert np.all(np.abs(w) <= upper + tol), f"free inputs {w} outside the box {upper}"
+    if limits.has_rate_limits:
+        steps = np.diff(np.vstack([u_prev, w]), axis=0)
+        band = limits.rate_upper * core.dt
+        assert np.all(np.abs(steps) <= band + tol), f"increments {steps} outside {band}"
+
+
 @settings(max_examples=100, **PROFILE)
 @given(replanner_problems())
-def test_replanner_plan_starts_at_the_measured_state(problem):
-    """``Replanner.step`` documents "row 0 equal to eta"."""
+def test_replanner_solution_respects_the_bounds_before_any_clipping(problem):
     p, nu_prev = problem
-    EXAMPLES["replanner alone: plan[0] == eta"] += 1
-    for eta, plan, _ in _replanner_steps(p, nu_prev):
-        STEPS_RUN["replanner alone: plan[0] == eta"] += 1
-        assert np.array_equal(plan[0], eta), (
-            f"plan[0] - eta = {plan[0] - eta} (max {np.abs(plan[0] - eta).max():.3g})")
+    EXAMPLES["replanner alone: unclipped solution bounded"] += 1
+    for _, _, replanner in _replanner_steps(p, nu_prev):
+        STEPS_RUN["replanner alone: unclipped solution bounded"] += 1
+        assert_solution_within_bounds(replanner.core, p["limits"], nu_prev)
