@@ -202,6 +202,19 @@ def yaw_flips(result: SimResult, deadband: float = FLIP_DEADBAND) -> int:
     return int(np.count_nonzero(signs[1:] != signs[:-1]))
 
 
+def longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of True in ``flags``."""
+    best = current = 0
+    for f in flags:
+        current = current + 1 if f else 0
+        best = max(best, current)
+    return best
+
+
+STALL_SPEED = 0.1          # m/s: the vehicle "stands" below this...
+MOVING_REFERENCE = 0.5     # m/s: ...while the reference moves faster than this
+
+
 def measure(result: SimResult) -> dict[str, Any]:
     """The numbers one run contributes to the criteria."""
     after = result.clearance[1:]  # the start is the scene's, not the controller's
@@ -215,6 +228,10 @@ def measure(result: SimResult) -> dict[str, Any]:
         "replanner_fallback_pct": 100.0 * float(np.mean(result.replanner_status != solved)),
         "tracker_fallback_pct": 100.0 * float(np.mean(result.tracker_status != solved)),
         "fallback_steps": int(result.fallback.sum()),
+        # a long streak is the lock-in of issue 10 item 1: the fallback replayed into the same failure
+        "replanner_longest_fallback_streak": longest_run(result.replanner_status != solved),
+        "tracker_longest_fallback_streak": longest_run(result.tracker_status != solved),
+        "stalled_s": stalled_seconds(result),
         "yaw_flips": yaw_flips(result),
         "rms_m": tracking_error(result)["rms_position"],
         "final_error_m": tracking_error(result)["final_position"],
@@ -222,6 +239,13 @@ def measure(result: SimResult) -> dict[str, Any]:
         "step_p99_us": float(np.percentile(step_us, 99)) if step_us.size else math.nan,
         "replanner_iterations_max": int(result.iterations[:, 0].max()),
     }
+
+
+def stalled_seconds(result: SimResult) -> float:
+    """Longest time [s] the vehicle stood (speed < STALL_SPEED) while the reference moved on."""
+    speed = np.hypot(*(np.diff(result.states[:, :2], axis=0) / result.dt).T)
+    ref_speed = np.hypot(*(np.diff(result.references[:, :2], axis=0) / result.dt).T)
+    return result.dt * longest_run((speed < STALL_SPEED) & (ref_speed > MOVING_REFERENCE))
 
 
 def run_one(scenario: rti_mpc.Scenario, plant: str, steps: int) -> SimResult:
@@ -296,7 +320,7 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
             f"| {_verdict(c['collisions'])} {rt['collision_steps']}/{cv['collision_steps']} "
             f"({rt['min_clearance_m']:.3f}/{cv['min_clearance_m']:.3f}) "
             f"| {_verdict(c['fallbacks'])} {rt['replanner_fallback_pct']:.1f}/"
-            f"{rt['tracker_fallback_pct']:.1f} "
+            f"{rt['tracker_fallback_pct']:.1f} ({rt['replanner_longest_fallback_streak']}) "
             f"| {_verdict(c['yaw_flips'])} {rt['yaw_flips']}/{cv['yaw_flips']} "
             f"| {_verdict(c['rms'])} {rt['rms_m']:.3f}/{cv['rms_m']:.3f} "
             f"| {_verdict(c['scaled'])} {100 * c['scaled']['value']:.2f} % "
@@ -316,6 +340,24 @@ def summary_counts(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def provenance() -> str:
+    """Which rti_mpc was measured: its folder, and the commit if it is a git checkout.
+
+    The library changes while this set is used to fix it, so a table without the code's
+    identity cannot be compared with the next one.
+    """
+    import subprocess
+    folder = Path(rti_mpc.__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "-C", str(folder), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(folder), "status", "--porcelain", "."],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return f"rti_mpc from {folder} (not a git checkout)"
+    return f"rti_mpc from {folder} at {head}" + (" with uncommitted changes" if dirty else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", action="append", help="scene name (file stem); repeatable")
@@ -324,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help=f"run {QUICK_FRACTION:.0%} of each scene's steps (at least 60)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="folder for stress.md/.json")
+    parser.add_argument("--label", default="", help="what was measured (e.g. a commit), for the header")
     args = parser.parse_args(argv)
     files = scene_files()
     names = args.scene or list(files)
@@ -340,14 +383,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:18s} {backend:5s} {plant:5s} {row['wall_s']:6.1f} s  {verdicts}",
                       file=sys.stderr, flush=True)
     machine = (f"{platform.machine()}, {platform.python_implementation()} "
-               f"{platform.python_version()}, rti_mpc {getattr(rti_mpc, '__version__', '?')}")
+               f"{platform.python_version()}, rti_mpc {getattr(rti_mpc, '__version__', '?')}; "
+               f"{args.label or provenance()}")
     text = "\n".join([
         "# Stress set (issue 10)", "",
         f"`python bench/stress/run.py{' --quick' if args.quick else ''}`; {machine}. "
         "Each cell: verdict, then the real-time loop's value / the converged loop's "
         f"(30 SQP iterations, eps 1e-7). Criteria: no collision where conv has none; "
         f"fallbacks < {100 * FALLBACK_LIMIT} % of steps in each layer (rp = re-planner, "
-        f"tk = tracker); yaw flips (2nd half, |r| > {FLIP_DEADBAND}) <= {FLIP_RATIO} x conv; "
+        f"tk = tracker; in brackets the re-planner's longest streak of failed steps); yaw flips (2nd half, |r| > {FLIP_DEADBAND}) <= {FLIP_RATIO} x conv; "
         f"RMS <= {RMS_RATIO} x conv; the x{SCALE:g} copy's positions / {SCALE:g} within "
         f"{100 * SCALED_TOLERANCE:g} % of the scene size of the original's. Plants: euler = "
         "the model's own step; rk4 = RK4, 4 sub-steps, 0.2 m/s current along +x.", "",
