@@ -1,0 +1,184 @@
+"""Issue 10's stress criteria on a fast subset of the stress set (bench/stress/run.py).
+
+Three scenes, shortened where the failure shows early, on the Euler plant, both backends:
+the real-time loop against the converged loop (30 SQP iterations, eps 1e-7) on each of
+issue 10's criteria. A criterion that the library fails today is marked
+``xfail(strict=True)`` with what was measured, so the lead sees exactly what breaks, and
+the mark turns into a failure (XPASS strict) the moment a fix makes it pass: then remove
+the mark. The full set (eight scenes, two plants) is ``python bench/stress/run.py``.
+
+The scenes are copies in ``tests/stress_scenes`` (the tests ship their fixtures); a test
+checks they have not drifted from the bench's.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import rti_mpc
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = Path(__file__).resolve().parent / "stress_scenes"
+RUNNER = ROOT / "bench" / "stress" / "run.py"
+
+
+def _load_runner():
+    # bench/stress is a folder of scripts, not a package: load the runner by its path
+    spec = importlib.util.spec_from_file_location("stress_run", RUNNER)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and pickling look modules up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+run = _load_runner()
+
+# Steps per scene: long enough that each verdict is clear of its threshold where it can
+# be (dense_field's fallbacks start within 8 s, fast_reference chatters from its second
+# second on, the hairpin needs its whole run to leave and rejoin the reference).
+SUBSET = {"dense_field": 160, "hairpin": 320, "fast_reference": 120}
+BACKENDS = ("osqp", "daqp")
+
+# Measured on main at 574d3c2 (2-core VM, Python 3.11.7), Euler plant, these steps.
+# Values: real-time loop / limit.
+KNOWN_FAILURES = {
+    ("dense_field", "osqp", "fallbacks"):
+        "lock-in: OSQP hits max_iter on 3.75 % of the re-planner's steps (limit 0.5 %)",
+    ("dense_field", "osqp", "scaled"):
+        "unit dependence: the x25 copy freezes, 42 % of the scene size off (limit 1 %)",
+    ("hairpin", "osqp", "yaw_flips"):
+        "chatter: 23 yaw-rate sign flips in the second half against 1 converged (limit 1.2x)",
+    ("hairpin", "daqp", "yaw_flips"):
+        "chatter: 21 yaw-rate sign flips in the second half against 1 converged (limit 1.2x)",
+    ("hairpin", "osqp", "rms"):
+        "RMS 0.588 m against 0.381 m converged: 1.54x (limit 1.5x; marginal)",
+    ("hairpin", "daqp", "rms"):
+        "RMS 0.590 m against 0.381 m converged: 1.55x (limit 1.5x; marginal)",
+    ("hairpin", "osqp", "scaled"):
+        "unit dependence: the x25 copy is 1.4 % of the scene size off (limit 1 %; marginal)",
+    ("fast_reference", "osqp", "yaw_flips"):
+        "chatter: 59 yaw-rate sign flips in 60 steps against 0 converged",
+    ("fast_reference", "daqp", "yaw_flips"):
+        "chatter: 59 yaw-rate sign flips in 60 steps against 0 converged",
+}
+
+_ROWS: dict[tuple[str, str], dict] = {}
+
+
+def _row(scene: str, backend: str) -> dict:
+    """One (scene, backend) of the runner on the Euler plant, computed once per session."""
+    key = (scene, backend)
+    if key not in _ROWS:
+        _ROWS[key] = run.evaluate(scene, SCENES / f"{scene}.toml", backend, "euler",
+                                  steps=SUBSET[scene])
+    return _ROWS[key]
+
+
+def _cases():
+    for scene in SUBSET:
+        for backend in BACKENDS:
+            for criterion in run.CRITERIA:
+                reason = KNOWN_FAILURES.get((scene, backend, criterion))
+                marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
+                yield pytest.param(scene, backend, criterion, marks=marks,
+                                   id=f"{scene}-{backend}-{criterion}")
+
+
+@pytest.mark.parametrize(("scene", "backend", "criterion"), list(_cases()))
+def test_stress_criterion(scene: str, backend: str, criterion: str) -> None:
+    row = _row(scene, backend)
+    verdict = row["criteria"][criterion]
+    if verdict["ok"] is None:
+        # only "collisions" can be undefined: the converged loop itself touches an obstacle
+        pytest.skip(f"{criterion}: not judged ({verdict['limit']})")
+    assert verdict["ok"], (f"{scene}/{backend}: {criterion} = {verdict['value']!r}, "
+                           f"limit {verdict['limit']!r}; rt {row['rt']}, conv {row['conv']}")
+
+
+# --------------------------------------------------------------------------- the harness
+
+
+def test_converged_reference_is_trustworthy() -> None:
+    # The criteria compare against the converged loop: if it failed its QPs or collided the
+    # ratios would hold the real-time loop to a broken yardstick.
+    for scene in SUBSET:
+        for backend in BACKENDS:
+            conv = _row(scene, backend)["conv"]
+            assert conv["replanner_fallback_pct"] == 0.0 and conv["tracker_fallback_pct"] == 0.0
+            assert conv["collision_steps"] == 0
+
+
+def test_scaled_copy_is_the_same_problem() -> None:
+    # DAQP solves each QP exactly, so on a correctly scaled copy it must retrace the original
+    # to rounding: a weight the scaling missed shows here, not as "unit dependence".
+    for scene in SUBSET:
+        row = _row(scene, "daqp")
+        assert row["scaled_max_deviation_m"] < 1e-6 * row["scene_size_m"], scene
+
+
+def test_scaled_copy_scales_every_length_and_time() -> None:
+    base = rti_mpc.load_scenario(str(SCENES / "dense_field.toml"))
+    big = run.scaled(base, 25.0)
+    assert big.dt == pytest.approx(25 * base.dt)
+    assert big.vehicle_radius == pytest.approx(25 * base.vehicle_radius)
+    assert big.limits.u == base.limits.u and big.limits.r == pytest.approx(base.limits.r / 25)
+    assert big.limits.dr == pytest.approx(base.limits.dr / 625)
+    t = base.dt * np.arange(50)
+    np.testing.assert_allclose(big.reference.evaluate(25 * t)[:, :2],
+                               25 * base.reference.evaluate(t)[:, :2])
+    assert big.replanner.Q[0] == pytest.approx(base.replanner.Q[0] / 625)
+    assert big.replanner.R[2] == pytest.approx(base.replanner.R[2] * 625)
+    assert big.replanner.obstacle_range == pytest.approx(25 * base.replanner.obstacle_range)
+
+
+def test_yaw_flips_count_sign_changes_outside_the_deadband() -> None:
+    n = 40
+    inputs = np.zeros((n, 3))
+    inputs[n // 2:, 2] = 0.6 * (-1.0) ** np.arange(n // 2)  # period-2 chatter at the bound
+    assert run.yaw_flips(SimpleNamespace(inputs=inputs, steps=n)) == n // 2 - 1
+    inputs[n // 2:, 2] = 0.04 * (-1.0) ** np.arange(n // 2)  # noise inside the deadband
+    assert run.yaw_flips(SimpleNamespace(inputs=inputs, steps=n)) == 0
+    inputs[:n // 2, 2] = 0.6 * (-1.0) ** np.arange(n // 2)  # the first half does not count
+    assert run.yaw_flips(SimpleNamespace(inputs=inputs, steps=n)) == 0
+    inputs[n // 2:, 2] = np.linspace(0.5, -0.5, n // 2)  # one slow sweep through zero: one flip
+    assert run.yaw_flips(SimpleNamespace(inputs=inputs, steps=n)) == 1
+
+
+def test_judge_applies_the_issue_thresholds() -> None:
+    rt = dict(collision_steps=3, replanner_fallback_pct=0.4, tracker_fallback_pct=0.6,
+              yaw_flips=12, rms_m=1.5)
+    conv = dict(collision_steps=0, yaw_flips=10, rms_m=1.0)
+    c = run.judge(rt, conv, 0.02)
+    assert (c["collisions"]["ok"], c["fallbacks"]["ok"], c["yaw_flips"]["ok"], c["rms"]["ok"],
+            c["scaled"]["ok"]) == (False, False, True, True, False)
+    # where the converged loop collides too, a collision is not held against the controller
+    assert run.judge(rt, dict(conv, collision_steps=2), 0.0)["collisions"]["ok"] is None
+
+
+def test_bench_scenes_and_test_copies_agree() -> None:
+    # the copies are the bench's scenes; a scene edited in one place only would make the
+    # tests and the table measure different things
+    for scene in SUBSET:
+        assert (SCENES / f"{scene}.toml").read_text() == (
+            ROOT / "bench" / "stress" / f"{scene}.toml").read_text(), scene
+
+
+def test_runner_writes_table_and_json(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert run.main(["--scene", "hairpin", "--backend", "daqp", "--plant", "euler", "--quick",
+                     "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "stress.md").read_text()
+    lines = [line for line in text.splitlines() if line.startswith("| hairpin | daqp | euler")]
+    assert len(lines) == 1 and lines[0].count("PASS") + lines[0].count("FAIL") == 5
+    data = json.loads((tmp_path / "stress.json").read_text())
+    (row,) = data["rows"]
+    assert data["quick"] is True and row["steps"] == max(60, int(run.QUICK_FRACTION * 320))
+    assert all(math.isfinite(row["rt"][k]) for k in ("rms_m", "min_clearance_m", "step_median_us"))
+    assert text in capsys.readouterr().out
