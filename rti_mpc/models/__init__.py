@@ -8,7 +8,8 @@ writes their own with two ``@numba.njit`` functions (see
 """
 
 from .base import DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE, Model, check_jacobians
+from .fossen import PRESETS, FossenParameters, fossen3dof_model, preset
 from .kinematic import kinematic_model
 
 __all__ = ["Model", "check_jacobians", "kinematic_model", "DYNAMICS_SIGNATURE",
-           "JACOBIANS_SIGNATURE"]
+           "JACOBIANS_SIGNATURE", "preset", "PRESETS", "FossenParameters", "fossen3dof_model"]
