@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+import dataclasses
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -73,6 +74,11 @@ class StepInfo:
         Seconds of the whole step (both phases).
     fallback : bool
         Whether the step fell back to the shifted previous solution.
+    rescued : bool
+        Whether the step's QP failed on the backend and was solved by the rescue
+        backend (``SolverSettings.rescue``) instead.
+    rescue_count : int
+        Rescued QPs since construction (or :meth:`RtiCore.reset`).
     fallback_count : int
         Fallbacks since construction (or :meth:`RtiCore.reset`).
     consecutive_failures : int
@@ -92,6 +98,8 @@ class StepInfo:
     qp_time: float = 0.0
     total_time: float = 0.0
     fallback: bool = False
+    rescued: bool = False
+    rescue_count: int = 0
     fallback_count: int = 0
     consecutive_failures: int = 0
     steps: int = 0
@@ -179,6 +187,10 @@ class RtiCore:
         self._nominal()
         self.backend = make_backend(qp, solver)
         self.info.backend = self.backend.name
+        # built now, not at the first failure: a failing step must not allocate a solver
+        self.rescue = (None if solver.rescue in (None, solver.backend)
+                       else make_backend(qp, dataclasses.replace(solver, backend=solver.rescue,
+                                                                 rescue=None)))
         self._cold = True
         self._prepared = False
 
@@ -291,6 +303,7 @@ class RtiCore:
         self._nominal()
         self.backend.reset(cold=True)
         self.info.fallback_count = 0
+        self.info.rescue_count = 0
         self.info.consecutive_failures = 0
         self.info.steps = 0
         self.info.status = SolverStatus.NOT_RUN
@@ -367,6 +380,9 @@ class RtiCore:
         if self._cold:
             qp.z[:] = 0.0
             qp.x[:] = qp.x0
+            # start from the last applied input, not from rest: after a cold restart a
+            # guess of zero would pull the first command toward a jump to zero
+            qp.w[:] = qp.u_prev
             self.backend.forget_duals()
             self._cold = False
             iterations = self.solver_settings.first_step_iterations
@@ -378,6 +394,7 @@ class RtiCore:
         info.qp_count = 0
         info.qp_time = 0.0
         info.fallback = False
+        info.rescued = False
         warm = self.solver_settings.warm_start
         for _ in range(iterations):
             if not linearised:
@@ -390,6 +407,8 @@ class RtiCore:
             info.qp_count += 1
             info.iterations += self.backend.iterations
             info.status = status
+            if status is not SolverStatus.SOLVED and self.rescue is not None:
+                status = self._rescue(status)
             if status is not SolverStatus.SOLVED:
                 self._fall_back()
                 break
@@ -433,6 +452,28 @@ class RtiCore:
         qp.linearise_dynamics()
         self._z_lin[:] = qp.z
         self.backend.prepare()
+
+    def _rescue(self, failed: SolverStatus) -> SolverStatus:
+        """Solve the same stage QP on the rescue backend; its status (SOLVED on success)."""
+        info = self.info
+        rescue = self.rescue
+        rescue.prepare()
+        status = rescue.feedback(True)
+        info.qp_time += rescue.solve_time
+        info.iterations += rescue.iterations
+        if status is not SolverStatus.SOLVED:
+            return failed
+        info.rescued = True
+        info.rescue_count += 1
+        if info.consecutive_failures == 0 or info.rescue_count == 1:
+            warnings.warn(
+                f"QP {failed.name} ({self.backend.name}): solved by the rescue backend "
+                f"{rescue.name} (see StepInfo.rescued)", RtiMpcWarning, stacklevel=4,
+            )
+        # the primary's duals and adapted rho belong to the failed solve
+        self.backend.reset(cold=False)
+        info.status = SolverStatus.SOLVED
+        return SolverStatus.SOLVED
 
     def _fall_back(self) -> None:
         """Keep the shifted previous inputs, clipped to the bounds, rolled out from x0."""

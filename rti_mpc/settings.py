@@ -33,12 +33,12 @@ BACKENDS = ("osqp", "daqp")
 QPSOLVERS_PREFIX = "qpsolvers:"
 
 
-def _check_backend(owner: str, value: object) -> None:
+def _check_backend(owner: str, value: object, field_name: str = "backend") -> None:
     # Only the spelling is checked: importing qpsolvers here would make settings heavy.
     if not isinstance(value, str) or not (
         value in BACKENDS or (value.startswith(QPSOLVERS_PREFIX) and value[len(QPSOLVERS_PREFIX):])
     ):
-        raise ValueError(f"{owner}.backend: expected 'osqp', 'daqp' or 'qpsolvers:NAME', "
+        raise ValueError(f"{owner}.{field_name}: expected 'osqp', 'daqp' or 'qpsolvers:NAME', "
                          f"got {value!r}")
 
 
@@ -132,6 +132,12 @@ class SolverSettings:
     warm_start : bool
         Warm-start OSQP's primal and dual from the shifted previous solution;
         ``False`` starts every QP from zero (for comparisons).
+    rescue : str or None
+        Backend that solves the same QP when ``backend`` fails (iteration cap, time
+        limit, inaccurate or non-finite result) before the core falls back: default
+        ``"daqp"``, exact and independent of the units, so an ADMM failure never
+        becomes the vehicle's behaviour while the QP is solvable. ``None``, or the
+        same name as ``backend``, falls back at once (the first release's behaviour).
     """
 
     sqp_iterations: int = 1
@@ -148,10 +154,13 @@ class SolverSettings:
     max_consecutive_failures: int = 5
     warm_start: bool = True
     backend: str = "osqp"
+    rescue: str | None = "daqp"
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
         _check_backend(owner, self.backend)
+        if self.rescue is not None:
+            _check_backend(owner, self.rescue, "rescue")
         flag(f"{owner}.warm_start", self.warm_start)
         count(f"{owner}.sqp_iterations", self.sqp_iterations, 1)
         count(f"{owner}.first_step_iterations", self.first_step_iterations, 1)

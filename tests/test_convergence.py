@@ -133,6 +133,9 @@ def _two_cycle_problem(solver):
     eta = np.array([*rng.normal(size=2), rng.uniform(-7.0, 7.0)])
     plan = smooth_plan(rng, eta, settings.horizon, settings.dt, np.array([1.5, 0.5, 0.5]))
     nu_prev = np.clip(rng.normal(size=3) * 0.5, -limits.upper, limits.upper)
+    # without increment weights or rate rows the last input only seeds the cold start
+    # (w = nu_prev): start from rest, where the undamped iteration cycles
+    nu_prev[:] = 0.0
     tracker = Tracker(settings)
     tracker.step(eta, plan, nu_prev)
     problem = tracker_problem(settings, eta, plan, nu_prev)

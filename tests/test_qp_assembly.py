@@ -371,7 +371,8 @@ def _first_qp_objective(layer, x0, nu_prev):
 def test_tracker_objective_is_the_dense_model_at_the_solution(seed, N, Nc, limits, r_delta, lm):
     """``StepInfo.objective`` (``gauss_newton_value``) is the dense QP's model at the solution.
 
-    A cold core linearises at rest at the measurement (x_k = x0, w = 0); with one QP
+    A cold core linearises at the measurement holding the last input (x_k = x0,
+    w = nu_prev); with one QP
     per step the model is evaluated at that QP's solution, whatever its accuracy.
     """
     rng = np.random.default_rng(900 + seed)
@@ -387,7 +388,8 @@ def test_tracker_objective_is_the_dense_model_at_the_solution(seed, N, Nc, limit
     nu_prev = np.clip(nu_prev, -limits.upper, limits.upper)  # feasible rate rows
     tracker.step(x0, ref, nu_prev)
     objective, z = _first_qp_objective(tracker, x0, nu_prev)
-    dense = tracker_qp(settings, ref, np.tile(x0, (N + 1, 1)), np.zeros((Nc, 3)), x0, nu_prev)
+    dense = tracker_qp(settings, ref, np.tile(x0, (N + 1, 1)), np.tile(nu_prev, (Nc, 1)), x0,
+                       nu_prev)
     expected = dense.model(z)
     assert abs(objective - expected) <= 1e-9 * max(1.0, abs(expected)), (objective, expected)
 
@@ -412,7 +414,7 @@ def test_replanner_objective_is_the_dense_model_at_the_solution(seed, hard):
     replanner.step(x0, 0.0, nu_prev)
     objective, z = _first_qp_objective(replanner, x0, nu_prev)
     ref = replanner.reference.copy()
-    dense = replanner_qp(settings, ref, packed, np.tile(x0, (N + 1, 1)), np.zeros((Nc, 3)), x0,
+    dense = replanner_qp(settings, ref, packed, np.tile(x0, (N + 1, 1)), np.tile(nu_prev, (Nc, 1)), x0,
                          nu_prev)
     assert np.any(clearances(np.tile(x0, (N + 1, 1)), packed) < 0.5)  # the potential acts
     expected = dense.model(z)

@@ -363,9 +363,12 @@ def test_controller_refuses_mismatched_layers(circle):
 
 # ================================================================ fault injection
 
+# the faults hit OSQP and its rescue alike (rescue=None): the fallback is under test here;
+# test_the_rescue_backend_solves_what_osqp_fails_on covers the rescue
 FAULTS = [
-    pytest.param(dict(max_iter=1), SolverStatus.MAX_ITER_REACHED, id="max_iter=1"),
-    pytest.param(dict(time_limit=1e-6), SolverStatus.TIME_LIMIT_REACHED, id="time_limit=1e-6"),
+    pytest.param(dict(max_iter=1, rescue=None), SolverStatus.MAX_ITER_REACHED, id="max_iter=1"),
+    pytest.param(dict(time_limit=1e-6, rescue=None), SolverStatus.TIME_LIMIT_REACHED,
+                 id="time_limit=1e-6"),
 ]
 
 
@@ -433,12 +436,17 @@ def _set_fault(ctrl: Controller, layer: str, fault: dict | None) -> None:
         if not hasattr(core, "_healthy_settings"):
             core._healthy_settings = core.solver_settings
             assert backend.settings is core.solver_settings
+        # the fallback is what these tests exercise: the rescue backend (which would
+        # solve the QP OSQP fails on) is off while the fault is on
+        if not hasattr(core, "_healthy_rescue"):
+            core._healthy_rescue = core.rescue
+        core.rescue = core._healthy_rescue if fault is None else None
         if fault is None:
             settings = core._healthy_settings
             backend._solver.update_settings(max_iter=DEFAULT_MAX_ITER, time_limit=1e10)
         else:
             settings = dataclasses.replace(core._healthy_settings, **fault)
-            backend._solver.update_settings(**fault)
+            backend._solver.update_settings(**{k: v for k, v in fault.items() if k != "rescue"})
         core.solver_settings = settings
         backend.settings = settings
 
@@ -493,11 +501,9 @@ def test_tracker_fallback_is_the_shifted_previous_input(name):
         info = ctrl.info.tracker
         assert info.fallback and info.status is SolverStatus.MAX_ITER_REACHED
         assert info.consecutive_failures == f
-        if f <= limit:
-            assert np.array_equal(nu, held), (f, nu, held)
-        else:
-            # after max_consecutive_failures the core restarted cold: nothing to hold
-            assert np.array_equal(nu, np.zeros(3)), (f, nu)
+        # also after the cold restart at max_consecutive_failures: the cold start holds
+        # the last applied input, so the command never jumps to zero
+        assert np.array_equal(nu, held), (f, nu, held)
         eta = euler_step(eta, nu, scenario.dt)
 
 
@@ -802,3 +808,28 @@ def test_a_failure_streak_warns_once():
         _w.simplefilter("error", rti_mpc.RtiMpcWarning)
         step_ok(ctrl, eta, 24 * scenario.dt, scenario.limits)
     assert ctrl.info.tracker.status is SolverStatus.SOLVED
+
+
+@pytest.mark.parametrize("name", ["circle", "polyline"])
+def test_the_rescue_backend_solves_what_osqp_fails_on(name):
+    """A permanent OSQP fault on the re-planner is rescued by DAQP: no fallback at all,
+    and the plans are those of a re-planner that runs on DAQP from the start."""
+    scenario = rti_mpc.load_scenario(name)
+    faulty = Controller.from_scenario(scenario)
+    daqp_replanner = dataclasses.replace(
+        scenario.replanner, solver=dataclasses.replace(scenario.replanner.solver, backend="daqp"))
+    reference = Controller.from_scenario(dataclasses.replace(scenario, replanner=daqp_replanner))
+    faulty.replanner.core.backend._solver.update_settings(max_iter=1)
+    eta = np.array(scenario.initial_state, dtype=float)
+    for n in range(120):
+        t = n * scenario.dt
+        nu = faulty.step(eta, t).copy()
+        reference.step(eta, t)
+        info = faulty.info.replanner
+        assert info.rescued and not info.fallback and info.status is SolverStatus.SOLVED
+        np.testing.assert_allclose(faulty.plan, reference.plan, rtol=0, atol=1e-9)
+        eta = euler_step(eta, nu, scenario.dt)
+    # the first, cold step solves first_step_iterations QPs, every one rescued
+    first = scenario.replanner.solver.first_step_iterations
+    assert faulty.info.replanner.rescue_count == 120 + first - 1
+    assert faulty.info.replanner.fallback_count == 0
