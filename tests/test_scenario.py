@@ -757,3 +757,16 @@ def test_the_shipped_format_documents_the_exact_defaults_and_paper_values():
         as_toml = [list(v) if isinstance(v, tuple) else v for v in (defaults[key], paper[key])]
         assert default == as_toml[0], key
         assert (as_toml[0] if paper_value == "same" else paper_value) == as_toml[1], key
+
+
+@pytest.mark.parametrize("word, expected", [("none", None), ("osqp", "osqp"), ("daqp", "daqp")])
+def test_solver_rescue_key(tmp_path, word, expected):
+    data = mutate(VALID, [("solver", {"rescue": word})])
+    scenario = load_scenario(write(tmp_path, data, "rescue.toml"))
+    assert scenario.replanner.solver.rescue == expected
+    assert scenario.tracker.solver.rescue == expected
+
+
+def test_solver_rescue_refuses_an_unknown_backend(tmp_path):
+    data = mutate(VALID, [("tracker.solver", {"rescue": "gurobi"})])
+    assert_refused(write(tmp_path, data), "tracker.solver.rescue")
