@@ -47,13 +47,11 @@ run = _load_runner()
 SUBSET = {"dense_field": 160, "hairpin": 320, "fast_reference": 120}
 BACKENDS = ("osqp", "daqp")
 
-# Measured on main at 574d3c2 (2-core VM, Python 3.11.7), Euler plant, these steps.
-# Values: real-time loop / limit.
+# Measured on main at 025774c (2-core VM, Python 3.11.7), Euler plant, these steps. Before
+# the rescue backend (8d129c8) dense_field/osqp failed "fallbacks" (3.75 % of steps at the
+# iteration cap) and "scaled" (the x25 copy froze, 42 % of the scene size off): those
+# cases now guard the fix.
 KNOWN_FAILURES = {
-    ("dense_field", "osqp", "fallbacks"):
-        "lock-in: OSQP hits max_iter on 3.75 % of the re-planner's steps (limit 0.5 %)",
-    ("dense_field", "osqp", "scaled"):
-        "unit dependence: the x25 copy freezes, 42 % of the scene size off (limit 1 %)",
     ("hairpin", "osqp", "yaw_flips"):
         "chatter: 23 yaw-rate sign flips in the second half against 1 converged (limit 1.2x)",
     ("hairpin", "daqp", "yaw_flips"):
@@ -63,7 +61,8 @@ KNOWN_FAILURES = {
     ("hairpin", "daqp", "rms"):
         "RMS 0.590 m against 0.381 m converged: 1.55x (limit 1.5x; marginal)",
     ("hairpin", "osqp", "scaled"):
-        "unit dependence: the x25 copy is 1.4 % of the scene size off (limit 1 %; marginal)",
+        "unit dependence: OSQP reports SOLVED in both units, but the x25 copy ends 1.4 % of the "
+        "scene size off (limit 1 %): its eps 1e-4 is not unit-free",
     ("fast_reference", "osqp", "yaw_flips"):
         "chatter: 59 yaw-rate sign flips in 60 steps against 0 converged",
     ("fast_reference", "daqp", "yaw_flips"):

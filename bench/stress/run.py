@@ -39,7 +39,7 @@ import numpy as np
 import rti_mpc
 from rti_mpc.geometry import (CircleObstacle, CircleReference, PointObstacle, SegmentObstacle,
                               WaypointReference)
-from rti_mpc.metrics import tracking_error
+from rti_mpc.metrics import normalised_jumps, tracking_error
 from rti_mpc.rti import SolverStatus
 from rti_mpc.simulate import Disturbances, SimResult, simulate
 
@@ -232,6 +232,9 @@ def measure(result: SimResult) -> dict[str, Any]:
         "replanner_longest_fallback_streak": longest_run(result.replanner_status != solved),
         "tracker_longest_fallback_streak": longest_run(result.tracker_status != solved),
         "stalled_s": stalled_seconds(result),
+        # issue 10 item 5's one-step kicks: a jump of more than half an input's bound in one
+        # sample, after the start from rest (t >= 1 s)
+        "kicks": kicks(result),
         "yaw_flips": yaw_flips(result),
         "rms_m": tracking_error(result)["rms_position"],
         "final_error_m": tracking_error(result)["final_position"],
@@ -239,6 +242,16 @@ def measure(result: SimResult) -> dict[str, Any]:
         "step_p99_us": float(np.percentile(step_us, 99)) if step_us.size else math.nan,
         "replanner_iterations_max": int(result.iterations[:, 0].max()),
     }
+
+
+KICK = 0.5                 # normalised one-sample jump counted as a kick
+KICK_AFTER_S = 1.0
+
+
+def kicks(result: SimResult) -> int:
+    """Samples after KICK_AFTER_S whose input jumps by more than KICK of a bound."""
+    jumps = np.abs(normalised_jumps(result))[result.time[:result.steps] >= KICK_AFTER_S]
+    return int(np.count_nonzero(jumps.max(axis=1) > KICK)) if jumps.size else 0
 
 
 def stalled_seconds(result: SimResult) -> float:
@@ -310,8 +323,9 @@ def _verdict(c: dict) -> str:
 
 def table(rows: Iterable[dict[str, Any]]) -> str:
     """The markdown table: one line per (scene, backend, plant), rt value / converged value."""
-    head = ("| scene | backend | plant | collisions rt/conv (min clr m) | fallbacks % rp/tk "
-            "| yaw flips rt/conv | RMS m rt/conv | scaled dev / size | step med/p99 us |")
+    head = ("| scene | backend | plant | collisions rt/conv (min clr m) | fallbacks % rp/tk (rp streak) "
+            "| yaw flips rt/conv | RMS m rt/conv | scaled dev / size (its rp fallbacks) "
+            "| step med/p99 us |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         c, rt, cv = r["criteria"], r["rt"], r["conv"]
@@ -324,6 +338,7 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
             f"| {_verdict(c['yaw_flips'])} {rt['yaw_flips']}/{cv['yaw_flips']} "
             f"| {_verdict(c['rms'])} {rt['rms_m']:.3f}/{cv['rms_m']:.3f} "
             f"| {_verdict(c['scaled'])} {100 * c['scaled']['value']:.2f} % "
+            f"(fb {r['scaled_run']['replanner_fallback_pct']:.0f} %) "
             f"| {rt['step_median_us']:.0f}/{rt['step_p99_us']:.0f} |")
     return "\n".join(lines)
 
