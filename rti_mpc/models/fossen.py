@@ -55,11 +55,13 @@ __all__ = ["FossenParameters", "fossen3dof_model", "fossen_parameters", "preset"
 _MINV, _Q, _DL, _DQ, _B = 2, 11, 38, 47, 56
 
 
-@njit(cache=True)
-def _forces(p, nu0, nu1, nu2, fe, tau):  # pragma: no cover - compiled
-    """Generalized forces [X, Y, N] at relative velocity nu and effective inputs fe."""
+@njit(cache=True, inline="always")
+def _forces(p, nu0, nu1, nu2, x, f):  # pragma: no cover - compiled
+    """Generalized forces (X, Y, N) at relative velocity nu (a tuple: no allocation)."""
     nf = int(p[0])
+    lag = p[1] > 0.5
     nu = (nu0, nu1, nu2)
+    t0 = t1 = t2 = 0.0  # scalars, not a list: a list is a heap allocation per call
     for i in range(3):
         t = 0.0
         for j in range(3):
@@ -68,11 +70,20 @@ def _forces(p, nu0, nu1, nu2, fe, tau):  # pragma: no cover - compiled
             for k in range(3):
                 t += p[_Q + 9 * i + 3 * j + k] * nj * nu[k]
         for j in range(nf):
-            t += (p[_B + nf * i + j] + nu0 * nu0 * p[_B + 3 * nf + nf * i + j]) * fe[j]
-        tau[i] = t
+            # the force input j delivers: its actuator state with a lag, else the command
+            # (inline: a helper call here costs ten times the arithmetic)
+            fj = x[6 + j] if (lag and p[_B + 6 * nf + j] > 0.0) else f[j]
+            t += (p[_B + nf * i + j] + nu0 * nu0 * p[_B + 3 * nf + nf * i + j]) * fj
+        if i == 0:
+            t0 = t
+        elif i == 1:
+            t1 = t
+        else:
+            t2 = t
+    return t0, t1, t2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
     """Continuous-time x' into ``out`` with a constant inertial current (cx, cy) [m/s].
 
@@ -81,28 +92,26 @@ def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
     ``<= 0`` makes that input act at once (its actuator state is then held).
     """
     nf = int(p[0])
-    lag = p[1] > 0.5
     c, s = math.cos(x[2]), math.sin(x[2])
     u, v, r = x[3], x[4], x[5]
-    fe = np.empty(nf)
-    for j in range(nf):
-        t = p[_B + 6 * nf + j]
-        fe[j] = x[6 + j] if (lag and t > 0.0) else f[j]
-        if lag:
+    if p[1] > 0.5:
+        for j in range(nf):
+            t = p[_B + 6 * nf + j]
             out[6 + j] = (f[j] - x[6 + j]) / t if t > 0.0 else 0.0
-    tau = np.empty(3)
-    _forces(p, u - (c * cx + s * cy), v - (-s * cx + c * cy), r, fe, tau)
+    t0, t1, t2 = _forces(p, u - (c * cx + s * cy), v - (-s * cx + c * cy), r, x, f)
     out[0] = c * u - s * v
     out[1] = s * u + c * v
     out[2] = r
     for i in range(3):
-        out[3 + i] = p[_MINV + 3 * i] * tau[0] + p[_MINV + 3 * i + 1] * tau[1] \
-            + p[_MINV + 3 * i + 2] * tau[2]
+        out[3 + i] = p[_MINV + 3 * i] * t0 + p[_MINV + 3 * i + 1] * t1 + p[_MINV + 3 * i + 2] * t2
 
 
 @njit(cache=True)
-def _rhs_jac(p, x, f, out, Jx, Ju):  # pragma: no cover - compiled
-    """x' (no current) into ``out`` with d x'/d x into Jx (n, n) and d x'/d f into Ju (n, nf)."""
+def _rhs_jac(p, x, f, out, Jx, Ju, work):  # pragma: no cover - compiled
+    """x' (no current) into ``out``, d x'/d x into Jx (n, n), d x'/d f into Ju (n, nf).
+
+    ``work`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d f_effective.
+    """
     nf = int(p[0])
     lag = p[1] > 0.5
     _rhs(p, x, f, 0.0, 0.0, out)
@@ -118,32 +127,27 @@ def _rhs_jac(p, x, f, out, Jx, Ju):  # pragma: no cover - compiled
     Jx[1, 4] = c
     Jx[2, 5] = 1.0
     nu = (x[3], x[4], x[5])
-    fe = np.empty(nf)
-    for j in range(nf):
-        fe[j] = x[6 + j] if lag else f[j]
-    dtau = np.zeros((3, 3))   # d tau / d nu
-    dfe = np.zeros((3, nf))   # d tau / d fe
     for i in range(3):
         for l in range(3):
             d = -p[_DL + 3 * i + l] - 2.0 * p[_DQ + 3 * i + l] * abs(nu[l])
             for k in range(3):
                 d += (p[_Q + 9 * i + 3 * l + k] + p[_Q + 9 * i + 3 * k + l]) * nu[k]
-            dtau[i, l] = d
+            work[i, l] = d
         for j in range(nf):
             buu = p[_B + 3 * nf + nf * i + j]
-            dtau[i, 0] += 2.0 * nu[0] * buu * fe[j]
-            dfe[i, j] = p[_B + nf * i + j] + nu[0] * nu[0] * buu
+            fj = x[6 + j] if lag else f[j]  # a model's lags are all positive
+            work[i, 0] += 2.0 * nu[0] * buu * fj
+            work[i, 3 + j] = p[_B + nf * i + j] + nu[0] * nu[0] * buu
     for i in range(3):
-        for l in range(3):
-            Jx[3 + i, 3 + l] = p[_MINV + 3 * i] * dtau[0, l] + p[_MINV + 3 * i + 1] * dtau[1, l] \
-                + p[_MINV + 3 * i + 2] * dtau[2, l]
-        for j in range(nf):
-            g = p[_MINV + 3 * i] * dfe[0, j] + p[_MINV + 3 * i + 1] * dfe[1, j] \
-                + p[_MINV + 3 * i + 2] * dfe[2, j]
-            if lag:
-                Jx[3 + i, 6 + j] = g
+        for l in range(3 + nf):
+            g = p[_MINV + 3 * i] * work[0, l] + p[_MINV + 3 * i + 1] * work[1, l] \
+                + p[_MINV + 3 * i + 2] * work[2, l]
+            if l < 3:
+                Jx[3 + i, 3 + l] = g
+            elif lag:
+                Jx[3 + i, 3 + l] = g  # the actuator state 6 + j
             else:
-                Ju[3 + i, j] = g
+                Ju[3 + i, l - 3] = g
     if lag:
         for j in range(nf):
             t = p[_B + 6 * nf + j]
@@ -155,19 +159,16 @@ def _rhs_jac(p, x, f, out, Jx, Ju):  # pragma: no cover - compiled
 def _rk4(p, x, f, h, cx, cy, out):  # pragma: no cover - compiled
     """One RK4 step of length h [s] (with a constant current) into ``out``."""
     n = x.shape[0]
-    k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    _rhs(p, x, f, cx, cy, k1)
+    k = np.empty((5, n))  # k1..k4 and the stage point: one allocation
+    y = k[4]
+    _rhs(p, x, f, cx, cy, k[0])
+    for stage in range(1, 4):
+        a = h if stage == 3 else 0.5 * h
+        for i in range(n):
+            y[i] = x[i] + a * k[stage - 1, i]
+        _rhs(p, y, f, cx, cy, k[stage])
     for i in range(n):
-        y[i] = x[i] + 0.5 * h * k1[i]
-    _rhs(p, y, f, cx, cy, k2)
-    for i in range(n):
-        y[i] = x[i] + 0.5 * h * k2[i]
-    _rhs(p, y, f, cx, cy, k3)
-    for i in range(n):
-        y[i] = x[i] + h * k3[i]
-    _rhs(p, y, f, cx, cy, k4)
-    for i in range(n):
-        out[i] = x[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        out[i] = x[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
 
 
 @njit(cache=True)
@@ -177,18 +178,24 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
     With stage points y_1 = x, y_2 = x + h/2 k_1, y_3 = x + h/2 k_2, y_4 = x + h k_3 and
     k_i = F(y_i, f): dk_i/dx = J_i (I + a_i dk_{i-1}/dx), dk_i/df = Jf_i + a_i J_i dk_{i-1}/df.
     The products are plain loops: a BLAS call costs more than the arithmetic at these
-    sizes (n <= 6 + nf).
+    sizes (n <= 6 + nf). One allocation holds every scratch array.
     """
     n = x.shape[0]
     nf = f.shape[0]
-    k = np.empty(n)
-    y = x.copy()
-    Jx = np.empty((n, n))
-    Ju = np.empty((n, nf))
-    kx = np.zeros((n, n))     # d k_{i-1} / d x
-    kf = np.zeros((n, nf))    # d k_{i-1} / d f
-    kx_new = np.empty((n, n))
-    kf_new = np.empty((n, nf))
+    nn, nm = n * n, n * nf
+    buffer = np.zeros(2 * n + 3 * nn + 3 * nm + 3 * (3 + nf))
+    k = buffer[0:n]
+    y = buffer[n:2 * n]
+    o = 2 * n
+    Jx = buffer[o:o + nn].reshape((n, n))
+    kx = buffer[o + nn:o + 2 * nn].reshape((n, n))        # d k_{i-1} / d x
+    kx_new = buffer[o + 2 * nn:o + 3 * nn].reshape((n, n))
+    o += 3 * nn
+    Ju = buffer[o:o + nm].reshape((n, nf))
+    kf = buffer[o + nm:o + 2 * nm].reshape((n, nf))       # d k_{i-1} / d f
+    kf_new = buffer[o + 2 * nm:o + 3 * nm].reshape((n, nf))
+    work = buffer[o + 3 * nm:].reshape((3, 3 + nf))
+    y[:] = x
     A[:, :] = 0.0
     B[:, :] = 0.0
     for i in range(n):
@@ -196,22 +203,24 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
     for stage in range(4):
         a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
         w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
-        _rhs_jac(p, y, f, k, Jx, Ju)
+        _rhs_jac(p, y, f, k, Jx, Ju, work)
+        # nothing depends on the position: columns 0 and 1 of every J_i and dk_i/dx are
+        # zero, so the products skip them (half the work at n = 6)
         for i in range(n):
-            for j in range(n):
+            for j in range(2, n):
                 acc = 0.0
-                for l in range(n):
+                for l in range(2, n):
                     acc += Jx[i, l] * kx[l, j]
                 kx_new[i, j] = Jx[i, j] + a * acc
             for j in range(nf):
                 acc = 0.0
-                for l in range(n):
+                for l in range(2, n):
                     acc += Jx[i, l] * kf[l, j]
                 kf_new[i, j] = Ju[i, j] + a * acc
         kx[:, :] = kx_new
         kf[:, :] = kf_new
         for i in range(n):
-            for j in range(n):
+            for j in range(2, n):
                 A[i, j] += w * kx[i, j]
             for j in range(nf):
                 B[i, j] += w * kf[i, j]
@@ -523,49 +532,52 @@ _PRESET_PARAMETERS = {
 PRESETS = tuple(_PRESET_PARAMETERS)
 """Names :func:`preset` accepts."""
 
-# module-level constants: numba freezes them into the wrappers below, which therefore cache
+# module-level constants: numba freezes them into the wrappers below, which therefore cache.
+# The wrappers are compiled lazily (no signature at decoration; Model compiles them for
+# DYNAMICS_SIGNATURE / JACOBIANS_SIGNATURE, from the cache): importing the package then
+# costs no numba work for presets nobody uses.
 _P_OTTER = pack_parameters(_PRESET_PARAMETERS["otter"])
 _P_OTTER_XN = pack_parameters(_PRESET_PARAMETERS["otter_xn"])
 _P_REMUS100 = pack_parameters(_PRESET_PARAMETERS["remus100"])
 _P_SUPPLY = pack_parameters(_PRESET_PARAMETERS["supply"])
 
 
-@njit(DYNAMICS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _otter_step(x, u, dt, out):  # pragma: no cover - compiled
     _rk4(_P_OTTER, x, u, dt, 0.0, 0.0, out)
 
 
-@njit(JACOBIANS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _otter_jac(x, u, dt, A, B):  # pragma: no cover - compiled
     _rk4_jacobians(_P_OTTER, x, u, dt, A, B)
 
 
-@njit(DYNAMICS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _otter_xn_step(x, u, dt, out):  # pragma: no cover - compiled
     _rk4(_P_OTTER_XN, x, u, dt, 0.0, 0.0, out)
 
 
-@njit(JACOBIANS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _otter_xn_jac(x, u, dt, A, B):  # pragma: no cover - compiled
     _rk4_jacobians(_P_OTTER_XN, x, u, dt, A, B)
 
 
-@njit(DYNAMICS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _remus100_step(x, u, dt, out):  # pragma: no cover - compiled
     _rk4(_P_REMUS100, x, u, dt, 0.0, 0.0, out)
 
 
-@njit(JACOBIANS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _remus100_jac(x, u, dt, A, B):  # pragma: no cover - compiled
     _rk4_jacobians(_P_REMUS100, x, u, dt, A, B)
 
 
-@njit(DYNAMICS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _supply_step(x, u, dt, out):  # pragma: no cover - compiled
     _rk4(_P_SUPPLY, x, u, dt, 0.0, 0.0, out)
 
 
-@njit(JACOBIANS_SIGNATURE, cache=True)
+@njit(cache=True)
 def _supply_jac(x, u, dt, A, B):  # pragma: no cover - compiled
     _rk4_jacobians(_P_SUPPLY, x, u, dt, A, B)
 
