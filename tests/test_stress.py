@@ -16,7 +16,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -34,7 +33,6 @@ def _load_runner():
     # bench/stress is a folder of scripts, not a package: load the runner by its path
     spec = importlib.util.spec_from_file_location("stress_run", RUNNER)
     module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses and pickling look modules up by name
     spec.loader.exec_module(module)
     return module
 

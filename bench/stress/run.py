@@ -37,8 +37,13 @@ from typing import Any, Iterable
 import numpy as np
 
 import rti_mpc
-from rti_mpc.geometry import (CircleObstacle, CircleReference, PointObstacle, SegmentObstacle,
-                              WaypointReference)
+from rti_mpc.geometry import (
+    CircleObstacle,
+    CircleReference,
+    PointObstacle,
+    SegmentObstacle,
+    WaypointReference,
+)
 from rti_mpc.metrics import normalised_jumps, tracking_error
 from rti_mpc.rti import SolverStatus
 from rti_mpc.simulate import Disturbances, SimResult, simulate
@@ -406,10 +411,16 @@ def main(argv: list[str] | None = None) -> int:
         "Each cell: verdict, then the real-time loop's value / the converged loop's "
         f"(30 SQP iterations, eps 1e-7). Criteria: no collision where conv has none; "
         f"fallbacks < {100 * FALLBACK_LIMIT} % of steps in each layer (rp = re-planner, "
-        f"tk = tracker; in brackets the re-planner's longest streak of failed steps); yaw flips (2nd half, |r| > {FLIP_DEADBAND}) <= {FLIP_RATIO} x conv; "
+        f"tk = tracker; in brackets the re-planner's longest streak of failed steps); "
+        f"yaw flips (2nd half, |r| > {FLIP_DEADBAND}) <= {FLIP_RATIO} x conv; "
         f"RMS <= {RMS_RATIO} x conv; the x{SCALE:g} copy's positions / {SCALE:g} within "
         f"{100 * SCALED_TOLERANCE:g} % of the scene size of the original's. Plants: euler = "
-        "the model's own step; rk4 = RK4, 4 sub-steps, 0.2 m/s current along +x.", "",
+        "the model's own step; rk4 = RK4, 4 sub-steps, 0.2 m/s current along +x. "
+        "Reading it: a yaw-flip FAIL on single-digit counts (5/4, 2/1) is a ratio of small "
+        "integers, not chatter; period-2 chatter shows as tens of flips against a handful. "
+        "The scaled copy scales the clearance slacks' weights too (Python settings, not file "
+        "keys), so it is exactly the same problem: under DAQP it retraces the original to "
+        "rounding.", "",
         table(rows), "", summary_counts(rows), ""])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
