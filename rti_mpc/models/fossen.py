@@ -29,7 +29,7 @@ Jacobians. All equations are written once, in numba helpers taking a flat parame
 array ``p``; each preset has two small cached wrappers that pass its module-level
 constant array (numba freezes a global array into the compiled code, so they cache).
 User parameters (:func:`fossen3dof_model`) get wrappers from a closure factory:
-not cached, about 1-2 s of JIT per process and model.
+not cached, about 3 s of JIT per process and model (measured: 3.4 s for the lagged Otter).
 """
 
 from __future__ import annotations
@@ -472,8 +472,11 @@ def _remus100() -> FossenParameters:
     (Y_ura = X_udot, N_uva = Y_vdot - X_udot, N_ura = Y_rdot), which C_A here holds, so
     the lift matrix takes the rest: Y_ur 5.22 + 0.93, N_uv -24.0 + 34.57, N_ur -2.0 - 1.93.
     Thrust: 0..3.86 N, Prestero's propeller thrust at 1500 rpm (his trial speed
-    1.5 m/s; no astern thrust in his model). Rudder: +-15 deg (see the test of the
-    turning circle for the figure it gives).
+    1.5 m/s; no astern thrust in his model). Rudder: +-15 deg, our choice (Prestero's
+    fin lift is linear in the angle, valid at small angles only; Fossen's remus100.py
+    allows 30 deg on its weaker rudder model); a positive angle gives a negative yaw
+    moment (N_uudr < 0: the craft turns to port). At full thrust and rudder it turns on a
+    circle of 11.7 m diameter at 1.27 m/s (tests/test_fossen.py).
     """
     x_udot, y_vdot, y_rdot, n_vdot, n_rdot = -0.93, -35.5, 1.93, 1.93, -4.88
     mass_rigid = np.diag([30.48, 30.48, 3.45])
@@ -669,7 +672,7 @@ def fossen3dof_model(params: FossenParameters, lags: Any = None) -> Model:
     -------
     Model
         One explicit RK4 step per sample and its exact Jacobians. Compiling them takes
-        about 1-2 s per call (numba cannot cache a closure); the presets are cached.
+        about 3 s per call (numba cannot cache a closure); the presets are cached.
     """
     if not isinstance(params, FossenParameters):
         raise ValueError(f"params: expected FossenParameters, got {type(params).__name__}")
@@ -696,6 +699,12 @@ def preset(name: str, lags: Any = None) -> Model:
     -------
     Model
         States ``[x, y, psi, u, v, r]`` (plus the actuator states with ``lags``).
+
+    Notes
+    -----
+    The functions load from numba's cache, but the first Model of each preset in a
+    process still costs about 2-3 s: :class:`Model` wraps them as first-class functions
+    in typed lists, and numba compiles that wrapping (linking the model's code) afresh.
     """
     if name not in _PRESET_PARAMETERS:
         raise ValueError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
