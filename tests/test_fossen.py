@@ -255,6 +255,29 @@ def test_remus_speed_at_full_thrust():
     assert states[-1, 3] == pytest.approx(1.5, rel=5e-2)
 
 
+def test_supply_top_speed_is_the_damping_balance():
+    """Fossen's supply.py gives no speed; its linear D says u = X_max / D_11 (11.7 m/s, 0.1 %).
+
+    (A dynamic-positioning model: linear damping only, so 23 knots is above what such a
+    vessel does in service; the preset is meant for low-speed manoeuvres.)
+    """
+    model = preset("supply")
+    params = fossen_parameters("supply")[0]
+    states = run(model, model.upper * np.array([1.0, 0.0, 0.0]), 1500.0, 0.5)
+    assert states[-1, 3] == pytest.approx(model.upper[0] / params.damping_linear[0, 0], rel=1e-3)
+    assert states[-1, 3] == pytest.approx(11.7, rel=1e-2)
+
+
+@settings(max_examples=20, deadline=None)
+@given(data=st.data())
+def test_otter_variants_agree_through_the_allocation(data):
+    """Commanding [X, N] = B [T_port, T_starboard] is commanding the propellers (1e-12)."""
+    props, xn = preset("otter"), preset("otter_xn")
+    x, thrust = draw_state(data, "otter"), draw_input(data, props)
+    X, N = thrust.sum(), 0.395 * (thrust[0] - thrust[1])
+    assert np.allclose(props.step(x, thrust, 0.1), xn.step(x, [X, N], 0.1), rtol=1e-12, atol=1e-12)
+
+
 def steady_turn(params, f):
     """Steady (u, v, r) from nu' = 0 of the independent ODE."""
     def residual(nu):
