@@ -77,6 +77,10 @@ class ReplanningCost:
         self.input_weight = np.asarray(settings.R, dtype=float)
         self.hard_clearance = settings.hard_clearance and packed.count > 0
         self.sin_tilt = math.sin(settings.symmetry_angle)
+        self.side_memory = np.zeros(packed.count if settings.side_hysteresis else 0)
+        self.side_chosen = np.zeros_like(self.side_memory)
+        """The side (+1 left, -1 right, 0 none) each obstacle is being passed on while it
+        lies dead ahead; kept between steps so the choice does not flip."""
         self._heading = -1 if model.heading_index is None else model.heading_index
         self._px, self._py = model.position_indices
         self._speed_u, self._speed_v = model.speed_indices
@@ -116,7 +120,7 @@ class ReplanningCost:
             K.clearance_halfspaces(
                 core.x_lin, self.reference, self._px, self._py, self._heading, obs.a, obs.b,
                 obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
-                core.hs_normals, core.hs_rhs,
+                self.side_memory, self.side_chosen, core.hs_normals, core.hs_rhs,
             )
         return K.stage_gauss_newton(
             core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
@@ -196,6 +200,8 @@ class Replanner:
     def reset(self) -> None:
         """Forget the previous solution."""
         self.core.reset()
+        self.cost.side_memory[:] = 0.0
+        self.cost.side_chosen[:] = 0.0
         self._plan[:] = 0.0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
@@ -315,6 +321,7 @@ class Replanner:
             self._position[1] = x[py]
             self.cost.set_reference(self._position, self._t)
         core.feedback(x, self.cost)
+        self.cost.side_memory[:] = self.cost.side_chosen  # once per sample (see the kernel)
         self._plan[:] = core.x_solution
         if self.model.heading_index is not None:
             self._plan[:, self.model.heading_index] += core.heading_offset

@@ -324,6 +324,10 @@ class ReplannerSettings(_LayerSettings):
         would cut into it: it is a local minimum even for the converged NLP, and
         the vehicle stops in front of it, clear of it. With the tilt active the
         converged plan differs from the NLP optimum (it keeps the chosen side).
+    side_hysteresis : bool
+        Keep the side chosen for a dead-ahead obstacle from step to step while the
+        tilt acts on it (default); ``False`` chooses afresh at every stage and step
+        (the first release), which can flip sides and kick sideways while parked.
     """
 
     Q: Triple = (10.0, 10.0, 0.1)
@@ -334,6 +338,7 @@ class ReplannerSettings(_LayerSettings):
     hard_clearance: bool = True
     clearance_margin: float = 0.1
     symmetry_angle: float = 0.35
+    side_hysteresis: bool = True
 
     def __post_init__(self) -> None:
         owner = "ReplannerSettings"
@@ -355,6 +360,7 @@ class ReplannerSettings(_LayerSettings):
         if angle >= math.pi / 2:
             raise ValueError(f"{owner}.symmetry_angle: expected an angle in [0, pi/2), got {angle}")
         object.__setattr__(self, "symmetry_angle", angle)
+        flag(f"{owner}.side_hysteresis", self.side_hysteresis)
 
 
 @dataclass(frozen=True)

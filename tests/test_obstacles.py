@@ -17,6 +17,7 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from rti_mpc import Controller, Limits, ReplannerSettings, TrackerSettings
 from rti_mpc import _kernels as K
 from rti_mpc.geometry import (
     CircleObstacle,
@@ -27,6 +28,7 @@ from rti_mpc.geometry import (
     pack_obstacles,
     path_reference_time,
 )
+from rti_mpc.model import euler_step
 
 SAMPLES = 20001
 TOL = 1e-6
@@ -597,7 +599,7 @@ def test_clearance_normals_follow_the_documented_tilt_rule(cases, margin, sin_ti
     normals = np.full((stages, n_obs, 2), np.nan)
     rhs = np.full((stages, n_obs), np.nan)
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs_a, obs_b, radius, active, margin, sin_tilt,
-                           normals, rhs)
+                           np.zeros(len(radius)), np.zeros(len(radius)), normals, rhs)
     for k in range(1, stages + 1):
         travel = ref[k, :2] - ref[k - 1, :2]
         for o in range(n_obs):
@@ -624,6 +626,71 @@ def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
     ref = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, np.array([[3.0, 0.0]]), np.array([[3.0, 0.0]]),
-                           np.array([0.5]), np.array([True]), 0.1, 0.5, normals, rhs)
+                           np.array([0.5]), np.array([True]), 0.1, 0.5, np.zeros(1), np.zeros(1), normals, rhs)
     np.testing.assert_allclose(normals[0, 0], [-math.sqrt(3) / 2, 0.5], atol=1e-15)
     np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
+
+
+def _dead_ahead(memory, ref_moves=True, chosen=None):
+    """One stage 1 m behind a point obstacle dead ahead on a straight reference."""
+    x_lin = np.zeros((2, 3))
+    ref = np.zeros((2, 3))
+    if ref_moves:
+        ref[1, 0] = 0.05
+    obs = np.array([[1.0, 0.0]])
+    normals = np.zeros((1, 1, 2))
+    rhs = np.zeros((1, 1))
+    chosen = np.zeros_like(memory) if chosen is None else chosen
+    tilted = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs, obs, np.array([0.3]),
+                                    np.array([True]), 0.1, 0.5, memory, chosen, normals, rhs)
+    return normals[0, 0], tilted
+
+
+def test_the_tilt_keeps_the_remembered_side():
+    fresh, tilted = _dead_ahead(np.zeros(1))
+    assert tilted == 1 and fresh[1] > 0.0  # exactly centred: left, the memoryless rule
+    memory, chosen = np.array([-1.0]), np.zeros(1)
+    kept, _ = _dead_ahead(memory, chosen=chosen)
+    np.testing.assert_allclose(kept, [fresh[0], -fresh[1]], atol=1e-15)  # mirrored: right
+    assert chosen[0] == -1.0 and memory[0] == -1.0  # chosen again; the memory is read only
+
+
+def test_the_side_is_forgotten_once_nothing_is_tilted():
+    memory, chosen = np.array([1.0]), np.array([1.0])
+    x_lin = np.zeros((2, 3))
+    x_lin[1, :2] = (0.0, 2.0)  # beside the obstacle, not ahead of it: no tilt
+    ref = np.zeros((2, 3))
+    ref[1, 0] = 0.05
+    obs = np.array([[1.0, 0.0]])
+    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs, obs, np.array([0.3]), np.array([True]),
+                           0.1, 0.5, memory, chosen, np.zeros((1, 1, 2)), np.zeros((1, 1)))
+    assert chosen[0] == 0.0
+
+
+def test_no_tilt_where_the_reference_has_stopped():
+    normal, tilted = _dead_ahead(np.zeros(1), ref_moves=False)
+    assert tilted == 0
+    np.testing.assert_allclose(normal, [-1.0, 0.0], atol=1e-15)  # the plain tangent plane
+
+
+@pytest.mark.parametrize("hysteresis", [True, False])
+def test_parked_against_the_obstacle_holding_the_goal_there_is_no_sideways_kick(hysteresis):
+    """The goal lies inside a circle obstacle: the vehicle stops in front of it and stays
+    still (the first release kicked at the sway bound every few seconds here)."""
+    reference = WaypointReference(((0.0, 0.0), (6.0, 0.0)), (0.0, 6.0))
+    limits = Limits(2.0, 2.0, 1.0)
+    controller = Controller(
+        reference, [CircleObstacle((6.0, 0.0), 0.8)],
+        replanner=ReplannerSettings(limits=limits, side_hysteresis=hysteresis,
+                                    R_delta=(0.03, 0.3, 3.0)),
+        tracker=TrackerSettings(limits=limits), vehicle_radius=0.2,
+    )
+    x = np.zeros(3)
+    sway = []
+    for n in range(800):
+        nu = controller.step(x, n * 0.05)
+        if n >= 300:
+            sway.append(abs(nu[1]))
+        x = euler_step(x, nu, 0.05)
+    assert max(sway) < 1e-6
+    assert controller.info.clearance > 0.0

@@ -119,7 +119,7 @@ def stage_gauss_newton(
 @njit(cache=True)
 def clearance_halfspaces(
     x_lin, ref, position_x, position_y, heading_index, obs_a, obs_b, obs_radius, obs_active,
-    margin, sin_tilt, normals, rhs,
+    margin, sin_tilt, side_memory, side_chosen, normals, rhs,
 ):
     """Linearised clearance constraints ``n . p_k + slack >= rhs`` per stage and obstacle.
 
@@ -129,16 +129,34 @@ def clearance_halfspaces(
     normal within ``asin(sin_tilt)`` of the reverse travel direction) and the nearest
     point is a point or a segment end, the normal is tilted to that angle toward the
     side the plan already leans to (left when exactly centred), so the plan slides
-    past on one side instead of stopping in front. The travel direction is the
+    past on one side instead of stopping in front; not where the reference has stopped
+    (a goal: nothing to pass). The travel direction is the
     reference's, else the plan's, else the heading (state ``heading_index``, -1 for
     none: then +x). Inactive obstacles get a zero row with ``rhs = -INF``.
-    Writes ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs).
+
+    ``side_memory`` (n_obs,) is the side each obstacle was passed on in the previous
+    call (+1 left, -1 right, 0 none); a stage where the tilt acts takes that side
+    rather than its own lean, so the choice has hysteresis: a plan that drifts across
+    the centre line does not flip sides (a parked vehicle would kick sideways at every
+    flip). ``side_chosen`` (same shape) receives the side of the first stage that tilts
+    per obstacle (0 where none does): the caller commits it to ``side_memory`` once per
+    sample, so repeated linearisations within a sample see the same memory. An empty
+    ``side_memory`` (shape (0,)) gives the memoryless rule of the first release. Writes ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns how many
+    (stage, obstacle) pairs were tilted.
     """
     n_stages = x_lin.shape[0] - 1
+    n_obs = obs_radius.shape[0]
+    tilted_any = 0
+    chosen = side_chosen
+    chosen[:] = 0.0
+
     for k in range(1, n_stages + 1):
         px, py = x_lin[k, position_x], x_lin[k, position_y]
         tx, ty = ref[k, position_x] - ref[k - 1, position_x], ref[k, position_y] - ref[k - 1, position_y]
         tnorm = math.hypot(tx, ty)
+        # a reference that has stopped has nothing to pass: the goal is where it is
+        # (tilting there kicks a vehicle parked against an obstacle sideways)
+        reference_moves = tnorm > _TINY
         if tnorm <= _TINY:
             tx, ty = px - x_lin[k - 1, position_x], py - x_lin[k - 1, position_y]
             tnorm = math.hypot(tx, ty)
@@ -166,11 +184,18 @@ def clearance_halfspaces(
             else:
                 nx, ny = -tx, -ty
             at_end = s <= 0.0 or s >= 1.0
-            if sin_tilt > 0.0 and at_end:
+            if sin_tilt > 0.0 and at_end and reference_moves:
                 along = nx * tx + ny * ty
                 lateral = nx * lx + ny * ly
                 if along < 0.0 and abs(lateral) < sin_tilt:
-                    side = 1.0 if lateral >= 0.0 else -1.0
+                    remembered = side_memory[o] if side_memory.shape[0] else 0.0
+                    if remembered != 0.0:
+                        side = remembered
+                    else:
+                        side = 1.0 if lateral >= 0.0 else -1.0
+                    if chosen.shape[0] and chosen[o] == 0.0:
+                        chosen[o] = side
+                    tilted_any += 1
                     lateral = side * sin_tilt
                     along = -math.sqrt(1.0 - lateral * lateral)
                     nx = along * tx + lateral * lx
@@ -178,6 +203,7 @@ def clearance_halfspaces(
             normals[k - 1, o, 0] = nx
             normals[k - 1, o, 1] = ny
             rhs[k - 1, o] = obs_radius[o] + margin + nx * cx + ny * cy
+    return tilted_any
 
 
 @njit(cache=True)

@@ -115,8 +115,12 @@ def _rhs_jac(p, x, f, out, Jx, Ju, work):  # pragma: no cover - compiled
     nf = int(p[0])
     lag = p[1] > 0.5
     _rhs(p, x, f, 0.0, 0.0, out)
-    Jx[:, :] = 0.0
-    Ju[:, :] = 0.0
+    n = x.shape[0]
+    for i in range(n):  # loops, not slice assignments: those cost more at these sizes
+        for j in range(n):
+            Jx[i, j] = 0.0
+        for j in range(nf):
+            Ju[i, j] = 0.0
     c, s = math.cos(x[2]), math.sin(x[2])
     u, v = x[3], x[4]
     Jx[0, 2] = -s * u - c * v
