@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from .errors import RtiMpcWarning
 from .geometry import Obstacle, Reference
 from .model import read_state, read_time
 from .replanner import Replanner
@@ -42,6 +44,10 @@ class ControllerInfo:
         Clearance [m] of the last measured state to the nearest active inflated
         obstacle: negative when the vehicle is inside one (the clearance
         constraints then push it out); ``inf`` without obstacles.
+    stalled : bool
+        Whether the vehicle has made almost no progress over the last
+        ``STALL_WINDOW`` seconds while its reference moved on (see
+        :class:`Controller`); one :class:`~rti_mpc.RtiMpcWarning` per stall says why.
     """
 
     replanner: StepInfo
@@ -50,6 +56,7 @@ class ControllerInfo:
     feedback_time: float = 0.0
     steps: int = 0
     clearance: float = math.inf
+    stalled: bool = False
 
     @property
     def inside_obstacle(self) -> bool:
@@ -60,6 +67,13 @@ class ControllerInfo:
     def fallback(self) -> bool:
         """Whether either layer fell back in the last step."""
         return self.replanner.fallback or self.tracker.fallback
+
+
+STALL_WINDOW = 2.0
+"""Seconds over which the stall detector compares the vehicle's and the reference's progress."""
+_STALL_RATIO = 0.1  # stalled: the vehicle covered under a tenth of the reference's way ...
+_STALL_MIN_REFERENCE = 0.2  # ... while the reference moved at least this far [m] ...
+_STALL_MIN_LAG = 0.5  # ... and the vehicle is at least this far behind it [m]
 
 
 class Controller:
@@ -130,6 +144,10 @@ class Controller:
         self._prepared = False
         self._t_prepare = 0
         self.info = ControllerInfo(self.replanner.info, self.tracker.info)
+        # the stall detector's ring of (vehicle x, y, reference x, y), one row per sample
+        self._window = max(2, int(round(STALL_WINDOW / self.dt)) + 1)
+        self._history = np.zeros((self._window, 4))
+        self._px, self._py = plan_model.position_indices
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario") -> "Controller":
@@ -162,6 +180,7 @@ class Controller:
         self._nu[:] = 0.0
         self._last_t = -math.inf
         self._prepared = False
+        self.info.stalled = False
         self.info.steps = 0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
@@ -271,7 +290,38 @@ class Controller:
         self._nu[:] = nu
         info = self.info
         info.clearance = self.replanner.clearance
+        self._watch_progress(info)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
         return self._nu_view
+
+    def _watch_progress(self, info: ControllerInfo) -> None:
+        """Flag a stall: the vehicle stays put while the reference moves away from it."""
+        row = info.steps % self._window
+        history = self._history
+        reference = self.replanner.cost.reference[0]
+        history[row, 0] = self._x[self._px]
+        history[row, 1] = self._x[self._py]
+        history[row, 2] = reference[self._px]
+        history[row, 3] = reference[self._py]
+        if info.steps <= self._window:
+            return
+        oldest = (row + 1) % self._window
+        moved = math.hypot(history[row, 0] - history[oldest, 0], history[row, 1] - history[oldest, 1])
+        reference_moved = math.hypot(history[row, 2] - history[oldest, 2],
+                                     history[row, 3] - history[oldest, 3])
+        lag = math.hypot(history[row, 2] - history[row, 0], history[row, 3] - history[row, 1])
+        stalled = (reference_moved >= _STALL_MIN_REFERENCE and lag >= _STALL_MIN_LAG
+                   and moved < _STALL_RATIO * reference_moved)
+        if stalled and not info.stalled:
+            warnings.warn(
+                f"the vehicle moved {moved:.2f} m in the last {STALL_WINDOW:g} s while its "
+                f"reference moved {reference_moved:.2f} m and is {lag:.2f} m ahead: it is "
+                "stalled, typically in front of an obstacle (a wall square across the path "
+                "has no way round: draw it oblique; a small zeta makes the potential a "
+                "barrier: raise it) or pinned by bounds the reference cannot be followed "
+                "within (see ControllerInfo.stalled)", RtiMpcWarning, stacklevel=4,
+            )
+        info.stalled = stalled
+
