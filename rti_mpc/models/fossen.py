@@ -199,11 +199,12 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
     kf = buffer[o + nm:o + 2 * nm].reshape((n, nf))       # d k_{i-1} / d f
     kf_new = buffer[o + 2 * nm:o + 3 * nm].reshape((n, nf))
     work = buffer[o + 3 * nm:].reshape((3, 3 + nf))
-    y[:] = x
-    A[:, :] = 0.0
-    B[:, :] = 0.0
-    for i in range(n):
-        A[i, i] = 1.0
+    for i in range(n):  # loops, not slice assignments: those cost more at these sizes
+        y[i] = x[i]
+        for j in range(n):
+            A[i, j] = 1.0 if i == j else 0.0
+        for j in range(nf):
+            B[i, j] = 0.0
     for stage in range(4):
         a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
         w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
@@ -221,8 +222,8 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
                 for l in range(2, n):
                     acc += Jx[i, l] * kf[l, j]
                 kf_new[i, j] = Ju[i, j] + a * acc
-        kx[:, :] = kx_new
-        kf[:, :] = kf_new
+        kx, kx_new = kx_new, kx  # swap the buffers instead of copying
+        kf, kf_new = kf_new, kf
         for i in range(n):
             for j in range(2, n):
                 A[i, j] += w * kx[i, j]
