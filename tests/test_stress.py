@@ -45,19 +45,19 @@ run = _load_runner()
 SUBSET = {"dense_field": 160, "hairpin": 320, "fast_reference": 120}
 BACKENDS = ("osqp", "daqp")
 
-# Measured on main at 025774c (2-core VM, Python 3.11.7), Euler plant, these steps. Before
-# the rescue backend (8d129c8) dense_field/osqp failed "fallbacks" (3.75 % of steps at the
-# iteration cap) and "scaled" (the x25 copy froze, 42 % of the scene size off): those
-# cases now guard the fix.
+# Measured on main at f2fd288 (library as of fc966c7; 2-core VM, Python 3.11.7), Euler plant,
+# these steps. Before the rescue backend (8d129c8) dense_field/osqp failed "fallbacks"
+# (3.75 % of steps at the iteration cap) and "scaled" (the x25 copy froze, 42 % of the scene
+# size off); before the side hysteresis (fc966c7) hairpin/daqp failed "yaw_flips" (21
+# against 1): those cases now guard the fixes.
 KNOWN_FAILURES = {
     ("hairpin", "osqp", "yaw_flips"):
-        "chatter: 23 yaw-rate sign flips in the second half against 1 converged (limit 1.2x)",
-    ("hairpin", "daqp", "yaw_flips"):
-        "chatter: 21 yaw-rate sign flips in the second half against 1 converged (limit 1.2x)",
+        "chatter: 9 yaw-rate sign flips in the second half against 1 converged (limit 1.2x); "
+        "DAQP on the same scene has 0, so OSQP's inexact solves feed it",
     ("hairpin", "osqp", "rms"):
-        "RMS 0.588 m against 0.381 m converged: 1.54x (limit 1.5x; marginal)",
+        "RMS 0.583 m against 0.381 m converged: 1.53x (limit 1.5x; marginal)",
     ("hairpin", "daqp", "rms"):
-        "RMS 0.590 m against 0.381 m converged: 1.55x (limit 1.5x; marginal)",
+        "RMS 0.583 m against 0.381 m converged: 1.53x (limit 1.5x; marginal)",
     ("hairpin", "osqp", "scaled"):
         "unit dependence: OSQP reports SOLVED in both units, but the x25 copy ends 1.4 % of the "
         "scene size off (limit 1 %): its eps 1e-4 is not unit-free",
