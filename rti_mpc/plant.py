@@ -6,7 +6,9 @@ finer step than the controller's, through what the prediction model leaves out:
 saturation of the commands at the actuators' limits, first-order actuator lags, and
 a constant ocean current acting on the velocity relative to the water (Fossen's
 ``nu_r = nu - nu_c``: damping, lift, Coriolis and the rudder see the relative
-velocity, the position moves with the velocity over ground).
+velocity, the position moves with the velocity over ground). The rigid-body Coriolis
+term also takes the relative velocity and the current's rotation in the body frame is
+left out, as in Fossen's otter.py: exact with no current or no yaw rate, close otherwise.
 """
 
 from __future__ import annotations

@@ -108,7 +108,7 @@ def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _rhs_jac(p, x, f, out, Jx, Ju, work):  # pragma: no cover - compiled
-    """x' (no current) into ``out``, d x'/d x into Jx (n, n), d x'/d f into Ju (n, nf).
+    """The derivative x' (no current) into ``out``, d x'/d x into Jx (n, n), d x'/d f into Ju (n, nf).
 
     ``work`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d f_effective.
     """
@@ -132,26 +132,26 @@ def _rhs_jac(p, x, f, out, Jx, Ju, work):  # pragma: no cover - compiled
     Jx[2, 5] = 1.0
     nu = (x[3], x[4], x[5])
     for i in range(3):
-        for l in range(3):
-            d = -p[_DL + 3 * i + l] - 2.0 * p[_DQ + 3 * i + l] * abs(nu[l])
+        for m in range(3):
+            d = -p[_DL + 3 * i + m] - 2.0 * p[_DQ + 3 * i + m] * abs(nu[m])
             for k in range(3):
-                d += (p[_Q + 9 * i + 3 * l + k] + p[_Q + 9 * i + 3 * k + l]) * nu[k]
-            work[i, l] = d
+                d += (p[_Q + 9 * i + 3 * m + k] + p[_Q + 9 * i + 3 * k + m]) * nu[k]
+            work[i, m] = d
         for j in range(nf):
             buu = p[_B + 3 * nf + nf * i + j]
             fj = x[6 + j] if lag else f[j]  # a model's lags are all positive
             work[i, 0] += 2.0 * nu[0] * buu * fj
             work[i, 3 + j] = p[_B + nf * i + j] + nu[0] * nu[0] * buu
     for i in range(3):
-        for l in range(3 + nf):
-            g = p[_MINV + 3 * i] * work[0, l] + p[_MINV + 3 * i + 1] * work[1, l] \
-                + p[_MINV + 3 * i + 2] * work[2, l]
-            if l < 3:
-                Jx[3 + i, 3 + l] = g
+        for m in range(3 + nf):
+            g = p[_MINV + 3 * i] * work[0, m] + p[_MINV + 3 * i + 1] * work[1, m] \
+                + p[_MINV + 3 * i + 2] * work[2, m]
+            if m < 3:
+                Jx[3 + i, 3 + m] = g
             elif lag:
-                Jx[3 + i, 3 + l] = g  # the actuator state 6 + j
+                Jx[3 + i, 3 + m] = g  # the actuator state 6 + j
             else:
-                Ju[3 + i, l - 3] = g
+                Ju[3 + i, m - 3] = g
     if lag:
         for j in range(nf):
             t = p[_B + 6 * nf + j]
@@ -214,13 +214,13 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
         for i in range(n):
             for j in range(2, n):
                 acc = 0.0
-                for l in range(2, n):
-                    acc += Jx[i, l] * kx[l, j]
+                for m in range(2, n):
+                    acc += Jx[i, m] * kx[m, j]
                 kx_new[i, j] = Jx[i, j] + a * acc
             for j in range(nf):
                 acc = 0.0
-                for l in range(2, n):
-                    acc += Jx[i, l] * kf[l, j]
+                for m in range(2, n):
+                    acc += Jx[i, m] * kf[m, j]
                 kf_new[i, j] = Ju[i, j] + a * acc
         kx, kx_new = kx_new, kx  # swap the buffers instead of copying
         kf, kf_new = kf_new, kf
@@ -548,6 +548,10 @@ _P_OTTER = pack_parameters(_PRESET_PARAMETERS["otter"])
 _P_OTTER_XN = pack_parameters(_PRESET_PARAMETERS["otter_xn"])
 _P_REMUS100 = pack_parameters(_PRESET_PARAMETERS["remus100"])
 _P_SUPPLY = pack_parameters(_PRESET_PARAMETERS["supply"])
+
+# Repeated on purpose, one pair per preset: numba caches only a module-level function, and
+# only one whose constant array is named in its body (a factory's closures are not cached).
+# A new preset adds its array, its pair and its row in _PRESET_FUNCTIONS.
 
 
 @njit(cache=True)
