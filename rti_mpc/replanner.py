@@ -161,7 +161,8 @@ class Replanner:
         self.cost = ReplanningCost(settings, reference, obstacles, vehicle_radius, model)
         self.core = RtiCore(
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
-            settings.R_delta, self.cost.n_halfspaces, settings.rate_limits,
+            settings.R_delta, self.cost.n_halfspaces, settings.rate_limits, settings.damping,
+            settings.adaptive_damping,
         )
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)

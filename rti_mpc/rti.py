@@ -134,6 +134,12 @@ class RtiCore:
         Clearance constraints per stage (0 for none).
     rate_limits : array_like, shape (nu,), optional
         Largest input rate of change [input unit / s] (``inf`` for none).
+    damping : array_like, shape (nu,), optional
+        Levenberg-Marquardt weights per input, added to the solver's
+        ``input_regularization``.
+    adaptive_damping : bool, optional
+        Apply ``damping`` to an input only while its first planned value alternates
+        from sample to sample (see ``_kernels.adapt_damping``).
     """
 
     def __init__(
@@ -146,6 +152,8 @@ class RtiCore:
         r_delta: np.ndarray | tuple[float, ...] | None = None,
         n_halfspaces: int = 0,
         rate_limits: np.ndarray | tuple[float, ...] | None = None,
+        damping: np.ndarray | tuple[float, ...] | None = None,
+        adaptive_damping: bool = False,
     ) -> None:
         if not isinstance(model, Model):
             raise ValueError(f"model: expected a Model, got {type(model).__name__}")
@@ -164,7 +172,9 @@ class RtiCore:
         self.r_delta = r_delta.copy()
         self.qp = StageQp(
             model, self.horizon, self.control_horizon, self.dt, int(n_halfspaces),
-            rates * self.dt, self.r_delta, solver.input_regularization,
+            rates * self.dt, self.r_delta,
+            solver.input_regularization
+            + (0.0 if damping is None or adaptive_damping else np.asarray(damping, float)),
             solver.slack_weight, solver.slack_weight_linear,
         )
         qp = self.qp
@@ -180,6 +190,14 @@ class RtiCore:
         self._z_lin = np.zeros(qp.n_primal)
         self._x_lin_saved = self._z_lin[: qp.w_offset].reshape(qp.x.shape)
         self._w_lin_saved = self._z_lin[qp.w_offset : qp.slack_offset].reshape(qp.w.shape)
+        self._adaptive = adaptive_damping and damping is not None
+        self._lm_base = qp.lm_weight.copy()
+        self._damping = np.zeros(nu) if damping is None else np.asarray(damping, dtype=float)
+        span = qp.u_upper - qp.u_lower
+        # an alternation counts once the input swings by a tenth of its range
+        self._chatter_threshold = 0.1 * np.where(span < 1e29, span, 10.0)
+        self._last_first_input = np.zeros(nu)
+        self._last_change = np.zeros(nu)
         self.heading_offset = 0.0
         """Multiple of 2 pi [rad] subtracted from the caller's heading: ``x_solution``
         headings plus this are on the caller's branch."""
@@ -302,6 +320,9 @@ class RtiCore:
         self.heading_offset = 0.0
         self._nominal()
         self.backend.reset(cold=True)
+        self.qp.lm_weight[:] = self._lm_base
+        self._last_first_input[:] = 0.0
+        self._last_change[:] = 0.0
         self.info.fallback_count = 0
         self.info.rescue_count = 0
         self.info.consecutive_failures = 0
@@ -421,6 +442,9 @@ class RtiCore:
                 qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
                 qp.slack_quadratic, qp.slack_linear,
             )
+        if self._adaptive:
+            K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
+                            self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.preparation_time + info.feedback_time

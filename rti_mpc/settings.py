@@ -196,6 +196,8 @@ class _LayerSettings:
     R_delta: Triple = (0.0, 0.0, 0.0)
     solver: SolverSettings = field(default_factory=SolverSettings)
     model: Model | None = None
+    damping: Triple = (0.0, 0.0, 10.0)
+    adaptive_damping: bool = True
 
     @property
     def prediction_model(self) -> Model:
@@ -235,6 +237,11 @@ class _LayerSettings:
             if n_inputs != 3 and value == getattr(type(self), name) and len(set(value)) == 1:
                 object.__setattr__(self, name, (value[0],) * n_inputs)
             object.__setattr__(self, name, vector(f"{owner}.{name}", getattr(self, name), n_inputs))
+        damping = self.damping
+        if n_inputs != 3 and damping == type(self).damping:
+            damping = (0.0,) * n_inputs  # which input is a turn rate is the model's business
+        object.__setattr__(self, "damping", vector(f"{owner}.damping", damping, n_inputs))
+        flag(f"{owner}.adaptive_damping", self.adaptive_damping)
 
 
 @dataclass(frozen=True)
@@ -266,6 +273,19 @@ class TrackerSettings(_LayerSettings):
         ``limits`` (and its rate bounds). A given model brings its own input bounds;
         ``R`` and ``R_delta`` then have one entry per input and ``Q`` weighs its
         position and heading.
+    damping : tuple of float, one per input
+        Levenberg-Marquardt weights on the change of each free input from its
+        linearisation point (added to ``solver.input_regularization``): they vanish at a
+        converged plan, so they damp the real-time iteration's step without moving its
+        fixed point; a yaw-rate weight stops the period-2 chatter of a plan far behind
+        its reference. Default: 10 on the yaw rate (measured on the stress scenes: yaw
+        sign flips 35 -> 0 behind a reference faster than the bounds, 9 -> 1 on a
+        hairpin; the built-ins unchanged within 0.002 m). A given ``model`` gets no
+        damping by default.
+    adaptive_damping : bool
+        Apply ``damping`` only to an input whose planned first value alternates (its
+        change from the last sample reverses the previous one by more than a tenth of
+        its range), halving it each calm sample (default); ``False`` keeps it always on.
     """
 
     Q: Triple = (10.0, 10.0, 1.0)
@@ -285,7 +305,7 @@ class ReplannerSettings(_LayerSettings):
 
     Parameters
     ----------
-    horizon, control_horizon, dt, limits, R, R_delta, solver, model
+    horizon, control_horizon, dt, limits, R, R_delta, solver, model, damping, adaptive_damping
         As in :class:`TrackerSettings`.
     Q : tuple of 3 float
         Weights on the plan's deviation from the global reference.

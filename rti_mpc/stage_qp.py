@@ -11,7 +11,7 @@ the input applied at stage k is ``u_k = w_{min(k, Nc-1)}``) and slacks
 
     min   sum_{k=1..N} [ g_k'(z_k - zl_k) + 1/2 (z_k - zl_k)' H_k (z_k - zl_k) ]     z_k = [x_k, u_{k-1}]
         + sum_{j} r_delta . (w_j - w_{j-1})^2        (w_{-1} = u_prev, the last applied input)
-        + lm_weight |w - w_lin|^2 + sum (slack_quadratic s^2 + slack_linear s)
+        + sum_j lm_weight . (w_j - w_lin,j)^2 + sum (slack_quadratic s^2 + slack_linear s)
     s.t.  x_0 = x0 (the measurement)
           x_{k+1} = A_k x_k + B_k u_k + c_k
           u_lower <= w_j <= u_upper
@@ -52,8 +52,8 @@ class StageQp:
         Largest input change per sample (``inf`` for none).
     r_delta : array_like, shape (nu,)
         Weights on input increments.
-    lm_weight : float
-        Levenberg-Marquardt weight on the change of the free inputs.
+    lm_weight : float or array_like, shape (nu,)
+        Levenberg-Marquardt weights on the change of each free input.
     slack_quadratic, slack_linear : float
         Weights of the slacks of the soft rows.
 
@@ -86,7 +86,7 @@ class StageQp:
         n_rows: int,
         rate_step: np.ndarray,
         r_delta: np.ndarray,
-        lm_weight: float,
+        lm_weight: float | np.ndarray,
         slack_quadratic: float,
         slack_linear: float,
     ) -> None:
@@ -105,7 +105,7 @@ class StageQp:
         self.r_delta = np.asarray(r_delta, dtype=float).copy()
         if self.r_delta.shape != (nu,) or self.rate_step.shape != (nu,):
             raise ValueError(f"r_delta, rate_step: expected shape ({nu},)")
-        self.lm_weight = float(lm_weight)
+        self.lm_weight = np.broadcast_to(np.asarray(lm_weight, dtype=float), (nu,)).copy()
         self.slack_quadratic = float(slack_quadratic)
         self.slack_linear = float(slack_linear)
 

@@ -93,7 +93,7 @@ class Tracker:
         self.cost = TrackingCost(settings, model)
         self.core = RtiCore(
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
-            settings.R_delta, 0, settings.rate_limits,
+            settings.R_delta, 0, settings.rate_limits, settings.damping, settings.adaptive_damping,
         )
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)

@@ -9,7 +9,7 @@ write the stage QP into each backend's form.
 """
 
 from .condense import condense, condensed_feedback, expand_condensed, guess_active_set
-from .costs import clearance_halfspaces, gauss_newton_value, stage_gauss_newton
+from .costs import adapt_damping, clearance_halfspaces, gauss_newton_value, stage_gauss_newton
 from .dynamics import (
     all_finite,
     clip_inputs,
@@ -33,7 +33,7 @@ from .geometry import (
 from .sparse import fill_sparse
 
 __all__ = [
-    "INF", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
+    "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
     "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "path_reference_time", "potential_shape", "reference_fill", "reference_point", "rollout",

@@ -122,8 +122,8 @@ def condense(
     for j in range(n_free):
         for i in range(nu):
             m = nu * j + i
-            H[m, m] += 2.0 * r_delta[i] + 2.0 * lm_weight
-            f0[m] -= 2.0 * lm_weight * w_lin[j, i]
+            H[m, m] += 2.0 * r_delta[i] + 2.0 * lm_weight[i]
+            f0[m] -= 2.0 * lm_weight[i] * w_lin[j, i]
             if j >= 1:
                 H[m - nu, m - nu] += 2.0 * r_delta[i]
                 H[m - nu, m] -= 2.0 * r_delta[i]

@@ -237,9 +237,29 @@ def gauss_newton_value(
             previous = u_prev[i] if j == 0 else w[j - 1, i]
             step = w[j, i] - previous
             change = w[j, i] - w_lin[j, i]
-            value += r_delta[i] * step * step + lm_weight * change * change
+            value += r_delta[i] * step * step + lm_weight[i] * change * change
     for k in range(slack.shape[0]):
         for o in range(slack.shape[1]):
             s = slack[k, o]
             value += slack_quadratic * s * s + slack_linear * s
     return value
+
+
+@njit(cache=True)
+def adapt_damping(first_input, last_input, last_change, threshold, damping, base, lm_weight):
+    """Levenberg-Marquardt weights that switch on where the plan's first input alternates.
+
+    Input ``i`` alternates when its change from the last sample reverses the previous
+    change and exceeds ``threshold[i]``: then ``lm_weight[i] = base[i] + damping[i]``;
+    otherwise the extra weight halves each sample. Updates ``last_input`` and
+    ``last_change`` (nu,) for the next call.
+    """
+    for i in range(first_input.shape[0]):
+        change = first_input[i] - last_input[i]
+        alternating = change * last_change[i] < 0.0 and abs(change) > threshold[i]
+        if alternating:
+            lm_weight[i] = base[i] + damping[i]
+        else:
+            lm_weight[i] = base[i] + 0.5 * (lm_weight[i] - base[i])
+        last_change[i] = change
+        last_input[i] = first_input[i]

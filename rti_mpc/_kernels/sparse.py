@@ -14,7 +14,7 @@ from .geometry import INF
 @njit(cache=True)
 def fill_sparse(
     x_lin, w_lin, stage_hessian, stage_gradient, stage_cost,
-    p_const, p_stage_map, q_const, r_delta, lm_weight, u_prev,
+    p_const, p_stage_map, w_diag_map, q_const, r_delta, lm_weight, u_prev,
     dyn_A, dyn_B, dyn_c, a_rows, a_cols, b_rows, b_cols, dyn_map, dyn_row,
     has_rates, rate_row, rate_step, normals, rhs, hs_map, hs_row, w_offset,
     a_data, p_data, q, lower, upper,
@@ -60,11 +60,12 @@ def fill_sparse(
         q[w_offset + i] -= 2.0 * r_delta[i] * u_prev[i]
         constant += r_delta[i] * u_prev[i] * u_prev[i]
     # Levenberg-Marquardt damping of the free inputs around the linearisation point
-    if lm_weight > 0.0:
-        for j in range(n_free):
-            for i in range(nu):
-                q[w_offset + nu * j + i] -= 2.0 * lm_weight * w_lin[j, i]
-                constant += lm_weight * w_lin[j, i] * w_lin[j, i]
+    for i in range(nu):
+        if lm_weight[i] > 0.0:
+            for j in range(n_free):
+                p_data[w_diag_map[nu * j + i]] += 2.0 * lm_weight[i]
+                q[w_offset + nu * j + i] -= 2.0 * lm_weight[i] * w_lin[j, i]
+                constant += lm_weight[i] * w_lin[j, i] * w_lin[j, i]
     # linearised dynamics: x_{k+1} - A_k x_k - B_k u_k = c_k
     n_a = a_rows.shape[0]
     n_b = b_rows.shape[0]

@@ -42,7 +42,7 @@ class SparseForm:
         qp, lay = self.qp, self.layout
         return fill_sparse(
             qp.x, qp.w, qp.cost_H, qp.cost_g, qp.stage_cost,
-            lay.p_const, lay.p_stage_map, lay.q_const, qp.r_delta, qp.lm_weight, qp.u_prev,
+            lay.p_const, lay.p_stage_map, lay.w_diag_map, lay.q_const, qp.r_delta, qp.lm_weight, qp.u_prev,
             qp.dyn_A, qp.dyn_B, qp.dyn_c, lay.a_rows, lay.a_cols, lay.b_rows, lay.b_cols,
             lay.dyn_map, lay.dyn_row, qp.has_rates, lay.rate_row, qp.rate_step,
             qp.row_normals, qp.row_rhs, lay.hs_map, lay.hs_row, qp.w_offset,

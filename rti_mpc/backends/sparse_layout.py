@@ -50,6 +50,7 @@ class SparseLayout:
     b_cols: np.ndarray
     hs_map: np.ndarray  # (N, nh, 2) indices into A.data
     p_const: np.ndarray  # constant part of P.data
+    w_diag_map: np.ndarray  # (Nc nu,) indices into P.data of the free inputs' diagonal
     q_const: np.ndarray  # constant part of q
     dual_block_starts: np.ndarray
     dual_block_stages: np.ndarray
@@ -77,7 +78,7 @@ def build_sparse_layout(qp: StageQp) -> SparseLayout:
     N, Nc, nh, nx, nu = qp.n_stages, qp.n_free, qp.n_rows, qp.nx, qp.nu
     nz = nx + nu
     w_offset, slack_offset, n_var = qp.w_offset, qp.slack_offset, qp.n_primal
-    r_delta, lm_weight = qp.r_delta, qp.lm_weight
+    r_delta = qp.r_delta
     px, py = qp.position_indices
 
     def xi(k: int) -> int:
@@ -105,7 +106,8 @@ def build_sparse_layout(qp: StageQp) -> SparseLayout:
             p_add(local(k, a), local(k, b))
     for j in range(Nc):
         for i in range(nu):
-            p_add(wi(j) + i, wi(j) + i, 2.0 * r_delta[i] + 2.0 * lm_weight)
+            # the Levenberg-Marquardt part is added at every fill: it may change
+            p_add(wi(j) + i, wi(j) + i, 2.0 * r_delta[i])
             if j >= 1:
                 p_add(wi(j - 1) + i, wi(j - 1) + i, 2.0 * r_delta[i])
                 p_add(wi(j - 1) + i, wi(j) + i, -2.0 * r_delta[i])
@@ -119,6 +121,8 @@ def build_sparse_layout(qp: StageQp) -> SparseLayout:
           for a, b in stage_pairs] for k in range(1, N + 1)],
         dtype=np.int64,
     ).reshape(N, len(stage_pairs))
+    w_diag_map = np.array([p_pos[(wi(j) + i, wi(j) + i)] for j in range(Nc) for i in range(nu)],
+                          dtype=np.int64)
     q_const = np.zeros(n_var)
     q_const[slack_offset:] = qp.slack_linear
 
@@ -179,7 +183,7 @@ def build_sparse_layout(qp: StageQp) -> SparseLayout:
         hs_row=hs_row, slack_row=slack_row, P=P, A=A, p_stage_map=p_stage_map,
         dyn_map=dyn_map, a_rows=as_index(a_rows), a_cols=as_index(a_cols),
         b_rows=as_index(b_rows), b_cols=as_index(b_cols), hs_map=hs_map,
-        p_const=p_const, q_const=q_const,
+        p_const=p_const, w_diag_map=w_diag_map, q_const=q_const,
         dual_block_starts=as_index([starts[i] for i in keep]),
         dual_block_stages=as_index([stages[i] for i in keep]),
         dual_block_widths=as_index([widths[i] for i in keep]),
