@@ -278,14 +278,16 @@ class TrackerSettings(_LayerSettings):
         linearisation point (added to ``solver.input_regularization``): they vanish at a
         converged plan, so they damp the real-time iteration's step without moving its
         fixed point; a yaw-rate weight stops the period-2 chatter of a plan far behind
-        its reference. Default: 10 on the yaw rate (measured on the stress scenes: yaw
-        sign flips 35 -> 0 behind a reference faster than the bounds, 9 -> 1 on a
-        hairpin; the built-ins unchanged within 0.002 m). A given ``model`` gets no
+        its reference. Default: 10 on the yaw rate, adaptive (measured on the stress
+        scenes, Euler plant: yaw sign flips 35 -> 0 behind a reference faster than the
+        bounds, 9 -> 0 on a hairpin at the same RMS; circle RMS 0.6024 -> 0.6032 m,
+        clearance 0.486 -> 0.485 m; polyline unchanged). A given ``model`` gets no
         damping by default.
     adaptive_damping : bool
-        Apply ``damping`` only to an input whose planned first value alternates (its
-        change from the last sample reverses the previous one by more than a tenth of
-        its range), halving it each calm sample (default); ``False`` keeps it always on.
+        Apply ``damping`` only to an input whose planned first value alternates: in full
+        once its change from the last sample reverses the previous one with a product
+        of the two of a hundredth of its range squared (in proportion below), decaying
+        by half each calm sample (default); ``False`` keeps it always on.
     """
 
     Q: Triple = (10.0, 10.0, 1.0)

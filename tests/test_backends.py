@@ -201,10 +201,14 @@ def test_daqp_closed_loop_holds_clearance_without_fallbacks(name):
 
 
 def _first_release(name):
-    """The built-in with the first release's memoryless side choice (the one default since)."""
+    """The built-in with the first release's formulation: the defaults changed since (the
+    memoryless side choice, no Levenberg-Marquardt damping) put back."""
     scenario = rti_mpc.load_scenario(name)
+    undamped = dict(damping=(0.0, 0.0, 0.0))
     return dataclasses.replace(
-        scenario, replanner=dataclasses.replace(scenario.replanner, side_hysteresis=False))
+        scenario,
+        replanner=dataclasses.replace(scenario.replanner, side_hysteresis=False, **undamped),
+        tracker=dataclasses.replace(scenario.tracker, **undamped))
 
 
 def test_polyline_is_the_first_release_closed_loop():

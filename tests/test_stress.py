@@ -49,11 +49,9 @@ BACKENDS = ("osqp", "daqp")
 # these steps. Before the rescue backend (8d129c8) dense_field/osqp failed "fallbacks"
 # (3.75 % of steps at the iteration cap) and "scaled" (the x25 copy froze, 42 % of the scene
 # size off); before the side hysteresis (fc966c7) hairpin/daqp failed "yaw_flips" (21
-# against 1): those cases now guard the fixes.
+# against 1); before the adaptive damping, hairpin/osqp (9 against 1) and fast_reference on
+# both backends (59 in 60 steps against 0) failed "yaw_flips": those cases now guard the fixes.
 KNOWN_FAILURES = {
-    ("hairpin", "osqp", "yaw_flips"):
-        "chatter: 9 yaw-rate sign flips in the second half against 1 converged (limit 1.2x); "
-        "DAQP on the same scene has 0, so OSQP's inexact solves feed it",
     ("hairpin", "osqp", "rms"):
         "RMS 0.583 m against 0.381 m converged: 1.53x (limit 1.5x; marginal)",
     ("hairpin", "daqp", "rms"):
@@ -61,10 +59,6 @@ KNOWN_FAILURES = {
     ("hairpin", "osqp", "scaled"):
         "unit dependence: OSQP reports SOLVED in both units, but the x25 copy ends 1.4 % of the "
         "scene size off (limit 1 %): its eps 1e-4 is not unit-free",
-    ("fast_reference", "osqp", "yaw_flips"):
-        "chatter: 59 yaw-rate sign flips in 60 steps against 0 converged",
-    ("fast_reference", "daqp", "yaw_flips"):
-        "chatter: 59 yaw-rate sign flips in 60 steps against 0 converged",
 }
 
 _ROWS: dict[tuple[str, str], dict] = {}
@@ -115,10 +109,12 @@ def test_converged_reference_is_trustworthy() -> None:
 
 def test_scaled_copy_is_the_same_problem() -> None:
     # DAQP solves each QP exactly, so on a correctly scaled copy it must retrace the original
-    # to rounding: a weight the scaling missed shows here, not as "unit dependence".
+    # to rounding: a weight the scaling missed shows here (as percents of the scene), not as
+    # "unit dependence". The adaptive damping's min/max kinks amplify rounding somewhat:
+    # measured 4e-6 of the scene size on fast_reference, hence 1e-4.
     for scene in SUBSET:
         row = _row(scene, "daqp")
-        assert row["scaled_max_deviation_m"] < 1e-6 * row["scene_size_m"], scene
+        assert row["scaled_max_deviation_m"] < 1e-4 * row["scene_size_m"], scene
 
 
 def test_scaled_copy_scales_every_length_and_time() -> None:

@@ -140,7 +140,7 @@ def scaled(scenario: rti_mpc.Scenario, k: float = SCALE) -> rti_mpc.Scenario:
     Positions, radii, margins and ranges x k; dt and reference times x k; speeds
     unchanged; yaw rates / k. Every weight is scaled so each cost term keeps its value:
     a weight on a position error / k^2, on a heading unchanged, on a yaw rate (and its
-    increment) x k^2; the potential S_obs (u^2 + v^2) g(d)^2 has g ~ 1/length, so S_obs x k^2
+    increment, and its Levenberg-Marquardt damping) x k^2; the potential S_obs (u^2 + v^2) g(d)^2 has g ~ 1/length, so S_obs x k^2
     and zeta (a length^2) x k^2. The exact problem is then the same one in other units; any
     difference in the closed loop is the solver's (or the library's) unit dependence.
     """
@@ -162,12 +162,14 @@ def scaled(scenario: rti_mpc.Scenario, k: float = SCALE) -> rti_mpc.Scenario:
     replanner = dataclasses.replace(
         rp, dt=k * rp.dt, limits=limits, Q=_scale_weights(rp.Q, pose),
         R=_scale_weights(rp.R, inputs), R_delta=_scale_weights(rp.R_delta, inputs),
+        damping=_scale_weights(rp.damping, inputs),
         S_obs=rp.S_obs * k**2, zeta=rp.zeta * k**2, obstacle_range=rp.obstacle_range * k,
         clearance_margin=rp.clearance_margin * k, solver=_scale_solver(rp.solver, k))
     tracker = dataclasses.replace(
         tk, dt=k * tk.dt, limits=limits, Q=_scale_weights(tk.Q, pose),
         Q_terminal=_scale_weights(tk.Q_terminal, pose), R=_scale_weights(tk.R, inputs),
-        R_delta=_scale_weights(tk.R_delta, inputs), solver=_scale_solver(tk.solver, k))
+        R_delta=_scale_weights(tk.R_delta, inputs), damping=_scale_weights(tk.damping, inputs),
+        solver=_scale_solver(tk.solver, k))
     x0 = scenario.initial_state
     return dataclasses.replace(
         scenario, name=f"{scenario.name}_x{k:g}", dt=k * scenario.dt, reference=reference,

@@ -247,19 +247,19 @@ def gauss_newton_value(
 
 @njit(cache=True)
 def adapt_damping(first_input, last_input, last_change, threshold, damping, base, lm_weight):
-    """Levenberg-Marquardt weights that switch on where the plan's first input alternates.
+    """Levenberg-Marquardt weights that rise where the plan's first input alternates.
 
     Input ``i`` alternates when its change from the last sample reverses the previous
-    change and exceeds ``threshold[i]``: then ``lm_weight[i] = base[i] + damping[i]``;
-    otherwise the extra weight halves each sample. Updates ``last_input`` and
-    ``last_change`` (nu,) for the next call.
+    change; the extra weight is ``damping[i]`` times ``min(1, -change * last_change /
+    threshold[i]^2)`` (zero without a reversal), and otherwise decays by half per
+    sample. Continuous in the inputs, so the same problem in other units (inputs and
+    thresholds scaled together) damps the same way, not only up to a tie. Updates
+    ``last_input`` and ``last_change`` (nu,) for the next call.
     """
     for i in range(first_input.shape[0]):
         change = first_input[i] - last_input[i]
-        alternating = change * last_change[i] < 0.0 and abs(change) > threshold[i]
-        if alternating:
-            lm_weight[i] = base[i] + damping[i]
-        else:
-            lm_weight[i] = base[i] + 0.5 * (lm_weight[i] - base[i])
+        reversal = max(0.0, -change * last_change[i]) / (threshold[i] * threshold[i])
+        target = damping[i] * min(1.0, reversal)
+        lm_weight[i] = base[i] + max(target, 0.5 * (lm_weight[i] - base[i]))
         last_change[i] = change
         last_input[i] = first_input[i]
