@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import types
+from numba import njit, types
 from numba.core.registry import CPUDispatcher
 from numba.typed import List
 
@@ -19,6 +19,26 @@ DYNAMICS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _VECTOR)
 """``dynamics(x, u, dt, x_next)``: writes the state after one sample into ``x_next``."""
 JACOBIANS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _MATRIX, _MATRIX)
 """``jacobians(x, u, dt, A, B)``: writes d x_next / d x into ``A`` and d x_next / d u into ``B``."""
+
+
+_DYNAMICS_TYPE = types.FunctionType(DYNAMICS_SIGNATURE)
+_JACOBIANS_TYPE = types.FunctionType(JACOBIANS_SIGNATURE)
+
+
+# Built in cached njit functions: a typed list filled from Python compiles its append in
+# every process (0.2-1.7 s a model); these load from numba's cache in a millisecond.
+@njit(types.ListType(_DYNAMICS_TYPE)(_DYNAMICS_TYPE), cache=True)
+def _dynamics_list(function):  # pragma: no cover - compiled
+    holder = List.empty_list(_DYNAMICS_TYPE)
+    holder.append(function)
+    return holder
+
+
+@njit(types.ListType(_JACOBIANS_TYPE)(_JACOBIANS_TYPE), cache=True)
+def _jacobians_list(function):  # pragma: no cover - compiled
+    holder = List.empty_list(_JACOBIANS_TYPE)
+    holder.append(function)
+    return holder
 
 
 def _function_list(function: Any, signature: Any, name: str) -> List:
@@ -34,8 +54,8 @@ def _function_list(function: Any, signature: Any, name: str) -> List:
     try:
         if tuple(signature.args) not in function.overloads:
             function.compile(signature.args)
-        holder = List.empty_list(types.FunctionType(signature))
-        holder.append(function)
+        maker = _dynamics_list if signature is DYNAMICS_SIGNATURE else _jacobians_list
+        holder = maker(function)
     except Exception as error:  # numba raises many types; report which function failed
         raise ValueError(
             f"Model.{name}: cannot compile for the signature {signature} ({error})"
