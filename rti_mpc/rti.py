@@ -182,7 +182,8 @@ class RtiCore:
         self.input_upper = qp.u_upper
         self.rate_step = rates * self.dt
         self._heading = qp.heading_index
-        self._dynamics = model.kernel_functions[0]
+        self._dynamics, self._jacobians = model.kernel_functions
+        self._x_next = np.zeros(model.nx)
         self._x_view = qp.x.view()
         self._x_view.flags.writeable = False
         self._w_view = qp.w.view()
@@ -343,17 +344,19 @@ class RtiCore:
         qp = self.qp
         qp.u_prev[:] = u_prev
         if not self._cold and not self._prepared:
-            K.shift_primal(self._dynamics, qp.z, qp.x, qp.w, qp.slack_offset, qp.n_stages,
-                           qp.n_rows, self.dt)
+            # shift, keep the prediction on the heading branch nearest zero (the backends'
+            # tolerances are absolute, so the numbers must not grow with every turn) and
+            # linearise the model, in one kernel call
+            turns = K.shift_and_linearise(
+                self._dynamics, self._jacobians, qp.z, qp.x, qp.w, qp.slack_offset,
+                qp.n_stages, qp.n_rows, self.dt, self._heading, qp.dyn_A, qp.dyn_B, qp.dyn_c,
+                self._x_next, self._z_lin,
+            )
+            self.heading_offset += turns * _TWO_PI
             self.backend.shift_duals()
-            if self._heading >= 0:
-                # keep the prediction on the heading branch nearest zero: the backends'
-                # tolerances are absolute, so the numbers must not grow with every turn
-                turns = round(float(qp.x[0, self._heading]) / _TWO_PI)
-                if turns != 0:
-                    qp.x[:, self._heading] -= turns * _TWO_PI
-                    self.heading_offset += turns * _TWO_PI
-        if not self._cold:
+            qp.stage_cost = cost.linearise(self)
+            self.backend.prepare()
+        elif not self._cold:
             # a second prepare before the feedback re-linearises (new data) without a second shift
             self._linearise(cost)
         self._prepared = True

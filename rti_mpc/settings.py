@@ -132,6 +132,9 @@ class SolverSettings:
     warm_start : bool
         Warm-start OSQP's primal and dual from the shifted previous solution;
         ``False`` starts every QP from zero (for comparisons).
+    scaling : int
+        OSQP's Ruiz equilibration passes (0 for none); it is redone at every update
+        of the matrices, which is most of OSQP's preparation time.
     rescue : str or None
         Backend that solves the same QP when ``backend`` fails (iteration cap, time
         limit, inaccurate or non-finite result) before the core falls back: default
@@ -155,10 +158,12 @@ class SolverSettings:
     warm_start: bool = True
     backend: str = "osqp"
     rescue: str | None = "daqp"
+    scaling: int = 10
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
         _check_backend(owner, self.backend)
+        count(f"{owner}.scaling", self.scaling, 0)
         if self.rescue is not None:
             _check_backend(owner, self.rescue, "rescue")
         flag(f"{owner}.warm_start", self.warm_start)

@@ -229,20 +229,29 @@ def test_circle_is_the_first_release_closed_loop_up_to_the_affine_term_rounding(
     generic = simulate(_first_release("circle"))
     assert np.max(np.abs(generic["states"] - RELEASE1["circle_states"])) <= 1e-6
 
+    def closed_form(x, w, dt, c):
+        u = w[np.minimum(np.arange(c.shape[0]), w.shape[0] - 1)]
+        psi = x[:-1, 2]
+        cos, sin = np.cos(psi), np.sin(psi)
+        c[:, 0] = -dt * (-sin * u[:, 0] - cos * u[:, 1]) * psi
+        c[:, 1] = -dt * (cos * u[:, 0] - sin * u[:, 1]) * psi
+        c[:, 2] = 0.0
+
     original = StageQp.linearise_dynamics
+    fused = rti_mpc._kernels.shift_and_linearise
 
-    def closed_form_affine_term(self):
+    def linearise_with_closed_form(self):
         original(self)
-        u = self.w[np.minimum(np.arange(self.n_stages), self.n_free - 1)]
-        psi = self.x[:-1, 2]
-        c, s = np.cos(psi), np.sin(psi)
-        a02 = self.dt * (-s * u[:, 0] - c * u[:, 1])
-        a12 = self.dt * (c * u[:, 0] - s * u[:, 1])
-        self.dyn_c[:, 0] = -a02 * psi
-        self.dyn_c[:, 1] = -a12 * psi
-        self.dyn_c[:, 2] = 0.0
+        closed_form(self.x, self.w, self.dt, self.dyn_c)
 
-    monkeypatch.setattr(StageQp, "linearise_dynamics", closed_form_affine_term)
+    def fused_with_closed_form(dynamics, jacobians, z, x, w, *rest):
+        turns = fused(dynamics, jacobians, z, x, w, *rest)
+        h, c = rest[3], rest[7]
+        closed_form(x, w, h, c)
+        return turns
+
+    monkeypatch.setattr(StageQp, "linearise_dynamics", linearise_with_closed_form)
+    monkeypatch.setattr(rti_mpc._kernels, "shift_and_linearise", fused_with_closed_form)
     exact = simulate(_first_release("circle"))
     np.testing.assert_array_equal(exact["states"], RELEASE1["circle_states"])
 

@@ -770,3 +770,13 @@ def test_solver_rescue_key(tmp_path, word, expected):
 def test_solver_rescue_refuses_an_unknown_backend(tmp_path):
     data = mutate(VALID, [("tracker.solver", {"rescue": "gurobi"})])
     assert_refused(write(tmp_path, data), "tracker.solver.rescue")
+
+
+@pytest.mark.parametrize("value", [0, 3])
+def test_solver_scaling_key(tmp_path, value):
+    data = mutate(VALID, [("solver", {"scaling": value})])
+    assert load_scenario(write(tmp_path, data, "scaling.toml")).replanner.solver.scaling == value
+
+
+def test_solver_scaling_refuses_a_negative_count(tmp_path):
+    assert_refused(write(tmp_path, mutate(VALID, [("solver", {"scaling": -1})])), "solver.scaling")

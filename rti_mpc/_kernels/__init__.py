@@ -17,6 +17,7 @@ from .dynamics import (
     linearise_dynamics,
     rollout,
     shift_duals,
+    shift_and_linearise,
     shift_primal,
 )
 from .geometry import (
@@ -37,5 +38,5 @@ __all__ = [
     "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "path_reference_time", "potential_shape", "reference_fill", "reference_point", "rollout",
-    "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",
+    "shift_and_linearise", "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",
 ]

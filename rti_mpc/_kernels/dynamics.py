@@ -12,6 +12,8 @@ import math
 
 from numba import njit
 
+_TWO_PI = 2.0 * math.pi
+
 
 @njit(cache=True)
 def linearise_dynamics(dynamics, jacobians, x_lin, w_lin, h, A, B, c, x_next):
@@ -19,8 +21,11 @@ def linearise_dynamics(dynamics, jacobians, x_lin, w_lin, h, A, B, c, x_next):
 
     Writes A (N, nx, nx), B (N, nx, nu) and c (N, nx); ``x_next`` (nx,) is scratch.
     """
-    f = dynamics[0]
-    jac = jacobians[0]
+    _linearise(dynamics[0], jacobians[0], x_lin, w_lin, h, A, B, c, x_next)
+
+
+@njit(cache=True)
+def _linearise(f, jac, x_lin, w_lin, h, A, B, c, x_next):
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
     nu = w_lin.shape[1]
@@ -37,6 +42,29 @@ def linearise_dynamics(dynamics, jacobians, x_lin, w_lin, h, A, B, c, x_next):
             for j in range(nu):
                 value -= B[k, i, j] * u[j]
             c[k, i] = value
+
+
+@njit(cache=True)
+def shift_and_linearise(dynamics, jacobians, z, x_view, w_view, slack_offset, n_slack_stages,
+                        slack_per_stage, h, heading, A, B, c, x_next, z_lin):
+    """The preparation phase's model work in one call: shift, heading branch, linearise.
+
+    Shifts the primal iterate (:func:`shift_primal`), moves the predicted headings
+    (state ``heading``, -1 for none) to the branch nearest zero, linearises the model
+    there (:func:`linearise_dynamics`) and copies the iterate into ``z_lin``. Returns
+    the whole turns subtracted from the headings (the model's functions cross the
+    Python boundary once, which costs about a microsecond each time).
+    """
+    _shift(dynamics[0], z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
+    turns = 0.0
+    if heading >= 0:
+        turns = float(round(x_view[0, heading] / _TWO_PI))
+        if turns != 0.0:
+            for k in range(x_view.shape[0]):
+                x_view[k, heading] -= turns * _TWO_PI
+    _linearise(dynamics[0], jacobians[0], x_view, w_view, h, A, B, c, x_next)
+    z_lin[:] = z
+    return turns
 
 
 @njit(cache=True)
@@ -76,7 +104,11 @@ def shift_primal(dynamics, z, x_view, w_view, slack_offset, n_slack_stages, slac
     ``x_view`` (N+1, nx) and ``w_view`` (Nc, nu) are views into ``z``; the last
     state is extrapolated with the held input, the last free input is kept.
     """
-    f = dynamics[0]
+    _shift(dynamics[0], z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
+
+
+@njit(cache=True)
+def _shift(f, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h):
     n_stages = x_view.shape[0] - 1
     last = w_view.shape[0] - 1
     for k in range(n_stages):

@@ -64,7 +64,7 @@ class OsqpBackend:
         solver.setup(
             P, q, A, lower, upper,
             verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-            polishing=s.polishing, rho=s.rho, warm_starting=True,
+            polishing=s.polishing, rho=s.rho, warm_starting=True, scaling=s.scaling,
             adaptive_rho_interval=25, check_termination=5,
             time_limit=1e10 if s.time_limit is None else s.time_limit,
         )
