@@ -126,11 +126,23 @@ class Controller:
         self.replanner = Replanner(replanner, reference, obstacles, vehicle_radius)
         self.tracker = Tracker(tracker)
         plan_model, track_model = self.replanner.model, self.tracker.model
-        if plan_model.nx != track_model.nx:
-            raise ValueError(
-                f"tracker.model: expected the re-planner's state size ({plan_model.nx}), "
-                f"got {track_model.nx}"
-            )
+        self._same_models = (plan_model.state_names == track_model.state_names
+                             and plan_model.input_names == track_model.input_names)
+        if not self._same_models:
+            # e.g. a kinematic re-planner ([x, y, psi], inputs [u, v, r]) over a dynamic
+            # tracker ([x, y, psi, u, v, r], forces): the planner's states are tracker
+            # states by name, and its inputs (velocities) are measured tracker states
+            names = track_model.state_names
+            missing = [n for n in plan_model.state_names + plan_model.input_names if n not in names]
+            if missing:
+                raise ValueError(
+                    f"replanner.model: its states and inputs must be states of the tracker's "
+                    f"model {list(names)} (matched by name), missing {missing}"
+                )
+            self._plan_state_cols = np.array([names.index(n) for n in plan_model.state_names])
+            self._plan_input_cols = np.array([names.index(n) for n in plan_model.input_names])
+            self._plan_x = np.zeros(plan_model.nx)
+            self._plan_u = np.zeros(plan_model.nu)
         self.limits = tracker.limits
         n_plan = replanner.horizon
         # the tracker follows the plan stage by stage, holding its end if it looks further
@@ -248,7 +260,12 @@ class Controller:
         """
         t_start = time.perf_counter_ns()
         t = read_time(t, self._last_t)
-        self.replanner._prepare_checked(t, self._nu)
+        if self._same_models:
+            self.replanner._prepare_checked(t, self._nu)
+        else:
+            # the planner's last input is the velocity last measured
+            np.take(self._x, self._plan_input_cols, out=self._plan_u)
+            self.replanner._prepare_checked(t, self._plan_u)
         self._t = t
         self._last_t = t
         self._prepared = True
@@ -283,8 +300,14 @@ class Controller:
         """:meth:`feedback` on the measurement already checked into ``self._x``."""
         t_start = time.perf_counter_ns()
         self._prepared = False
-        plan = self.replanner._feedback_checked(self._x)
-        np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+        if self._same_models:
+            plan = self.replanner._feedback_checked(self._x)
+            np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+        else:
+            np.take(self._x, self._plan_state_cols, out=self._plan_x)
+            plan = self.replanner._feedback_checked(self._plan_x)
+            # the plan's states into their columns of the tracker's reference (the rest unweighted)
+            self.tracker.cost.reference[:, self._plan_state_cols] = plan[self._plan_rows]
         self.tracker._prepare_checked(self._nu)
         nu = self.tracker._feedback_checked(self._x)
         self._nu[:] = nu

@@ -119,3 +119,37 @@ def test_example_reaches_the_goal_around_the_obstacle(capsys):
     closest = float(out.split("closest approach to the obstacle ")[1].split(" m")[0])
     assert closest > 0.0
     assert "fallbacks 0" in out
+
+
+def test_a_kinematic_replanner_over_a_dynamic_tracker_follows_a_circle():
+    """Mixed layers: the re-planner plans poses with velocity inputs, the tracker drives the
+    Otter's two propellers (forces) on its 6-state model; states and inputs meet by name."""
+    from rti_mpc.models import preset
+
+    otter = preset("otter")
+    reference = rti_mpc.CircleReference(10.0, 0.1)
+    controller = rti_mpc.Controller(
+        reference,
+        replanner=rti_mpc.ReplannerSettings(limits=rti_mpc.Limits(2.0, 0.5, 0.3), horizon=20,
+                                            dt=0.1),
+        tracker=rti_mpc.TrackerSettings(model=otter, horizon=20, dt=0.1, R=(1e-4, 1e-4),
+                                        solver=rti_mpc.SolverSettings(backend="daqp")),
+    )
+    x = np.array([0.0, -10.0, 0.0, 0.0, 0.0, 0.0])
+    for n in range(300):
+        thrust = controller.step(x, n * 0.1)
+        assert np.all(thrust >= np.array(otter.input_lower) - 1e-9)
+        assert np.all(thrust <= np.array(otter.input_upper) + 1e-9)
+        x = otter.step(x, thrust, 0.1)
+    assert controller.plan.shape == (21, 3)
+    final = reference.evaluate(np.array([30.0]))[0, :2]
+    assert math.hypot(*(x[:2] - final)) < 0.3
+    assert controller.info.replanner.fallback_count == 0
+
+
+def test_layers_whose_states_do_not_match_by_name_are_refused():
+    with pytest.raises(ValueError, match=r"replanner\.model"):
+        rti_mpc.Controller(
+            rti_mpc.CircleReference(10.0, 0.1),
+            tracker=rti_mpc.TrackerSettings(model=MODEL, R=(0.01, 0.01)),  # unicycle: no v, r states
+        )
