@@ -460,35 +460,55 @@ def _pattern(matrix):
 
 
 @pytest.mark.parametrize("layer", ["tracker", "replanner"])
-def test_sparsity_pattern_is_fixed(layer):
+def test_the_fixed_pattern_holds_every_entry_the_dense_qp_ever_has(layer):
+    """OSQP keeps the set-up pattern and silently drops values written outside it, so the
+    layout must contain every entry that can be non-zero: the union of the dense
+    reference's non-zeros (assembled independently from the problem statement) over
+    random and degenerate points must lie inside it."""
     rng = np.random.default_rng(800)
+    N, Nc = 9, 3
     if layer == "tracker":
-        N, Nc = 9, 3
-        _, obj = make_tracker(N, Nc, Limits(2, 1, 1, du=1), (0.1, 0.1, 0.1), 0.1, rng)
+        settings, obj = make_tracker(N, Nc, Limits(2, 1, 1, du=1), (0.1, 0.1, 0.1), 0.1, rng)
         point = random_tracker_point
     else:
-        N, Nc = 9, 3
-        _, obj, _ = make_replanner(
+        settings, obj, packed = make_replanner(
             "mixed", True, 0.5, N, Nc, Limits(2, 1, 1, du=1), (0.1, 0.1, 0.1), 0.1, rng)
         point = random_replanner_point
-    patterns = []
-    points = [point(rng, N, Nc) for _ in range(4)]
-    # a degenerate point: at rest, far from every obstacle (many entries vanish)
+    points = [point(rng, N, Nc) for _ in range(6)]
     ref, x_lin, w_lin, x0, nu_prev = point(rng, N, Nc)
     points.append((ref, np.full_like(x_lin, 50.0), np.zeros_like(w_lin), x0, np.zeros(3)))
+    layout = obj.core.backend.form.layout
+    # an explicit zero is still part of the pattern: mark the stored positions, not values
+    P_pat, A_pat = layout.P.copy(), layout.A.copy()
+    P_pat.data[:] = 1.0
+    A_pat.data[:] = 1.0
+    allowed_P, allowed_A = P_pat.toarray() != 0.0, A_pat.toarray() != 0.0
+    seen_P = np.zeros_like(allowed_P)
+    seen_A = np.zeros_like(allowed_A)
     for ref, x_lin, w_lin, x0, nu_prev in points:
-        obj.cost.reference[:] = ref
-        obj.core.x_lin[:] = x_lin
-        obj.core.w_lin[:] = w_lin
-        P, _, A, _, _, _ = obj.core.qp_matrices(obj.cost, x0, nu_prev)
-        patterns.append((_pattern(P), _pattern(A), P.nnz, A.nnz))
-    layout = obj.core.backend.form.layout  # the OSQP backend's fixed sparse pattern
-    for (p_pat, a_pat, p_nnz, a_nnz) in patterns:
-        assert p_nnz == layout.P.nnz and a_nnz == layout.A.nnz
-        for got, want in zip(p_pat, _pattern(layout.P)):
-            np.testing.assert_array_equal(got, want)
-        for got, want in zip(a_pat, _pattern(layout.A)):
-            np.testing.assert_array_equal(got, want)
-    # the degenerate point really stores explicit zeros in the pattern
-    P, _, A, _, _, _ = obj.core.qp_matrices(obj.cost, x0, np.zeros(3))
-    assert np.count_nonzero(A.data == 0.0) > 0
+        if layer == "tracker":
+            dense = tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
+        else:
+            dense = replanner_qp(settings, ref, packed, x_lin, w_lin, x0, nu_prev)
+        seen_P |= np.triu(dense.H) != 0.0
+        seen_A |= dense.A != 0.0
+    assert not (seen_P & ~allowed_P).any(), np.argwhere(seen_P & ~allowed_P)[:5]
+    assert not (seen_A & ~allowed_A).any(), np.argwhere(seen_A & ~allowed_A)[:5]
+    # and the pattern is not trivially everything: the dense QP's structure is sparse
+    assert allowed_A.mean() < 0.2
+
+
+def test_a_model_pattern_that_misses_an_entry_is_caught_by_check_jacobians():
+    """The sparse backend keeps only the model's declared Jacobian entries: a pattern that
+    leaves out a non-zero entry is reported (as inf) by check_jacobians."""
+    from rti_mpc.models import Model, check_jacobians
+    from rti_mpc.models.kinematic import kinematic_jacobians, kinematic_step
+
+    narrow = np.array([[1, 0, 0], [0, 1, 1], [0, 0, 1]], dtype=bool)  # drops d x / d psi
+    model = Model(
+        name="narrow", state_names=("x", "y", "psi"), state_units=("m", "m", "rad"),
+        input_names=("u", "v", "r"), input_units=("m/s", "m/s", "rad/s"),
+        input_lower=(-1, -1, -1), input_upper=(1, 1, 1), dynamics=kinematic_step,
+        jacobians=kinematic_jacobians, a_pattern=narrow,
+    )
+    assert check_jacobians(model, [0.0, 0.0, 0.3], [1.0, 0.2, 0.1], 0.1) == math.inf
