@@ -47,6 +47,8 @@ SETTLE_S = 1.0  # the jump column also reports jumps from this time on (after th
 RESULTS = Path("bench") / "results"
 RTI = "rti_mpc"
 RTI_CONVERGED = "rti_mpc converged"
+RTI_DAQP = "rti_mpc, DAQP backend"
+RTI_QPSOLVERS = "rti_mpc, qpsolvers:clarabel backend"
 CONVERGED_SOLVER = rti_mpc.SolverSettings(sqp_iterations=10, eps_abs=1e-6, eps_rel=1e-6,
                                           max_iter=20000)
 
@@ -61,6 +63,13 @@ def converged(scenario: rti_mpc.Scenario) -> rti_mpc.Scenario:
         replanner=replace(scenario.replanner, solver=CONVERGED_SOLVER),
         tracker=replace(scenario.tracker, solver=CONVERGED_SOLVER),
     )
+
+
+def on_backend(scenario: rti_mpc.Scenario, backend: str) -> rti_mpc.Scenario:
+    """The scenario with both layers on ``backend``."""
+    def layer(settings):
+        return replace(settings, solver=replace(settings.solver, backend=backend))
+    return replace(scenario, replanner=layer(scenario.replanner), tracker=layer(scenario.tracker))
 
 
 def _rti_failures(controller: rti_mpc.Controller) -> int:
@@ -160,6 +169,9 @@ def run_scenario(name: str, steps: int | None, selected: set[str] | None) -> dic
         (RTI, RTI, lambda: rti_mpc.Controller.from_scenario(scenario)),
         (RTI_CONVERGED, RTI_CONVERGED,
          lambda: rti_mpc.Controller.from_scenario(converged(scenario))),
+        (RTI_DAQP, RTI_DAQP, lambda: rti_mpc.Controller.from_scenario(on_backend(scenario, "daqp"))),
+        (RTI_QPSOLVERS, RTI_QPSOLVERS,
+         lambda: rti_mpc.Controller.from_scenario(on_backend(scenario, "qpsolvers:clarabel"))),
     ]
     for spec, reason in peers.available_peers():
         if selected is not None and spec.key not in selected:
