@@ -221,6 +221,16 @@ class Model:
         """The dynamics and Jacobians as the kernels take them (typed one-element lists)."""
         return self._kernel_functions
 
+    def _point(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        # writable contiguous float64 copies, as the compiled signatures need
+        x = np.array(x, dtype=float)
+        u = np.array(u, dtype=float)
+        if x.shape != (self.nx,) or u.shape != (self.nu,):
+            raise ValueError(
+                f"x, u: expected shapes ({self.nx},) and ({self.nu},), got {x.shape} and {u.shape}"
+            )
+        return x, u
+
     def step(self, x: Any, u: Any, dt: float) -> np.ndarray:
         """The state one sample after ``x`` under input ``u``.
 
@@ -238,12 +248,7 @@ class Model:
         ndarray, shape (nx,)
             A new array.
         """
-        x = np.array(x, dtype=float)  # a writable contiguous copy, as the signature needs
-        u = np.array(u, dtype=float)
-        if x.shape != (self.nx,) or u.shape != (self.nu,):
-            raise ValueError(
-                f"x, u: expected shapes ({self.nx},) and ({self.nu},), got {x.shape} and {u.shape}"
-            )
+        x, u = self._point(x, u)
         out = np.empty(self.nx)
         self.dynamics(x, u, float(dt), out)
         return out
@@ -267,12 +272,7 @@ class Model:
         B : ndarray, shape (nx, nu)
             d x_next / d u (a new array).
         """
-        x = np.array(x, dtype=float)  # a writable contiguous copy, as the signature needs
-        u = np.array(u, dtype=float)
-        if x.shape != (self.nx,) or u.shape != (self.nu,):
-            raise ValueError(
-                f"x, u: expected shapes ({self.nx},) and ({self.nu},), got {x.shape} and {u.shape}"
-            )
+        x, u = self._point(x, u)
         A = np.full((self.nx, self.nx), np.nan)
         B = np.full((self.nx, self.nu), np.nan)
         self.jacobians(x, u, float(dt), A, B)
