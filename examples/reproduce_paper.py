@@ -167,6 +167,48 @@ def claims(runs_by_scenario: dict) -> list[str]:
     return out
 
 
+def literal_paper(scenario: rti_mpc.Scenario) -> rti_mpc.Scenario:
+    """The scenario in the paper's literal formulation: ``profile = "paper"``'s values for
+    every key (not only the omitted ones), and the later additions of ours switched off
+    (the head-on side memory, the adaptive damping, the rescue backend)."""
+    from dataclasses import replace
+
+    from rti_mpc.scenario import PAPER_PROFILE
+
+    layers = {"replanner": {}, "tracker": {}}
+    solver = {}
+    for key, value in PAPER_PROFILE.items():
+        section, name = key.split(".", 1)
+        (solver if section == "solver" else layers[section])[name] = value
+    solver["rescue"] = None
+
+    def layer(settings, changes):
+        return replace(settings, **changes, damping=(0.0, 0.0, 0.0),
+                       solver=replace(settings.solver, **solver))
+
+    replanner = layer(scenario.replanner, {**layers["replanner"], "side_hysteresis": False})
+    return replace(scenario, replanner=replanner, tracker=layer(scenario.tracker, layers["tracker"]))
+
+
+def formulation_table(runs: dict) -> list[str]:
+    lines = ["| scenario | formulation | RMS error [m] | final error [m] | mean speed [m/s] | "
+             "min clearance [m] | max normalised jump (t >= 1 s) | yaw-rate sign flips, 2nd half |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (name, formulation), result in runs.items():
+        s = metrics.summary(result)
+        inputs = result.inputs
+        speed = float((inputs[:, 0] ** 2 + inputs[:, 1] ** 2).mean() ** 0.5)
+        late = result.time[:-1] >= 1.0
+        jumps = abs(inputs[1:] - inputs[:-1]) / result.limits
+        r = inputs[len(inputs) // 2:, 2]
+        signs = [1 if v > 0 else -1 for v in r if abs(v) > 0.05]
+        flips = sum(a != b for a, b in zip(signs, signs[1:]))
+        lines.append(f"| {name} | {formulation} | {s['rms_error_m']:.3f} | {s['final_error_m']:.3f} | "
+                     f"{speed:.2f} | {s['min_clearance_m']:.3f} | {jumps[late[1:]].max():.2f} | "
+                     f"{flips} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--docs", type=Path, default=Path(__file__).resolve().parents[1] / "docs")
@@ -182,6 +224,16 @@ def main(argv: list[str] | None = None) -> int:
         runs = {c: rti_mpc.simulate(scenario, c) for c in ("mpc", "backstepping")}
         runs_by_scenario[name] = runs
         written[name] = plotting.save_all(list(runs.values()), figures, name)
+
+    formulations = {}
+    for name in ("circle", "polyline"):
+        scenario = rti_mpc.load_scenario(name)
+        formulations[(name, "working (the built-in)")] = runs_by_scenario[name]["mpc"]
+        formulations[(name, "literal paper")] = rti_mpc.simulate(literal_paper(scenario), "mpc")
+        zeta = literal_paper(scenario)
+        from dataclasses import replace
+        zeta = replace(scenario, replanner=replace(scenario.replanner, zeta=zeta.replanner.zeta))
+        formulations[(name, "working, zeta as the paper's (0.01)")] = rti_mpc.simulate(zeta, "mpc")
 
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, Python "
                f"{platform.python_version()}, rti_mpc {rti_mpc.__version__}")
@@ -206,6 +258,16 @@ def main(argv: list[str] | None = None) -> int:
            "Windows: *beginning* is t < 1 s; *near obstacle i* is clearance below 1 m after "
            "the beginning; *turning point j* is within 0.5 s of the waypoint's time.", "",
            "## The claims", "", *claims(runs_by_scenario), "",
+           "## The literal paper beside the working formulation", "",
+           "The paper's formulation as printed (`profile = \"paper\"` for every key: an "
+           "obstacle potential without range, no hard clearance, no increment weights, "
+           "zeta = 0.01, each layer iterated to convergence; our side memory, damping and "
+           "rescue off) against the built-ins as shipped, and the built-ins with only zeta "
+           "set to the paper's small value. Each trap shows in a column: the unlimited "
+           "potential taxes speed everywhere (mean speed, final error), a small zeta stalls "
+           "the vehicle in front of obstacles (RMS, final error), no hard clearance lets the "
+           "path obstacle through (min clearance).", "",
+           *formulation_table(formulations), "",
            "## Figures", ""]
     captions = {"replanned": "Re-planned trajectory and obstacles (paper Figs. 7, 12)",
                 "tracking": "Tracking by MPC and backstepping (Figs. 8, 13)",
