@@ -8,7 +8,15 @@ from typing import Sequence
 import numpy as np
 
 from . import _kernels as K
-from .geometry import CircleReference, Obstacle, Reference, WaypointReference, pack_obstacles
+from .geometry import (
+    CircleReference,
+    Obstacle,
+    PackedObstacles,
+    Reference,
+    TrackedObstacle,
+    WaypointReference,
+    pack_obstacles,
+)
 from .model import read_state, read_time, read_vector
 from .models import Model
 from .rti import RtiCore, StepInfo
@@ -16,6 +24,9 @@ from .settings import ReplannerSettings
 from .tracker import pose_weights
 
 __all__ = ["Replanner", "ReplanningCost"]
+
+
+_FREE = object()  # the id of an unused obstacle slot (None may be a user's id)
 
 
 class ReplanningCost:
@@ -39,6 +50,15 @@ class ReplanningCost:
         Hull radius [m] added to every obstacle.
     model : Model
         The prediction model.
+    max_obstacles : int, optional
+        Obstacle slots (default: as many as ``obstacles``); slots past the given
+        obstacles start switched off, for :meth:`update_tracked`.
+
+    Notes
+    -----
+    Every obstacle is evaluated at each stage's time ``t + k dt``: ``stage_a``,
+    ``stage_b`` (N+1, n, 2) hold its predicted segment ends, filled by
+    :meth:`set_time` in the preparation phase. Static scenes fill them once, here.
     """
 
     def __init__(
@@ -48,6 +68,7 @@ class ReplanningCost:
         obstacles: Sequence[Obstacle],
         vehicle_radius: float,
         model: Model,
+        max_obstacles: int | None = None,
     ) -> None:
         N = settings.horizon
         self.settings = settings
@@ -63,8 +84,46 @@ class ReplanningCost:
             raise ValueError("reference.goal: ReplannerSettings.reference='path' needs a goal")
         self.goal = np.zeros(3) if goal is None else np.asarray(goal, dtype=float)
         packed = pack_obstacles(obstacles, vehicle_radius)
+        capacity = packed.count
+        if max_obstacles is not None:
+            if (isinstance(max_obstacles, (bool, np.bool_))
+                    or not isinstance(max_obstacles, (int, np.integer))
+                    or max_obstacles < packed.count):
+                raise ValueError(
+                    f"max_obstacles: expected an integer >= the {packed.count} obstacles given, "
+                    f"got {max_obstacles!r}"
+                )
+            capacity = int(max_obstacles)
+        if capacity > packed.count:
+            # spare slots for obstacles a sensor reports later: static, off until filled
+            extra = capacity - packed.count
+            packed = PackedObstacles(
+                np.vstack([packed.a, np.zeros((extra, 2))]),
+                np.vstack([packed.b, np.zeros((extra, 2))]),
+                np.concatenate([packed.radius, np.zeros(extra)]),
+                np.vstack([packed.velocity, np.zeros((extra, 2))]),
+                np.zeros(capacity),
+                np.concatenate([packed.path_start, np.zeros(extra, dtype=np.int64)]),
+                np.concatenate([packed.path_count, np.zeros(extra, dtype=np.int64)]),
+                packed.path_points, packed.path_times,
+            )
         self.obstacles = packed
-        self.obstacle_active = np.ones(packed.count, dtype=np.bool_)
+        self.vehicle_radius = float(vehicle_radius)
+        self.obstacle_active = np.zeros(capacity, dtype=np.bool_)
+        self.obstacle_active[: len(obstacles)] = True
+        self.stage_a = np.zeros((N + 1, capacity, 2))
+        self.stage_b = np.zeros((N + 1, capacity, 2))
+        """Each obstacle's segment ends [m] predicted at stage k's time, shape (N+1, n, 2)."""
+        self._now_a, self._now_b = self.stage_a[0], self.stage_b[0]
+        self._moving = packed.moving
+        self._origin_pending = False
+        self._fill_stages(0.0)
+        # per-call buffers of update_tracked (no allocation per call)
+        self._table = np.zeros((capacity, 5))
+        self._slot_ids: list[object] = [_FREE] * capacity
+        self._slot_of: dict[object, int] = {}
+        self._assign = [0] * capacity
+        self._taken = [False] * capacity
         self.pose_reference = np.zeros((N + 1, 3))
         self._pose_cols = np.array(
             list(model.position_indices)
@@ -75,7 +134,7 @@ class ReplanningCost:
         self.state_weight = np.tile(pose_weights(model, settings.Q), (N + 1, 1))
         self.state_weight[0] = 0.0
         self.input_weight = np.asarray(settings.R, dtype=float)
-        self.hard_clearance = settings.hard_clearance and packed.count > 0
+        self.hard_clearance = settings.hard_clearance and capacity > 0
         self.sin_tilt = math.sin(settings.symmetry_angle)
         self.side_memory = np.zeros(packed.count if settings.side_hysteresis else 0)
         self.side_chosen = np.zeros_like(self.side_memory)
@@ -90,6 +149,97 @@ class ReplanningCost:
     def n_halfspaces(self) -> int:
         """Clearance constraints per stage."""
         return self.obstacles.count if self.hard_clearance else 0
+
+    def _fill_stages(self, t: float) -> None:
+        obs = self.obstacles
+        K.obstacle_stage_positions(
+            t, self.settings.dt, obs.a, obs.b, obs.velocity, obs.origin, obs.path_start,
+            obs.path_count, obs.path_points, obs.path_times, self.stage_a, self.stage_b,
+        )
+
+    def set_time(self, t: float) -> None:
+        """Predict the obstacles at the stage times ``t + k dt`` [s] (moving ones only).
+
+        A static scene's stage positions never change: nothing is done for it.
+        """
+        if self._origin_pending:
+            # tracked positions are "now": now is this step's time
+            self.obstacles.origin[:] = t
+            self._origin_pending = False
+        if self._moving:
+            self._fill_stages(t)
+
+    def update_tracked(self, obstacles: Sequence[TrackedObstacle]) -> None:
+        """Replace the obstacle set by ``obstacles`` (see :meth:`Controller.update_obstacles`).
+
+        Everything is checked before anything changes: on an error the previous set stays.
+        """
+        capacity = self.obstacle_active.shape[0]
+        if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence):
+            raise ValueError(f"obstacles: expected a sequence of TrackedObstacle, got {obstacles!r}")
+        m = len(obstacles)
+        if m > capacity:
+            raise ValueError(
+                f"obstacles: {m} obstacles exceed max_obstacles = {capacity} (fixed when the "
+                "controller is built: pass max_obstacles=... to the Controller)"
+            )
+        slot_of, taken, assign = self._slot_of, self._taken, self._assign
+        for i in range(m):
+            if type(obstacles[i]) is not TrackedObstacle:
+                raise ValueError(
+                    f"obstacles[{i}]: expected a TrackedObstacle, got {type(obstacles[i]).__name__}"
+                )
+        if len({ob.id for ob in obstacles}) != m:
+            seen: set[object] = set()
+            for i, ob in enumerate(obstacles):
+                if ob.id in seen:
+                    raise ValueError(f"obstacles[{i}].id: duplicate id {ob.id!r}")
+                seen.add(ob.id)
+        for s in range(capacity):
+            taken[s] = False
+        # pass 1: known ids keep their slot (and their passing-side memory)
+        for i in range(m):
+            s = slot_of.get(obstacles[i].id, -1)
+            if s >= 0:
+                taken[s] = True
+            assign[i] = s
+        # pass 2: new ids take the free slots
+        free = 0
+        for i in range(m):
+            if assign[i] >= 0:
+                continue
+            while taken[free]:
+                free += 1
+            taken[free] = True
+            assign[i] = free
+        new_ids = self._slot_ids
+        # commit
+        table, active, memory = self._table, self.obstacle_active, self.side_memory
+        active[:] = False
+        for i in range(m):
+            ob = obstacles[i]
+            s = assign[i]
+            table[s] = ob._row  # type: ignore[attr-defined]
+            active[s] = True
+            if new_ids[s] != ob.id:
+                if new_ids[s] is not _FREE:
+                    del slot_of[new_ids[s]]
+                new_ids[s] = ob.id
+                slot_of[ob.id] = s
+                if memory.shape[0]:
+                    memory[s] = 0.0
+        for s in range(capacity):
+            if not taken[s] and new_ids[s] is not _FREE:
+                del slot_of[new_ids[s]]
+                new_ids[s] = _FREE
+        obs = self.obstacles
+        obs.a[:] = table[:, 0:2]
+        obs.b[:] = obs.a
+        obs.velocity[:] = table[:, 2:4]
+        np.add(table[:, 4], self.vehicle_radius, out=obs.radius)
+        obs.path_count[:] = 0
+        self._origin_pending = True
+        self._moving = True  # the stage positions must be refilled, moving or not
 
     def set_reference(self, position: np.ndarray, t: float) -> None:
         """Fill the horizon's reference poses for a step at time ``t``.
@@ -118,14 +268,14 @@ class ReplanningCost:
         s, obs = self.settings, self.obstacles
         if self.hard_clearance:
             K.clearance_halfspaces(
-                core.x_lin, self.reference, self._px, self._py, self._heading, obs.a, obs.b,
-                obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
+                core.x_lin, self.reference, self._px, self._py, self._heading, self.stage_a,
+                self.stage_b, obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
                 self.side_memory, self.side_chosen, core.hs_normals, core.hs_rhs,
             )
         return K.stage_gauss_newton(
             core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
             self._heading, self._px, self._py, self._speed_u, self._speed_v,
-            obs.a, obs.b, obs.radius, self.obstacle_active, s.S_obs, s.zeta, s.obstacle_range,
+            self.stage_a, self.stage_b, obs.radius, self.obstacle_active, s.S_obs, s.zeta, s.obstacle_range,
             core.stage_hessian, core.stage_gradient,
         )
 
@@ -144,6 +294,8 @@ class Replanner:
         Point, segment and circle obstacles.
     vehicle_radius : float, optional
         Hull radius [m] that inflates every obstacle.
+    max_obstacles : int, optional
+        Obstacle slots for :meth:`update_obstacles` (default: as many as ``obstacles``).
     """
 
     def __init__(
@@ -152,13 +304,15 @@ class Replanner:
         reference: Reference,
         obstacles: Sequence[Obstacle] = (),
         vehicle_radius: float = 0.0,
+        max_obstacles: int | None = None,
     ) -> None:
         if not isinstance(settings, ReplannerSettings):
             raise ValueError(f"settings: expected ReplannerSettings, got {type(settings).__name__}")
         self.settings = settings
         model = settings.prediction_model
         self.model = model
-        self.cost = ReplanningCost(settings, reference, obstacles, vehicle_radius, model)
+        self.cost = ReplanningCost(settings, reference, obstacles, vehicle_radius, model,
+                                   max_obstacles)
         self.core = RtiCore(
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, self.cost.n_halfspaces, settings.rate_limits, settings.damping,
@@ -221,6 +375,21 @@ class Replanner:
         ):
             raise ValueError(f"index: expected an obstacle index in [0, {count}), got {index!r}")
         self.cost.obstacle_active[index] = bool(active)
+
+    def update_obstacles(self, obstacles: Sequence[TrackedObstacle]) -> None:
+        """Replace the obstacles by those a sensor sees now.
+
+        Parameters
+        ----------
+        obstacles : sequence of TrackedObstacle
+            As in :meth:`rti_mpc.Controller.update_obstacles`.
+
+        Raises
+        ------
+        ValueError
+            As there; the previous obstacle set is then kept.
+        """
+        self.cost.update_tracked(obstacles)
 
     def step(self, eta: np.ndarray, t: float, nu_prev: np.ndarray) -> np.ndarray:
         """Re-plan from state ``eta`` at time ``t``: :meth:`prepare` then :meth:`feedback`.
@@ -301,6 +470,7 @@ class Replanner:
         if u_prev is not self._u_prev:
             self._u_prev[:] = u_prev
         self._t = t
+        self.cost.set_time(t)  # the obstacles at the stage times, before any linearisation
         core = self.core
         cold = core._cold
         if not cold:
@@ -327,8 +497,9 @@ class Replanner:
         if self.model.heading_index is not None:
             self._plan[:, self.model.heading_index] += core.heading_offset
         self._plan[0] = x
-        obs = self.cost.obstacles
+        cost = self.cost
+        # stage 0 of the prediction: where the obstacles are now
         self.clearance = K.min_active_clearance(
-            x[px], x[py], obs.a, obs.b, obs.radius, self.cost.obstacle_active
+            x[px], x[py], cost._now_a, cost._now_b, cost.obstacles.radius, cost.obstacle_active
         )
         return self._plan_view

@@ -14,7 +14,7 @@ from .settings import TrackerSettings
 
 __all__ = ["Tracker", "TrackingCost", "pose_weights"]
 
-_NO_OBSTACLES = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.bool_))
+_NO_OBSTACLES = (np.zeros((1, 0, 2)), np.zeros((1, 0, 2)), np.zeros(0), np.zeros(0, dtype=np.bool_))
 
 
 def pose_weights(model: Model, pose: tuple[float, float, float]) -> np.ndarray:

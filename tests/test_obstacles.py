@@ -30,6 +30,12 @@ from rti_mpc.geometry import (
 )
 from rti_mpc.model import euler_step
 
+
+def staged(obstacle_points, x_lin):
+    """Static obstacle geometry (n, 2) as the kernels' per-stage arrays (N+1, n, 2)."""
+    points = np.asarray(obstacle_points, dtype=float)
+    return np.ascontiguousarray(np.broadcast_to(points, (x_lin.shape[0],) + points.shape))
+
 SAMPLES = 20001
 TOL = 1e-6
 
@@ -598,7 +604,8 @@ def test_clearance_normals_follow_the_documented_tilt_rule(cases, margin, sin_ti
     active = np.array([c[5] for c in cases])
     normals = np.full((stages, n_obs, 2), np.nan)
     rhs = np.full((stages, n_obs), np.nan)
-    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs_a, obs_b, radius, active, margin, sin_tilt,
+    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs_a, x_lin), staged(obs_b, x_lin),
+                           radius, active, margin, sin_tilt,
                            np.zeros(len(radius)), np.zeros(len(radius)), normals, rhs)
     for k in range(1, stages + 1):
         travel = ref[k, :2] - ref[k - 1, :2]
@@ -625,7 +632,8 @@ def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
     x_lin = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     ref = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
-    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, np.array([[3.0, 0.0]]), np.array([[3.0, 0.0]]),
+    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([[3.0, 0.0]], x_lin),
+                           staged([[3.0, 0.0]], x_lin),
                            np.array([0.5]), np.array([True]), 0.1, 0.5, np.zeros(1), np.zeros(1), normals, rhs)
     np.testing.assert_allclose(normals[0, 0], [-math.sqrt(3) / 2, 0.5], atol=1e-15)
     np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
@@ -641,7 +649,8 @@ def _dead_ahead(memory, ref_moves=True, chosen=None):
     normals = np.zeros((1, 1, 2))
     rhs = np.zeros((1, 1))
     chosen = np.zeros_like(memory) if chosen is None else chosen
-    tilted = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs, obs, np.array([0.3]),
+    tilted = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs, x_lin), staged(obs, x_lin),
+                                    np.array([0.3]),
                                     np.array([True]), 0.1, 0.5, memory, chosen, normals, rhs)
     return normals[0, 0], tilted
 
@@ -662,7 +671,8 @@ def test_the_side_is_forgotten_once_nothing_is_tilted():
     ref = np.zeros((2, 3))
     ref[1, 0] = 0.05
     obs = np.array([[1.0, 0.0]])
-    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, obs, obs, np.array([0.3]), np.array([True]),
+    K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs, x_lin), staged(obs, x_lin),
+                           np.array([0.3]), np.array([True]),
                            0.1, 0.5, memory, chosen, np.zeros((1, 1, 2)), np.zeros((1, 1)))
     assert chosen[0] == 0.0
 

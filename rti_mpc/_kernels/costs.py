@@ -42,7 +42,9 @@ def stage_gauss_newton(
     of state ``heading_index`` wrapped; -1 for none) plus, per active obstacle, the
     eq.-11 potential written as two squared residuals ``sqrt(S) s_i g(d)`` with s_i
     the local entries ``speed_u`` and ``speed_v`` (-1: none) and d the clearance of the position
-    (``position_x``, ``position_y``).
+    (``position_x``, ``position_y``). ``obs_a``, ``obs_b`` (N+1, n_obs, 2) are the
+    obstacles' segment ends per stage (stage k's row where the obstacle is predicted
+    at stage k's time; row 0 unused here).
 
     Writes ``stage_hessian[k-1]`` = 2 J'J and ``stage_gradient[k-1]`` = 2 J'r over the
     local variables; returns the cost sum r'r.
@@ -80,7 +82,7 @@ def stage_gauss_newton(
                 if not obs_active[o]:
                     continue
                 cx, cy, _ = nearest_on_segment(
-                    px, py, obs_a[o, 0], obs_a[o, 1], obs_b[o, 0], obs_b[o, 1]
+                    px, py, obs_a[k, o, 0], obs_a[k, o, 1], obs_b[k, o, 0], obs_b[k, o, 1]
                 )
                 dx, dy = px - cx, py - cy
                 dist = math.hypot(dx, dy)
@@ -132,7 +134,8 @@ def clearance_halfspaces(
     past on one side instead of stopping in front; not where the reference has stopped
     (a goal: nothing to pass). The travel direction is the
     reference's, else the plan's, else the heading (state ``heading_index``, -1 for
-    none: then +x). Inactive obstacles get a zero row with ``rhs = -INF``.
+    none: then +x). Inactive obstacles get a zero row with ``rhs = -INF``. ``obs_a``,
+    ``obs_b`` (N+1, n_obs, 2) are the segment ends per stage (stage k reads row k).
 
     ``side_memory`` (n_obs,) is the side each obstacle was passed on in the previous
     call (+1 left, -1 right, 0 none); a stage where the tilt acts takes that side
@@ -175,7 +178,7 @@ def clearance_halfspaces(
                 rhs[k - 1, o] = -INF
                 continue
             cx, cy, s = nearest_on_segment(
-                px, py, obs_a[o, 0], obs_a[o, 1], obs_b[o, 0], obs_b[o, 1]
+                px, py, obs_a[k, o, 0], obs_a[k, o, 1], obs_b[k, o, 0], obs_b[k, o, 1]
             )
             dx, dy = px - cx, py - cy
             dist = math.hypot(dx, dy)

@@ -165,3 +165,52 @@ def potential_shape(clearance, zeta, obstacle_range):
     return g, dg
 
 
+
+
+@njit(cache=True)
+def obstacle_stage_positions(
+    t0, dt, obs_a, obs_b, velocity, origin, path_start, path_count, path_points, path_times,
+    stage_a, stage_b,
+):
+    """Every obstacle's segment ends at each stage time ``t0 + k dt`` (k = 0..N).
+
+    An obstacle with a path (``path_count[o] > 0``) is a point at its timed path's
+    position: the first point before the first time, straight lines at constant speed
+    between points, the last point after the last time. Any other is its segment
+    ``obs_a[o]``-``obs_b[o]`` shifted by ``(t - origin[o]) velocity[o]`` (unshifted
+    for a zero velocity, bit for bit). Writes ``stage_a``, ``stage_b`` (N+1, n, 2).
+    """
+    for k in range(stage_a.shape[0]):
+        t = t0 + k * dt
+        for o in range(obs_a.shape[0]):
+            m = path_count[o]
+            if m > 0:
+                first = path_start[o]
+                last = first + m - 1
+                if t <= path_times[first]:
+                    x, y = path_points[first, 0], path_points[first, 1]
+                elif t >= path_times[last]:
+                    x, y = path_points[last, 0], path_points[last, 1]
+                else:
+                    i = first
+                    while t >= path_times[i + 1]:
+                        i += 1
+                    frac = (t - path_times[i]) / (path_times[i + 1] - path_times[i])
+                    x = path_points[i, 0] + frac * (path_points[i + 1, 0] - path_points[i, 0])
+                    y = path_points[i, 1] + frac * (path_points[i + 1, 1] - path_points[i, 1])
+                stage_a[k, o, 0] = x
+                stage_a[k, o, 1] = y
+                stage_b[k, o, 0] = x
+                stage_b[k, o, 1] = y
+            elif velocity[o, 0] == 0.0 and velocity[o, 1] == 0.0:
+                stage_a[k, o, 0] = obs_a[o, 0]
+                stage_a[k, o, 1] = obs_a[o, 1]
+                stage_b[k, o, 0] = obs_b[o, 0]
+                stage_b[k, o, 1] = obs_b[o, 1]
+            else:
+                tau = t - origin[o]
+                sx, sy = tau * velocity[o, 0], tau * velocity[o, 1]
+                stage_a[k, o, 0] = obs_a[o, 0] + sx
+                stage_a[k, o, 1] = obs_a[o, 1] + sy
+                stage_b[k, o, 0] = obs_b[o, 0] + sx
+                stage_b[k, o, 1] = obs_b[o, 1] + sy
