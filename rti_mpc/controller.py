@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from .errors import RtiMpcWarning
-from .geometry import Obstacle, Reference
+from .geometry import Obstacle, Reference, TrackedObstacle
 from .model import read_state, read_time
 from .replanner import Replanner
 from .rti import StepInfo
@@ -91,6 +91,9 @@ class Controller:
         Tracker settings; its ``dt`` must equal the re-planner's.
     vehicle_radius : float
         Hull radius [m] that inflates every obstacle.
+    max_obstacles : int, optional
+        Most obstacles :meth:`update_obstacles` may pass (default: as many as
+        ``obstacles``); fixed here, as every buffer is sized for it.
 
     Examples
     --------
@@ -109,6 +112,7 @@ class Controller:
         replanner: ReplannerSettings | None = None,
         tracker: TrackerSettings | None = None,
         vehicle_radius: float = 0.0,
+        max_obstacles: int | None = None,
     ) -> None:
         replanner = ReplannerSettings() if replanner is None else replanner
         tracker = TrackerSettings() if tracker is None else tracker
@@ -123,7 +127,7 @@ class Controller:
                 f"tracker.dt: expected the re-planner's dt ({replanner.dt}), got {tracker.dt}"
             )
         self.dt = replanner.dt
-        self.replanner = Replanner(replanner, reference, obstacles, vehicle_radius)
+        self.replanner = Replanner(replanner, reference, obstacles, vehicle_radius, max_obstacles)
         self.tracker = Tracker(tracker)
         plan_model, track_model = self.replanner.model, self.tracker.model
         self._same_models = (plan_model.state_names == track_model.state_names
@@ -206,6 +210,38 @@ class Controller:
             Whether the obstacle counts from the next step on.
         """
         self.replanner.set_obstacle_active(index, active)
+
+    def update_obstacles(self, obstacles: Sequence[TrackedObstacle]) -> None:
+        """Replace every obstacle by those a sensor sees now; call before :meth:`step`.
+
+        Each is a disc of its radius (plus the hull radius) around its position,
+        predicted at constant velocity over the horizon from the next step's time
+        (its position is taken to be where it is then). An id seen in the previous
+        update keeps its slot and the side it is being passed on; slots not filled
+        are switched off. Copies numbers into buffers sized at construction: nothing
+        is allocated for the re-planner.
+
+        Parameters
+        ----------
+        obstacles : sequence of TrackedObstacle
+            At most ``max_obstacles`` of them, with distinct ids (may be empty).
+
+        Raises
+        ------
+        ValueError
+            For more than ``max_obstacles`` obstacles, an entry that is not a
+            :class:`~rti_mpc.TrackedObstacle` or a repeated id; the previous obstacle
+            set is then kept. (NaN or inf positions or velocities and negative radii
+            are refused when the :class:`~rti_mpc.TrackedObstacle` is built.)
+
+        Examples
+        --------
+        >>> import rti_mpc
+        >>> c = rti_mpc.Controller(rti_mpc.CircleReference(10.0, 0.5), max_obstacles=4)
+        >>> c.update_obstacles([rti_mpc.TrackedObstacle(7, (3.0, -9.0), 0.5, (0.0, 1.0))])
+        >>> nu = c.step([0.0, -10.0, 0.0], 0.0)
+        """
+        self.replanner.update_obstacles(obstacles)
 
     def step(self, eta: Sequence[float] | np.ndarray, t: float) -> np.ndarray:
         """Re-plan, track, and return the input to apply now: :meth:`prepare` then :meth:`feedback`.
