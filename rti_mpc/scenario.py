@@ -379,19 +379,63 @@ def _reference(top: _Table, defaults: Mapping[str, Any]) -> CircleReference | Wa
     return _construct(ref, WaypointReference, points=pts, times=times, goal=goal)
 
 
+def _motion_keys(obs: _Table) -> dict[str, Any]:
+    """A point's or circle's ``velocity`` or ``path`` + ``times``, checked key by key."""
+    keys: dict[str, Any] = {}
+    if "velocity" in obs.data:
+        keys["velocity"] = obs.vector("velocity", 2)
+    if "path" in obs.data:
+        if "velocity" in obs.data:
+            raise obs.error("path", "give either velocity or path, not both")
+        path = obs.data["path"]
+        if not _is_array(path) or len(path) < 2:
+            raise obs.error("path", f"expected an array of at least two [x, y], got {_show(path)}")
+        keys["path"] = tuple(_vector(obs.src, f"{obs.key('path')}[{i}]", q, 2)
+                             for i, q in enumerate(path))
+        times = obs.get("times", expected="an array of times, one per path point")
+        if _is_array(times) and len(times) != len(path):
+            raise obs.error("times", f"expected {len(path)} times (one per path point), "
+                                     f"got {len(times)}")
+        times = obs.vector("times", len(path))
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise obs.error("times", f"expected strictly increasing times, got {list(times)}")
+        keys["times"] = times
+    elif "times" in obs.data:
+        raise obs.error("times", "only meaningful with a path")
+    return keys
+
+
+def _path_start(keys: Mapping[str, Any]) -> tuple[float, float] | None:
+    """Where a path puts its obstacle at t = 0 (the default position with a path)."""
+    if "path" not in keys:
+        return None
+    pts, times = keys["path"], keys["times"]
+    if times[0] >= 0.0:
+        return pts[0]
+    if times[-1] <= 0.0:
+        return pts[-1]
+    i = max(j for j in range(len(times)) if times[j] <= 0.0)
+    frac = -times[i] / (times[i + 1] - times[i])
+    return (pts[i][0] + frac * (pts[i + 1][0] - pts[i][0]),
+            pts[i][1] + frac * (pts[i + 1][1] - pts[i][1]))
+
+
 def _obstacle(src: str, index: int, raw: object) -> Obstacle:
     kind, obs = _typed(src, f"obstacles[{index}]", raw, _OBSTACLE, " for a {} obstacle")
-    for name in _MOVING + ("appears_at",):
-        if name in obs.data:
-            raise obs.error(name, f"{_NOT_YET} (moving and late obstacles come later)")
-    if kind == "point":
-        return _construct(obs, PointObstacle, position=obs.vector("position", 2))
+    if "appears_at" in obs.data:
+        raise obs.error("appears_at", f"{_NOT_YET} (late obstacles come later)")
     if kind == "segment":
         # start == end is allowed: the packed segment then has a == b, i.e. a point.
         return _construct(obs, SegmentObstacle, start=obs.vector("start", 2),
                           end=obs.vector("end", 2))
-    return _construct(obs, CircleObstacle, center=obs.vector("center", 2),
-                      radius=obs.number("radius", low=0, strict=True))
+    motion = _motion_keys(obs)
+    # with a path the position may be left out: it is the path's point at t = 0
+    start = _path_start(motion)
+    if kind == "point":
+        return _construct(obs, PointObstacle, position=obs.vector("position", 2, default=start),
+                          **motion)
+    return _construct(obs, CircleObstacle, center=obs.vector("center", 2, default=start),
+                      radius=obs.number("radius", low=0, strict=True), **motion)
 
 
 def _solver_keys(table: _Table | None) -> dict[str, Any]:
@@ -611,6 +655,12 @@ def scenario_listing(scenario: Scenario) -> str:
             keys = {"type": "segment", "start": obstacle.start, "end": obstacle.end}
         else:
             keys = {"type": "circle", "center": obstacle.center, "radius": obstacle.radius}
+        if not isinstance(obstacle, SegmentObstacle):
+            if obstacle.velocity is not None:
+                keys["velocity"] = obstacle.velocity
+            if obstacle.path is not None:
+                keys["path"] = [list(p) for p in obstacle.path]
+                keys["times"] = obstacle.times
         lines += ["", "[[obstacles]]", *_lines(keys)]
     for header, layer, extra in (
         ("replanner", rep, ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",

@@ -328,7 +328,8 @@ def simulate(
             states[k + 1] = euler_step(states[k], inputs[k], dt)
             states[k + 1, :2] += dt * current
         if packed.count:
-            clearance[k + 1] = packed.nearest(states[k + 1])[1]
+            # against where the obstacles are then (moving ones have moved)
+            clearance[k + 1] = packed.nearest(states[k + 1], time_s[k + 1])[1]
         if progress is not None:
             progress(k + 1, n)
 

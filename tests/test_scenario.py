@@ -349,10 +349,11 @@ REFUSALS = [
     case("vehicle.model", ("vehicle.model", "submarine"), id="model-unknown"),
     case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset"),
     case("vehicle.parameters", ("vehicle.parameters", {"m": 1.0}), id="parameters"),
-    case("obstacles[0].velocity", ("obstacles[0].velocity", [1.0, 0.0]), id="moving-point"),
-    case("obstacles[2].path", ("obstacles[2].path", [[1.0, 3.0], [2.0, 3.0]]),
-         ("obstacles[2].times", [0.0, 1.0]), id="moving-circle-path"),
+    # moving obstacles load (tests/test_moving_obstacles.py); their keys are still checked
     case("obstacles[2].times", ("obstacles[2].times", [0.0, 1.0]), id="path-times-alone"),
+    case("obstacles[0].path", ("obstacles[0].velocity", [1.0, 0.0]),
+         ("obstacles[0].path", [[1.0, 3.0], [2.0, 3.0]]), ("obstacles[0].times", [0.0, 1.0]),
+         id="velocity-and-path"),
     case("obstacles[1].appears_at", ("obstacles[1].appears_at", 4.0), id="late-segment"),
     case("obstacles[1].velocity", ("obstacles[1].velocity", [1.0, 0.0]), id="moving-segment-unknown"),
     case("sensor", ("sensor", {"range": 8.0}), id="sensor"),
@@ -569,7 +570,6 @@ def test_solver_sections_override_key_by_key(tmp_path):
 @pytest.mark.parametrize("changes, key", [
     ([("vehicle.model", "fossen3dof")], "vehicle.model"),
     ([("vehicle.preset", "otter")], "vehicle.preset"),
-    ([("obstacles[0].velocity", [0.5, 0.0])], "obstacles[0].velocity"),
     ([("obstacles[2].appears_at", 1.0)], "obstacles[2].appears_at"),
     ([("sensor", {"range": 8.0})], "sensor"),
 ], ids=lambda v: v if isinstance(v, str) else None)
