@@ -174,8 +174,10 @@ class ReplannerProblem:
         Smoothing constant of the potential ``g``.
     rng : float
         Obstacle range; ``inf`` means ``g`` is never cut.
-    a, b : array_like, shape (n, 2)
-        Segment end points of the ``n`` obstacles (``a == b`` for a point).
+    a, b : array_like, shape (n, 2) or (N + 1, n, 2)
+        Segment end points of the ``n`` obstacles (``a == b`` for a point); with a
+        leading stage axis, step ``k`` uses ``a[k], b[k]`` (moving obstacles, where
+        they are at step k's time).
     rho : array_like, shape (n,)
         Inflated radii.
     clearance : bool
@@ -221,10 +223,16 @@ class ReplannerProblem:
         self.S = float(self.S)
         self.zeta = float(self.zeta)
         self.rng = float(self.rng)
-        self.a = np.asarray(self.a, dtype=float).reshape(-1, 2)
-        self.b = np.asarray(self.b, dtype=float).reshape(-1, 2)
+        self.a = np.asarray(self.a, dtype=float)
+        self.b = np.asarray(self.b, dtype=float)
+        if self.a.ndim == 3:
+            if self.a.shape[0] != self.N + 1 or self.b.shape != self.a.shape:
+                raise ValueError("per-step a, b must have shape (N + 1, n, 2)")
+        else:
+            self.a = self.a.reshape(-1, 2)
+            self.b = self.b.reshape(-1, 2)
         self.rho = np.asarray(self.rho, dtype=float).reshape(-1)
-        if not (self.a.shape[0] == self.b.shape[0] == self.rho.shape[0]):
+        if not (self.a.shape[-2] == self.b.shape[-2] == self.rho.shape[0]):
             raise ValueError("a, b and rho must describe the same number of obstacles")
         self.clearance = bool(self.clearance)
         self.margin = float(self.margin)
@@ -234,6 +242,12 @@ class ReplannerProblem:
         w = np.zeros((self.N + 1, 3))
         w[1:] = self.Q
         return w
+
+    def segments(self, k):
+        """Obstacle segment ends ``(a, b)``, each ``(n, 2)``, at step ``k``."""
+        if self.a.ndim == 3:
+            return self.a[k], self.b[k]
+        return self.a, self.b
 
 
 # ---------------------------------------------------------------------------
@@ -416,7 +430,7 @@ def _value_and_gradient(problem, Wflat, with_obstacles, need_grad=True):
     # Obstacle term: for k = 1..N, S (u_{k-1}^2 + v_{k-1}^2) sum_o g(d_{k,o})^2.
     if with_obstacles and p.S != 0.0 and p.rho.size > 0:
         for k in range(1, N + 1):
-            dist, ddist = segment_distance(X[k, :2], p.a, p.b)
+            dist, ddist = segment_distance(X[k, :2], *p.segments(k))
             excess = dist - p.rho
             d = np.maximum(excess, 0.0)
             dd = np.where(excess > 0.0, 1.0, 0.0)[:, None] * ddist  # (n, 2)
@@ -636,7 +650,7 @@ def clearance_constraints(Wflat, problem):
     """
     X = rollout(problem.eta0, Wflat, problem.N, problem.dt)
     vals = [
-        segment_distance(X[k, :2], problem.a, problem.b)[0] - problem.rho - problem.margin
+        segment_distance(X[k, :2], *problem.segments(k))[0] - problem.rho - problem.margin
         for k in range(1, problem.N + 1)
     ]
     return np.concatenate(vals) if vals else np.zeros(0)
@@ -660,7 +674,7 @@ def clearance_constraints_jacobian(Wflat, problem):
     X, dX = rollout_sensitivity(problem.eta0, Wflat, problem.N, problem.dt)
     rows = []
     for k in range(1, problem.N + 1):
-        _, ddist = segment_distance(X[k, :2], problem.a, problem.b)
+        _, ddist = segment_distance(X[k, :2], *problem.segments(k))
         rows.append(ddist @ dX[k, :2, :])
     return np.vstack(rows)
 
