@@ -8,6 +8,7 @@ read (kernels never see these objects).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import Sequence, Union
 
@@ -498,8 +499,10 @@ class TrackedObstacle:
         object.__setattr__(self, "position", position)
         object.__setattr__(self, "velocity", velocity)
         object.__setattr__(self, "radius", radius)
-        # the packed row, built once here so the per-step update only copies numbers
-        object.__setattr__(self, "_row", (position[0], position[1], velocity[0], velocity[1], radius))
+        # the packed row as float64 bytes, built once here so the per-step update only
+        # copies 40 bytes per obstacle
+        object.__setattr__(self, "_bytes", struct.pack(
+            "=5d", position[0], position[1], velocity[0], velocity[1], radius))
 
 
 Obstacle = Union[PointObstacle, SegmentObstacle, CircleObstacle]

@@ -119,11 +119,19 @@ class ReplanningCost:
         self._origin_pending = False
         self._fill_stages(0.0)
         # per-call buffers of update_tracked (no allocation per call)
-        self._table = np.zeros((capacity, 5))
+        self._capacity = capacity
+        # per slot: x, y, vx, vy, own radius (one spare row: a memoryview of an empty
+        # array cannot be cast to bytes)
+        self._table_rows = np.zeros((max(capacity, 1), 5))
+        self._table = self._table_rows[:capacity]
+        self._table_bytes = memoryview(self._table_rows).cast("B")
+        self._active_flags = memoryview(self.obstacle_active)
+        self._table_pending = False
         self._slot_ids: list[object] = [_FREE] * capacity
         self._slot_of: dict[object, int] = {}
         self._assign = [0] * capacity
         self._taken = [False] * capacity
+        self._all_free = [False] * capacity
         self.pose_reference = np.zeros((N + 1, 3))
         self._pose_cols = np.array(
             list(model.position_indices)
@@ -162,6 +170,8 @@ class ReplanningCost:
 
         A static scene's stage positions never change: nothing is done for it.
         """
+        if self._table_pending:
+            self._take_table()
         if self._origin_pending:
             # tracked positions are "now": now is this step's time
             self.obstacles.origin[:] = t
@@ -172,10 +182,16 @@ class ReplanningCost:
     def update_tracked(self, obstacles: Sequence[TrackedObstacle]) -> None:
         """Replace the obstacle set by ``obstacles`` (see :meth:`Controller.update_obstacles`).
 
-        Everything is checked before anything changes: on an error the previous set stays.
+        Everything is checked before anything changes: on an error the previous set
+        stays. The call only copies each track's packed bytes into a table and sets
+        the active flags; :meth:`set_time` (the next preparation) moves the table
+        into the kernels' arrays, so the sensor's thread spends microseconds here.
         """
-        capacity = self.obstacle_active.shape[0]
-        if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence):
+        capacity = self._capacity
+        kind = type(obstacles)
+        if kind is not list and kind is not tuple and (  # the common types skip the ABC check
+            isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Sequence)
+        ):
             raise ValueError(f"obstacles: expected a sequence of TrackedObstacle, got {obstacles!r}")
         m = len(obstacles)
         if m > capacity:
@@ -184,61 +200,64 @@ class ReplanningCost:
                 "controller is built: pass max_obstacles=... to the Controller)"
             )
         slot_of, taken, assign = self._slot_of, self._taken, self._assign
+        taken[:] = self._all_free
+        new = 0
+        # pass 1: check the entries; known ids keep their slot (and their passing side)
         for i in range(m):
-            if type(obstacles[i]) is not TrackedObstacle:
-                raise ValueError(
-                    f"obstacles[{i}]: expected a TrackedObstacle, got {type(obstacles[i]).__name__}"
-                )
-        if len({ob.id for ob in obstacles}) != m:
+            ob = obstacles[i]
+            if type(ob) is not TrackedObstacle:
+                raise ValueError(f"obstacles[{i}]: expected a TrackedObstacle, got {type(ob).__name__}")
+            s = slot_of.get(ob.id, -1)
+            if s >= 0:
+                if taken[s]:
+                    raise ValueError(f"obstacles[{i}].id: duplicate id {ob.id!r}")
+                taken[s] = True
+            else:
+                new += 1
+            assign[i] = s
+        if new > 1 and len({ob.id for ob in obstacles}) != m:  # a new id given twice
             seen: set[object] = set()
             for i, ob in enumerate(obstacles):
                 if ob.id in seen:
                     raise ValueError(f"obstacles[{i}].id: duplicate id {ob.id!r}")
                 seen.add(ob.id)
-        for s in range(capacity):
-            taken[s] = False
-        # pass 1: known ids keep their slot (and their passing-side memory)
-        for i in range(m):
-            s = slot_of.get(obstacles[i].id, -1)
-            if s >= 0:
-                taken[s] = True
-            assign[i] = s
-        # pass 2: new ids take the free slots
+        # pass 2 (nothing can fail now): new ids take free slots, rows go into the table
+        ids, rows, memory = self._slot_ids, self._table_bytes, self.side_memory
         free = 0
-        for i in range(m):
-            if assign[i] >= 0:
-                continue
-            while taken[free]:
-                free += 1
-            taken[free] = True
-            assign[i] = free
-        new_ids = self._slot_ids
-        # commit
-        table, active, memory = self._table, self.obstacle_active, self.side_memory
-        active[:] = False
         for i in range(m):
             ob = obstacles[i]
             s = assign[i]
-            table[s] = ob._row  # type: ignore[attr-defined]
-            active[s] = True
-            if new_ids[s] != ob.id:
-                if new_ids[s] is not _FREE:
-                    del slot_of[new_ids[s]]
-                new_ids[s] = ob.id
+            if s < 0:
+                while taken[free]:
+                    free += 1
+                s = free
+                taken[s] = True
+                if ids[s] is not _FREE:
+                    del slot_of[ids[s]]
+                ids[s] = ob.id
                 slot_of[ob.id] = s
                 if memory.shape[0]:
-                    memory[s] = 0.0
+                    memory[s] = 0.0  # a new track: no side chosen yet
+            # byte copy of the packed row: a tenth of a numpy row assignment's time
+            rows[40 * s : 40 * s + 40] = ob._bytes  # type: ignore[attr-defined]
+        active = self._active_flags
         for s in range(capacity):
-            if not taken[s] and new_ids[s] is not _FREE:
-                del slot_of[new_ids[s]]
-                new_ids[s] = _FREE
-        obs = self.obstacles
+            active[s] = taken[s]
+            if not taken[s] and ids[s] is not _FREE:
+                del slot_of[ids[s]]
+                ids[s] = _FREE
+        self._table_pending = True
+        self._origin_pending = True
+
+    def _take_table(self) -> None:
+        """Move the tracked obstacles' table into the kernels' arrays (in the preparation)."""
+        table, obs = self._table, self.obstacles
         obs.a[:] = table[:, 0:2]
-        obs.b[:] = obs.a
+        obs.b[:] = table[:, 0:2]
         obs.velocity[:] = table[:, 2:4]
         np.add(table[:, 4], self.vehicle_radius, out=obs.radius)
         obs.path_count[:] = 0
-        self._origin_pending = True
+        self._table_pending = False
         self._moving = True  # the stage positions must be refilled, moving or not
 
     def set_reference(self, position: np.ndarray, t: float) -> None:

@@ -226,8 +226,9 @@ def _controller(max_obstacles=3):
 
 def _snapshot(controller):
     cost = controller.replanner.cost
+    cost.set_time(0.0)  # what the next preparation would use
     return (cost.obstacles.a.copy(), cost.obstacles.velocity.copy(),
-            cost.obstacles.radius.copy(), cost.obstacle_active.copy())
+            cost.obstacles.radius.copy(), cost.obstacle_active.copy(), cost.stage_a.copy())
 
 
 @pytest.mark.parametrize("kwargs, field", [
@@ -248,6 +249,8 @@ def test_bad_tracked_obstacles_are_refused_naming_the_field(kwargs, field):
     ([TrackedObstacle(i, (i, 1.0)) for i in range(4)], "max_obstacles = 3"),
     ([TrackedObstacle(1, (0.0, 1.0)), (2.0, 2.0)], r"obstacles\[1\]"),
     ([TrackedObstacle(1, (0.0, 1.0)), TrackedObstacle(1, (2.0, 1.0))], r"obstacles\[1\]\.id"),
+    ([TrackedObstacle("boat", (0.0, 1.0)), TrackedObstacle("boat", (2.0, 1.0))],
+     r"obstacles\[1\]\.id"),
     ("obstacles", "obstacles"),
 ])
 def test_a_refused_update_keeps_the_previous_obstacles(bad, field):
@@ -267,12 +270,14 @@ def test_update_fills_slots_by_id_and_switches_off_the_rest():
     controller.update_obstacles([TrackedObstacle("a", (1.0, 2.0), 0.5, (0.5, 0.0)),
                                  TrackedObstacle("b", (4.0, 2.0), 0.0)])
     assert cost.obstacle_active.tolist() == [True, True, False]
+    cost.set_time(0.0)  # the preparation takes the new table
     np.testing.assert_array_equal(cost.obstacles.radius[:2], [0.5, 0.0])
     cost.side_memory[:] = (1.0, -1.0, 0.0)
     # "b" keeps slot 1 (and its passing side); "c" is new and takes the free slot 0
     controller.update_obstacles([TrackedObstacle("c", (9.0, 9.0)),
                                  TrackedObstacle("b", (4.5, 2.0), 0.0)])
     assert cost.obstacle_active.tolist() == [True, True, False]
+    cost.set_time(0.0)
     np.testing.assert_array_equal(cost.obstacles.a[:2], [[9.0, 9.0], [4.5, 2.0]])
     assert cost.side_memory.tolist() == [0.0, -1.0, 0.0]
     controller.update_obstacles([])
