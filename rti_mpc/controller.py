@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -163,12 +164,21 @@ class Controller:
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario") -> "Controller":
-        """Build the controller a scenario describes."""
+        """Build the controller a scenario describes.
+
+        With a dynamic vehicle (``scenario.vehicle_model``) the tracker predicts with
+        that model and commands its inputs (forces, a rudder angle), while the
+        re-planner stays kinematic, bounded by ``[limits]``: the mixed layers of the
+        class docstring. :meth:`step` then takes the full state [x, y, psi, u, v, r].
+        """
+        tracker = scenario.tracker
+        if scenario.vehicle_model is not None and tracker.model is not scenario.vehicle_model:
+            tracker = dataclasses.replace(tracker, model=scenario.vehicle_model)
         return cls(
             scenario.reference,
             scenario.obstacles,
             replanner=scenario.replanner,
-            tracker=scenario.tracker,
+            tracker=tracker,
             vehicle_radius=scenario.vehicle_radius,
         )
 

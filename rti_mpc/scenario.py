@@ -39,6 +39,7 @@ from rti_mpc.settings import (
     SolverSettings,
     TrackerSettings,
 )
+from rti_mpc.models import PRESETS, Model, preset as _preset_model
 from rti_mpc.validation import number_problem
 
 __all__ = ["Scenario", "load_scenario", "read_scenario_data", "scenario_from_dict",
@@ -64,12 +65,15 @@ class Scenario:
     reference : CircleReference or WaypointReference
         Global reference trajectory [m, rad]; its ``goal`` [m, m, rad] is the
         optional ``[reference] goal`` of the file.
-    initial_state : tuple of 3 float
-        Start pose [x, y, psi] [m, m, rad].
+    initial_state : tuple of 3 or 6 float
+        Start pose [x, y, psi] [m, m, rad]; with a dynamic ``vehicle_model`` the full
+        state [x, y, psi, u, v, r] [m, m, rad, m/s, m/s, rad/s] (a file's 3-value state
+        is read as at rest).
     vehicle_radius : float
         Hull radius [m] by which obstacles are inflated, >= 0.
     limits : Limits
-        Input bounds [m/s, m/s, rad/s] and optional rate bounds.
+        Input bounds [m/s, m/s, rad/s] and optional rate bounds: of the kinematic
+        model, or with a ``vehicle_model`` of the re-planner's planned velocities.
     obstacles : tuple of Obstacle
         Point, segment and circle obstacles [m]. A zero-length segment
         (``start == end``) is kept as a :class:`SegmentObstacle` and acts as a
@@ -77,7 +81,8 @@ class Scenario:
     replanner : ReplannerSettings
         The MPC re-planner, with ``dt`` and ``limits`` of this scenario.
     tracker : TrackerSettings
-        The MPC tracker, with ``dt`` and ``limits`` of this scenario.
+        The MPC tracker, with ``dt`` and ``limits`` of this scenario, and
+        ``model = vehicle_model`` when the vehicle is dynamic.
     backstepping : BacksteppingSettings
         Gains [1/s] of the backstepping comparison controller.
     source : str
@@ -85,6 +90,12 @@ class Scenario:
     profile : str or None
         ``"paper"`` if the file asked for the paper's literal values for the keys it
         leaves out, else None (the library's defaults).
+    vehicle_model : Model or None
+        ``[vehicle] model = "fossen3dof"``: the preset's 3-DOF maneuvering model (states
+        [x, y, psi, u, v, r], its own force inputs and bounds), which the tracker predicts
+        with and the simulation's plant simulates; None for the kinematic model.
+    vehicle_preset : str or None
+        The preset's name (``rti_mpc.models.PRESETS``), None for the kinematic model.
     """
 
     name: str
@@ -100,6 +111,13 @@ class Scenario:
     backstepping: BacksteppingSettings
     source: str
     profile: str | None = None
+    vehicle_model: Model | None = None
+    vehicle_preset: str | None = None
+
+    @property
+    def dynamic(self) -> bool:
+        """Whether the vehicle is a dynamic (force-driven) model rather than the kinematic one."""
+        return self.vehicle_model is not None
 
 
 # --------------------------------------------------------------------------- values
@@ -321,6 +339,17 @@ def file_defaults(profile: str | None = None) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- sections
 
+_VEHICLE_MODELS: dict[str, Model] = {}
+
+
+def _vehicle_model(name: str) -> Model:
+    """The preset's Model, one per process: the first costs 2-3 s of numba linking, and
+    sharing it makes two loads of one file equal scenarios (a Model compares by identity)."""
+    if name not in _VEHICLE_MODELS:
+        _VEHICLE_MODELS[name] = _preset_model(name)
+    return _VEHICLE_MODELS[name]
+
+
 _TOP = ("format", "profile", "name", "dt", "steps", "reference", "vehicle", "limits", "obstacles",
         "replanner", "tracker", "solver", "backstepping", "sensor")
 _REFERENCE = {
@@ -339,8 +368,8 @@ _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin")
 _TRACKER = _LAYER + ("Q_terminal",)
-_NOT_YET = ("not supported yet: this release runs the kinematic model with obstacles fixed "
-            "and known from t = 0")
+_NOT_YET = ("not supported yet: this release runs the kinematic model or a fossen3dof preset, "
+            "with obstacles fixed and known from t = 0")
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
@@ -420,20 +449,27 @@ def _solver_keys(table: _Table | None) -> dict[str, Any]:
     return values
 
 
-def _layer(table: _Table, defaults: Mapping[str, Any], shared: Mapping[str, Any]) -> dict[str, Any]:
-    """Read and validate the keys both MPC layers share, their solver included."""
+def _layer(table: _Table, defaults: Mapping[str, Any], shared: Mapping[str, Any],
+           model: Model | None = None) -> dict[str, Any]:
+    """Read and validate the keys both MPC layers share, their solver included.
+
+    With a ``model``, ``R`` and ``R_delta`` have one entry per model input (its
+    forces); an omitted ``R_delta`` is then zero.
+    """
     horizon = table.integer("horizon", 1, MAX_HORIZON)
     solver_table = table.table("solver", _SOLVER, default=None)
     # key by key: the layer's own [<layer>.solver] over the shared [solver] over the defaults
     solver = {name: defaults[f"solver.{name}"] for name in _SOLVER}
     solver.update(shared)
     solver.update(_solver_keys(solver_table))
+    n_inputs = 3 if model is None else model.nu
+    r_delta_default = defaults[table.key("R_delta")] if model is None else (0.0,) * n_inputs
     return dict(
         horizon=horizon,
         control_horizon=table.integer("control_horizon", 1, horizon),
         Q=table.vector("Q", 3, low=0),
-        R=table.vector("R", 3, low=0),
-        R_delta=table.vector("R_delta", 3, default=defaults[table.key("R_delta")], low=0),
+        R=table.vector("R", n_inputs, low=0),
+        R_delta=table.vector("R_delta", n_inputs, default=r_delta_default, low=0),
         solver=_construct(solver_table or table, SolverSettings, **solver),
     )
 
@@ -467,9 +503,10 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         Naming ``source`` and the dotted key at fault. Optional keys take the
         values of :func:`file_defaults` (the Python settings' defaults, or the
         paper's with ``profile = "paper"``); an optional ``[backstepping]`` table,
-        when present, must give both gains. Version-2 keys this release cannot run
-        yet (a vehicle model other than ``"kinematic"``, a preset, moving or late
-        obstacles, ``[sensor]``) are refused as "not supported yet".
+        when present, must give both gains. ``[vehicle] model = "fossen3dof"`` needs
+        a ``preset``; ``[tracker] R`` / ``R_delta`` then have one entry per preset
+        input. Version-2 keys this release cannot run yet (``[vehicle.parameters]``,
+        moving or late obstacles, ``[sensor]``) are refused as "not supported yet".
     """
     top = _Table(source, "", data, _TOP)
     profile = _format_and_profile(top)
@@ -480,12 +517,25 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     reference = _reference(top, defaults)
 
     vehicle = top.table("vehicle", _VEHICLE)
-    if vehicle.string("model", _MODELS, default="kinematic") != "kinematic":
-        raise vehicle.error("model", f"{_NOT_YET} (expected \"kinematic\")")
-    for key in ("preset", "parameters"):
-        if key in vehicle.data:
-            raise vehicle.error(key, f"{_NOT_YET} (the kinematic model has no parameters)")
-    initial_state = vehicle.vector("initial_state", 3)
+    model_name = vehicle.string("model", _MODELS, default="kinematic")
+    if "parameters" in vehicle.data:
+        raise vehicle.error("parameters", f"{_NOT_YET} (use a preset: "
+                                          f"{', '.join(map(repr, PRESETS))})")
+    vehicle_model: Model | None = None
+    vehicle_preset: str | None = None
+    if model_name == "kinematic":
+        if "preset" in vehicle.data:
+            raise vehicle.error("preset", 'the kinematic model has no preset (expected '
+                                          'model = "fossen3dof" with a preset)')
+        initial_state = vehicle.vector("initial_state", 3)
+    else:
+        vehicle_preset = vehicle.string("preset", PRESETS)
+        raw_state = vehicle.get("initial_state", expected="an array of 3 or 6 numbers")
+        n_state = 3 if _is_array(raw_state) and len(raw_state) == 3 else 6
+        initial_state = _vector(source, vehicle.key("initial_state"), raw_state, n_state)
+        if n_state == 3:  # a pose alone: the vehicle starts at rest
+            initial_state = initial_state + (0.0, 0.0, 0.0)
+        vehicle_model = _vehicle_model(vehicle_preset)
     vehicle_radius = vehicle.number("radius", default=defaults["vehicle.radius"], low=0)
 
     lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr"))
@@ -520,8 +570,10 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
                                                       "goal: expected [x, y, psi] in [reference]")
 
     trk = top.table("tracker", _TRACKER)
-    tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits, **_layer(trk, defaults, shared),
-                         Q_terminal=trk.vector("Q_terminal", 3, low=0))
+    extra = {} if vehicle_model is None else {"model": vehicle_model}
+    tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits,
+                         **_layer(trk, defaults, shared, vehicle_model),
+                         Q_terminal=trk.vector("Q_terminal", 3, low=0), **extra)
 
     bs = top.table("backstepping", ("k1", "k2"), default=None)
     backstepping = BacksteppingSettings(defaults["backstepping.k1"], defaults["backstepping.k2"]) \
@@ -531,7 +583,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     return Scenario(name=name, dt=dt, steps=steps, reference=reference,
                     initial_state=initial_state, vehicle_radius=vehicle_radius, limits=limits,
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
-                    backstepping=backstepping, source=source, profile=profile)
+                    backstepping=backstepping, source=source, profile=profile,
+                    vehicle_model=vehicle_model, vehicle_preset=vehicle_preset)
 
 
 # --------------------------------------------------------------------------- listing
@@ -599,7 +652,9 @@ def scenario_listing(scenario: Scenario) -> str:
     else:
         reference = {"type": "waypoints", "points": ref.points, "times": ref.times}
     lines += ["", "[reference]", *_lines({**reference, "goal": ref.goal}, {"goal": "no goal"})]
-    lines += ["", "[vehicle]", 'model = "kinematic"',
+    model_lines = ['model = "kinematic"'] if scenario.vehicle_preset is None else \
+        ['model = "fossen3dof"', f"preset = {_toml(scenario.vehicle_preset)}"]
+    lines += ["", "[vehicle]", *model_lines,
               *_lines({"initial_state": scenario.initial_state, "radius": scenario.vehicle_radius})]
     lim = scenario.limits
     lines += ["", "[limits]", *_lines({k: getattr(lim, k) for k in ("u", "v", "r", "du", "dv", "dr")},

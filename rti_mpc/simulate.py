@@ -14,6 +14,7 @@ from .backstepping import Backstepping
 from .controller import Controller
 from .geometry import WaypointReference, pack_obstacles
 from .model import eta_dot, euler_step
+from .plant import DynamicPlant
 from .scenario import Scenario
 from .validation import count, integer, is_finite, is_real, real_items
 
@@ -39,12 +40,15 @@ class Disturbances:
     seed : int
         Seed of the noise generator (runs are reproducible).
     current : tuple of 2 float
-        A constant water current [m/s] in the inertial frame, added to the plant.
+        A constant water current [m/s] in the inertial frame, added to the plant
+        (for a dynamic vehicle: the water's velocity, which its damping, lift and
+        rudder see, :class:`~rti_mpc.DynamicPlant`).
     plant : {"euler", "rk4"}
-        The plant's integrator: the controller's own Euler step, or RK4 with
-        ``substeps`` sub-steps per sample (a model mismatch).
+        The kinematic plant's integrator: the controller's own Euler step, or RK4
+        with ``substeps`` sub-steps per sample (a model mismatch). A dynamic vehicle
+        is always simulated by :class:`~rti_mpc.plant.DynamicPlant` (RK4).
     substeps : int
-        RK4 sub-steps per sample.
+        RK4 sub-steps per sample (also the dynamic plant's).
     obstacle_appear_times : tuple of float or None
         Per obstacle, the time [s] from which the controller knows it (``0`` or
         ``None`` for known from the start); before that it is switched off.
@@ -88,12 +92,14 @@ class SimResult:
         Sample time [s].
     time : ndarray, shape (n+1,)
         Sample times [s].
-    states : ndarray, shape (n+1, 3)
-        True plant states [x, y, psi].
-    measurements : ndarray, shape (n, 3)
-        What the controller was given (states plus noise).
+    states : ndarray, shape (n+1, 3) or (n+1, 6)
+        True plant states [x, y, psi], or [x, y, psi, u, v, r] for a dynamic vehicle
+        (the pose is always the first three columns: metrics and plots use those).
+    measurements : ndarray, shape (n, 3) or (n, 6)
+        What the controller was given (states plus noise on the pose).
     inputs : ndarray, shape (n, 3)
-        Applied inputs [u, v, r].
+        Applied inputs [u, v, r]; for a dynamic vehicle the velocities it actually
+        had at each sample (what the kinematic layer's bounds ``limits`` apply to).
     references : ndarray, shape (n+1, 3)
         Global reference eta_ref(t).
     plans : ndarray, shape (n, Np+1, 3)
@@ -141,6 +147,17 @@ class SimResult:
     obstacle_b: np.ndarray
     obstacle_radius: np.ndarray
     obstacle_own_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    planned_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    forces: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    forces_applied: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    force_lower: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    force_upper: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    input_names: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=str))
+
+    @property
+    def dynamic(self) -> bool:
+        """Whether the run simulated a dynamic (force-driven) vehicle."""
+        return self.forces.size > 0
 
     @property
     def steps(self) -> int:
@@ -162,7 +179,8 @@ class SimResult:
     def load_npz(cls, path: str | os.PathLike) -> "SimResult":
         """Read a file written by :meth:`save_npz`."""
         with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in fields(cls)}
+            # files written before the dynamic fields existed load with their defaults
+            values = {f.name: data[f.name] for f in fields(cls) if f.name in data}
         for name in ("scenario", "controller"):
             values[name] = str(values[name])
         values["dt"] = float(values["dt"])
@@ -187,7 +205,8 @@ class SimResult:
             writer.writerow(header)
             for n in range(self.steps):
                 writer.writerow(
-                    [f"{self.time[n]:.6g}", *self.states[n], *self.inputs[n], *self.references[n],
+                    [f"{self.time[n]:.6g}", *self.states[n, :3], *self.inputs[n],
+                     *self.references[n],
                      self.step_time[n], int(self.replanner_status[n]),
                      int(self.tracker_status[n]), int(self.fallback[n]), *self.clearance[n]]
                 )
@@ -264,6 +283,9 @@ def simulate(
     """
     if controller not in ("mpc", "backstepping"):
         raise ValueError(f"controller: expected 'mpc' or 'backstepping', got {controller!r}")
+    if controller == "backstepping" and scenario.dynamic:
+        raise ValueError("controller: 'backstepping' commands velocities and cannot drive the "
+                         f"dynamic vehicle {scenario.vehicle_preset!r}: expected 'mpc'")
     n = scenario.steps if steps is None else int(steps)
     if n < 1:
         raise ValueError(f"steps: expected an integer >= 1, got {steps!r}")
@@ -286,10 +308,23 @@ def simulate(
     current = np.asarray(world.current)
     n_plan = scenario.replanner.horizon + 1
 
+    dynamic = scenario.dynamic
+    nx = len(scenario.initial_state)
+    plant = None
+    if dynamic:
+        # the full nonlinear vehicle at a finer RK4 step than the prediction model's one
+        # step per sample, with the preset's actuator lags (if any) and the current
+        speed = math.hypot(current[0], current[1])
+        plant = DynamicPlant(scenario.vehicle_model, substeps=world.substeps,
+                             current=(speed, math.atan2(current[1], current[0])))
+    nf = plant.nf if plant is not None else 0
     time_s = dt * np.arange(n + 1)
-    states = np.zeros((n + 1, 3))
-    measurements = np.zeros((n, 3))
+    states = np.zeros((n + 1, nx))
+    measurements = np.zeros((n, nx))
     inputs = np.zeros((n, 3))
+    planned = np.zeros((n, 3))
+    forces = np.zeros((n, nf))
+    forces_applied = np.zeros((n, nf))
     plans = np.zeros((n, n_plan, 3))
     timing = np.zeros((n, 3))
     status = np.zeros((n, 2), dtype=np.int64)
@@ -305,10 +340,11 @@ def simulate(
         if appear is not None:
             for i, t_on in enumerate(appear):
                 ctrl.replanner.set_obstacle_active(i, t_on is None or t >= t_on)
-        measured = states[k] + (rng.normal(0.0, 1.0, 3) * noise if noise.any() else 0.0)
+        measured = states[k].copy()
+        if noise.any():  # noise on the pose (a position fix and a compass)
+            measured[:3] += rng.normal(0.0, 1.0, 3) * noise
         measurements[k] = measured
-        nu = ctrl.step(measured, t)
-        inputs[k] = nu
+        command = ctrl.step(measured, t)
         plans[k] = ctrl.plan
         rp = ctrl.replanner.info
         if layered:
@@ -322,11 +358,20 @@ def simulate(
             status[k] = (int(rp.status), 0)
             iterations[k] = (rp.iterations, 0)
             fallback[k] = rp.fallback
-        if world.plant == "rk4":
-            states[k + 1] = _rk4(states[k], inputs[k], dt, world.substeps, current)
+        if plant is not None:
+            inputs[k] = states[k, 3:6]
+            planned[k] = ctrl.replanner.core.w_solution[0]
+            forces[k] = command
+            states[k + 1] = plant.step(states[k], command, dt)
+            forces_applied[k] = plant.actuators
         else:
-            states[k + 1] = euler_step(states[k], inputs[k], dt)
-            states[k + 1, :2] += dt * current
+            inputs[k] = command
+            planned[k] = command
+            if world.plant == "rk4":
+                states[k + 1] = _rk4(states[k], inputs[k], dt, world.substeps, current)
+            else:
+                states[k + 1] = euler_step(states[k], inputs[k], dt)
+                states[k + 1, :2] += dt * current
         if packed.count:
             clearance[k + 1] = packed.nearest(states[k + 1])[1]
         if progress is not None:
@@ -344,4 +389,10 @@ def simulate(
         iterations=iterations, fallback=fallback, clearance=clearance,
         limits=scenario.limits.upper, turning_times=turning, obstacle_a=packed.a,
         obstacle_b=packed.b, obstacle_radius=packed.radius, obstacle_own_radius=own,
+        planned_velocities=planned, forces=forces, forces_applied=forces_applied,
+        force_lower=np.array(plant.params.input_lower if plant else (), dtype=float),
+        force_upper=np.array(plant.params.input_upper if plant else (), dtype=float),
+        input_names=np.array([f"{a} [{b}]" for a, b in zip(plant.params.input_names,
+                                                            plant.params.input_units)]
+                             if plant else [], dtype=str),
     )

@@ -345,9 +345,9 @@ REFUSALS = [
     case("solver.time_limit", ("solver", {"time_limit": INF}), id="inf-time-limit"),
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
     # version 2 keys this release refuses as not supported yet
-    case("vehicle.model", ("vehicle.model", "fossen3dof"), id="model-fossen3dof"),
+    case("vehicle.preset", ("vehicle.model", "fossen3dof"), id="fossen3dof-without-preset"),
     case("vehicle.model", ("vehicle.model", "submarine"), id="model-unknown"),
-    case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset"),
+    case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset-on-kinematic"),
     case("vehicle.parameters", ("vehicle.parameters", {"m": 1.0}), id="parameters"),
     case("obstacles[0].velocity", ("obstacles[0].velocity", [1.0, 0.0]), id="moving-point"),
     case("obstacles[2].path", ("obstacles[2].path", [[1.0, 3.0], [2.0, 3.0]]),
@@ -567,8 +567,7 @@ def test_solver_sections_override_key_by_key(tmp_path):
 
 
 @pytest.mark.parametrize("changes, key", [
-    ([("vehicle.model", "fossen3dof")], "vehicle.model"),
-    ([("vehicle.preset", "otter")], "vehicle.preset"),
+    ([("vehicle.parameters", {"m": 1.0})], "vehicle.parameters"),
     ([("obstacles[0].velocity", [0.5, 0.0])], "obstacles[0].velocity"),
     ([("obstacles[2].appears_at", 1.0)], "obstacles[2].appears_at"),
     ([("sensor", {"range": 8.0})], "sensor"),

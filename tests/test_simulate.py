@@ -198,6 +198,9 @@ def test_field_shapes(scenarios, name, controller) -> None:
         "turning_times": (len(scenario.reference.times) - 2,) if name == "polyline" else (0,),
         "obstacle_a": (n_obs, 2), "obstacle_b": (n_obs, 2), "obstacle_radius": (n_obs,),
         "obstacle_own_radius": (n_obs,),
+        # the dynamic vehicle's fields are empty on the kinematic model
+        "planned_velocities": (n, 3), "forces": (n, 0), "forces_applied": (n, 0),
+        "force_lower": (0,), "force_upper": (0,), "input_names": (0,),
     }
     names = {f.name for f in dataclasses.fields(SimResult)}
     assert names == set(expected) | {"scenario", "controller", "dt"}
