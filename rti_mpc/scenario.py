@@ -39,7 +39,7 @@ from rti_mpc.settings import (
     SolverSettings,
     TrackerSettings,
 )
-from rti_mpc.models import PRESETS, Model, preset as _preset_model
+from rti_mpc.models import PRESETS, Model, kinematic_model, preset as _preset_model
 from rti_mpc.validation import number_problem
 
 __all__ = ["Scenario", "load_scenario", "read_scenario_data", "scenario_from_dict",
@@ -96,6 +96,9 @@ class Scenario:
         with and the simulation's plant simulates; None for the kinematic model.
     vehicle_preset : str or None
         The preset's name (``rti_mpc.models.PRESETS``), None for the kinematic model.
+    min_surge : float or None
+        ``[limits] u_min`` [m/s]: the least surge speed the re-planner may plan (a
+        dynamic vehicle's minimum steering speed); None: ``-limits.u``.
     """
 
     name: str
@@ -113,6 +116,7 @@ class Scenario:
     profile: str | None = None
     vehicle_model: Model | None = None
     vehicle_preset: str | None = None
+    min_surge: float | None = None
 
     @property
     def dynamic(self) -> bool:
@@ -339,7 +343,16 @@ def file_defaults(profile: str | None = None) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- sections
 
-_VEHICLE_MODELS: dict[str, Model] = {}
+_VEHICLE_MODELS: dict[Any, Model] = {}
+
+
+def _planner_model(limits: Limits, min_surge: float) -> Model:
+    """The kinematic model with ``min_surge <= u <= limits.u`` (one per bound set and process)."""
+    key = ("kinematic", limits.u, limits.v, limits.r, min_surge)
+    if key not in _VEHICLE_MODELS:
+        _VEHICLE_MODELS[key] = kinematic_model(
+            (limits.u, limits.v, limits.r), lower=(min_surge, -limits.v, -limits.r))
+    return _VEHICLE_MODELS[key]
 
 
 def _vehicle_model(name: str) -> Model:
@@ -538,11 +551,24 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         vehicle_model = _vehicle_model(vehicle_preset)
     vehicle_radius = vehicle.number("radius", default=defaults["vehicle.radius"], low=0)
 
-    lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr"))
+    lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr", "u_min"))
     limits = _construct(lim, Limits, **{
         k: lim.number(k, default=defaults.get(f"limits.{k}", _REQUIRED), low=0, strict=True)
         for k in ("u", "v", "r", "du", "dv", "dr")
     })
+    planner_model: dict[str, Model] = {}
+    min_surge: float | None = None
+    if "u_min" in lim.data:
+        # a minimum steering speed for the plans: a propeller-and-rudder craft that brakes
+        # in front of an obstacle coasts into it and cannot turn on the spot
+        if vehicle_model is None:
+            raise lim.error("u_min", 'a minimum surge speed is for a dynamic vehicle '
+                                     '(expected [vehicle] model = "fossen3dof")')
+        min_surge = lim.number("u_min", low=-limits.u)
+        if min_surge >= limits.u:
+            raise lim.error("u_min", f"expected a value below limits.u ({limits.u}), "
+                                     f"got {min_surge}")
+        planner_model["model"] = _planner_model(limits, min_surge)
 
     raw_obstacles = top.get("obstacles", [])
     if not _is_array(raw_obstacles):
@@ -556,6 +582,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     rep = top.table("replanner", _REPLANNER)
     replanner = _construct(
         rep, ReplannerSettings, dt=dt, limits=limits, **_layer(rep, defaults, shared),
+        **planner_model,
         S_obs=rep.number("S_obs", low=0),
         zeta=rep.number("zeta", default=defaults["replanner.zeta"], low=0, strict=True),
         obstacle_range=rep.number("obstacle_range", default=defaults["replanner.obstacle_range"],
@@ -584,7 +611,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
                     initial_state=initial_state, vehicle_radius=vehicle_radius, limits=limits,
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
                     backstepping=backstepping, source=source, profile=profile,
-                    vehicle_model=vehicle_model, vehicle_preset=vehicle_preset)
+                    vehicle_model=vehicle_model, vehicle_preset=vehicle_preset,
+                    min_surge=min_surge)
 
 
 # --------------------------------------------------------------------------- listing
@@ -659,6 +687,8 @@ def scenario_listing(scenario: Scenario) -> str:
     lim = scenario.limits
     lines += ["", "[limits]", *_lines({k: getattr(lim, k) for k in ("u", "v", "r", "du", "dv", "dr")},
                                       {k: "no rate bound" for k in ("du", "dv", "dr")})]
+    if scenario.min_surge is not None:
+        lines.append(f"u_min = {_toml(scenario.min_surge)}")
     for obstacle in scenario.obstacles:
         if isinstance(obstacle, PointObstacle):
             keys = {"type": "point", "position": obstacle.position}

@@ -687,7 +687,8 @@ def test_round_trip(tmp_path, data):
 
 
 def test_list_builtin_scenarios():
-    assert list_builtin_scenarios() == ("circle", "polyline")
+    assert list_builtin_scenarios() == ("circle", "otter-circle", "polyline",
+                                        "remus100-polyline", "supply-circle")
 
 
 def test_builtin_circle():
