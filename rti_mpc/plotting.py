@@ -29,6 +29,7 @@ __all__ = [
     "plot_normalised_velocities",
     "plot_speed_jumps",
     "plot_step_times",
+    "plot_forces_and_velocities",
     "save_all",
 ]
 
@@ -396,6 +397,61 @@ def plot_step_times(results: SimResult | Sequence[SimResult]) -> "Figure":
     return fig
 
 
+def plot_forces_and_velocities(result: SimResult) -> "Figure":
+    """Plot a dynamic vehicle's commanded vs achieved velocities and inputs (issue 11).
+
+    Parameters
+    ----------
+    result : SimResult
+        A run of a dynamic vehicle (``result.dynamic``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Left: the re-planner's first planned velocity and the vehicle's velocity,
+        u [m/s], v [m/s], r [rad/s], with the plan's bounds dashed. Right: per input
+        of the model, the tracker's command and what the actuators delivered, with
+        the input's bounds dashed.
+
+    Raises
+    ------
+    ValueError
+        If the run is of the kinematic model (it has no forces).
+    """
+    if not result.dynamic:
+        raise ValueError("result: expected a run of a dynamic vehicle (result.dynamic), "
+                         f"got one of the kinematic model ({result.scenario!r})")
+    nf = result.forces.shape[1]
+    rows = max(3, nf)
+    fig = _figure(figsize=(11.0, 2.2 * rows))
+    axes = fig.subplots(rows, 2, sharex=True, squeeze=False)
+    t = result.time[: result.steps]
+    for j, label in enumerate((r"$u$ [m/s]", r"$v$ [m/s]", r"$r$ [rad/s]")):
+        ax = axes[j, 0]
+        ax.plot(t, result.planned_velocities[:, j], color="tab:blue", label="planned")
+        ax.plot(t, result.inputs[:, j], color="tab:orange", label="achieved")
+        for bound in (-result.limits[j], result.limits[j]):
+            ax.axhline(bound, color="0.5", linestyle="--", linewidth=1.0)
+        ax.set_ylabel(label)
+    for j in range(nf):
+        ax = axes[j, 1]
+        ax.plot(t, result.forces[:, j], color="tab:blue", label="commanded")
+        ax.plot(t, result.forces_applied[:, j], color="tab:orange", label="delivered")
+        for bound in (result.force_lower[j], result.force_upper[j]):
+            ax.axhline(bound, color="0.5", linestyle="--", linewidth=1.0)
+        ax.set_ylabel(str(result.input_names[j]))
+    for ax in axes[3:, 0]:
+        ax.set_visible(False)
+    for ax in axes[nf:, 1]:
+        ax.set_visible(False)
+    axes[rows - 1, 0].set_xlabel("t [s]")
+    axes[rows - 1, 1].set_xlabel("t [s]")
+    axes[0, 0].legend(loc="best", fontsize="small")
+    axes[0, 1].legend(loc="best", fontsize="small")
+    fig.suptitle(f"Velocities and inputs: {result.scenario}")
+    return fig
+
+
 def save_all(results: SimResult | Sequence[SimResult], directory: str | os.PathLike,
              prefix: str) -> list[Path]:
     """Write the five figures as PNG files (dpi 120).
@@ -410,7 +466,8 @@ def save_all(results: SimResult | Sequence[SimResult], directory: str | os.PathL
     prefix : str
         File name prefix: ``{prefix}_replanned.png``, ``{prefix}_tracking.png``,
         ``{prefix}_velocities.png``, ``{prefix}_jumps.png``,
-        ``{prefix}_step_times.png``.
+        ``{prefix}_step_times.png``, and for a dynamic vehicle ``{prefix}_forces.png``
+        (:func:`plot_forces_and_velocities` of that run).
 
     Returns
     -------
@@ -426,6 +483,8 @@ def save_all(results: SimResult | Sequence[SimResult], directory: str | os.PathL
         "jumps": lambda: plot_speed_jumps(items),
         "step_times": lambda: plot_step_times(items),
     }
+    if main.dynamic:
+        figures["forces"] = lambda: plot_forces_and_velocities(main)
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     paths = []

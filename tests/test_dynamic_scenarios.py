@@ -238,3 +238,21 @@ def test_u_min_on_a_kinematic_vehicle_is_refused():
     with pytest.raises(ScenarioError) as info:
         scenario_from_dict(data, "circle.toml")
     assert info.value.key == "limits.u_min" and "fossen3dof" in str(info.value)
+
+
+def test_plots_of_a_dynamic_run(tmp_path):
+    pytest.importorskip("matplotlib")
+    from rti_mpc import plotting
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)
+        result = rti_mpc.simulate(load_scenario(FIXTURES / "remus100-polyline.toml"), steps=30)
+    fig = plotting.plot_forces_and_velocities(result)
+    visible = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(visible) == 3 + 2  # u, v, r and the two inputs (thrust, rudder)
+    paths = plotting.save_all(result, tmp_path, "remus")
+    assert [p.name for p in paths][-1] == "remus_forces.png"
+    assert all(p.stat().st_size > 0 for p in paths)
+    kinematic = rti_mpc.simulate(load_scenario("circle"), steps=3)
+    with pytest.raises(ValueError, match="dynamic"):
+        plotting.plot_forces_and_velocities(kinematic)
