@@ -122,6 +122,18 @@ class SimResult:
         Obstacle cores (segments; a point has a == b) [m].
     obstacle_radius, obstacle_own_radius : ndarray, shape (n_obs,)
         Inflated radius and the obstacle's own radius (0 for points and segments).
+    planned_velocities : ndarray, shape (n, 3)
+        Dynamic vehicle: the re-planner's first planned velocity [u, v, r] [m/s, m/s,
+        rad/s] each step (what the tracker is asked to make the vehicle do); else the
+        inputs.
+    forces, forces_applied : ndarray, shape (n, nf)
+        Dynamic vehicle: the tracker's commands and what the actuators delivered at
+        the end of the sample (after saturation and lags), in the model's input units
+        (see ``input_names``); shape (n, 0) for the kinematic model.
+    force_lower, force_upper : ndarray, shape (nf,)
+        The dynamic model's input bounds, in its input units.
+    input_names : ndarray of str, shape (nf,)
+        The dynamic model's inputs as ``"name [unit]"``.
     """
 
     scenario: str
