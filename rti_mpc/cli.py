@@ -153,6 +153,12 @@ def _run(args: argparse.Namespace) -> int:
               f"(inflated by the vehicle radius {scenario.vehicle_radius:g} m): clearance "
               f"{clearance:.3f} m", file=sys.stderr)
     controllers = ("mpc", "backstepping") if args.controller == "both" else (args.controller,)
+    if scenario.dynamic:
+        # the backstepping baseline commands velocities: it cannot drive forces or a rudder
+        if args.controller == "backstepping":
+            return _fail(f"--controller backstepping: {scenario.source} has a dynamic vehicle "
+                         f"({scenario.vehicle_preset}), which only the MPC drives")
+        controllers = ("mpc",)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     results: list[SimResult] = []
     rows = []

@@ -256,3 +256,15 @@ def test_plots_of_a_dynamic_run(tmp_path):
     kinematic = rti_mpc.simulate(load_scenario("circle"), steps=3)
     with pytest.raises(ValueError, match="dynamic"):
         plotting.plot_forces_and_velocities(kinematic)
+
+
+def test_the_command_line_runs_only_the_mpc_on_a_dynamic_vehicle(tmp_path, capsys):
+    from rti_mpc import cli
+
+    assert cli.main(["run", "otter-circle", "--steps", "5", "--no-plots",
+                     "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "otter-circle_mpc.csv", "otter-circle_mpc.npz", "summary.json"]
+    assert cli.main(["run", "otter-circle", "--controller", "backstepping", "--steps", "5",
+                     "--no-plots", "--out", str(tmp_path)]) == 2
+    assert "only the MPC drives" in capsys.readouterr().err
