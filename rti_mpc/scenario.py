@@ -32,6 +32,7 @@ from rti_mpc.geometry import (
     WaypointReference,
     pack_obstacles,
 )
+from rti_mpc.models import PRESETS, Model, kinematic_model, preset as _preset_model
 from rti_mpc.settings import (
     BacksteppingSettings,
     Limits,
@@ -39,7 +40,6 @@ from rti_mpc.settings import (
     SolverSettings,
     TrackerSettings,
 )
-from rti_mpc.models import PRESETS, Model, kinematic_model, preset as _preset_model
 from rti_mpc.validation import number_problem
 
 __all__ = ["Scenario", "load_scenario", "read_scenario_data", "scenario_from_dict",
@@ -565,6 +565,12 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
             raise lim.error("u_min", 'a minimum surge speed is for a dynamic vehicle '
                                      '(expected [vehicle] model = "fossen3dof")')
         min_surge = lim.number("u_min", low=-limits.u)
+        rates = [k for k in ("du", "dv", "dr") if k in lim.data]
+        if rates:
+            # the re-planner then predicts with its own kinematic model, which has no rate
+            # bounds: refuse rather than drop them silently
+            raise lim.error(rates[0], "rate bounds do not combine with limits.u_min yet "
+                                      "(use [replanner] R_delta to smooth the plan)")
         if min_surge >= limits.u:
             raise lim.error("u_min", f"expected a value below limits.u ({limits.u}), "
                                      f"got {min_surge}")

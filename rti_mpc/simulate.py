@@ -42,7 +42,7 @@ class Disturbances:
     current : tuple of 2 float
         A constant water current [m/s] in the inertial frame, added to the plant
         (for a dynamic vehicle: the water's velocity, which its damping, lift and
-        rudder see, :class:`~rti_mpc.DynamicPlant`).
+        rudder see, :class:`~rti_mpc.plant.DynamicPlant`).
     plant : {"euler", "rk4"}
         The kinematic plant's integrator: the controller's own Euler step, or RK4
         with ``substeps`` sub-steps per sample (a model mismatch). A dynamic vehicle

@@ -221,9 +221,10 @@ def test_the_same_file_loads_as_equal_scenarios():
     ({"tracker.R_delta": [1e-3]}, "tracker.R_delta", "2 numbers"),
     ({"limits.u_min": 2.0}, "limits.u_min", "below limits.u"),
     ({"limits.u_min": -3.0}, "limits.u_min", ">= -2"),
+    ({"limits.u_min": 0.5, "limits.dr": 1.0}, "limits.dr", "do not combine"),
 ], ids=["unknown-preset", "no-preset", "preset-on-kinematic", "four-states", "nan-state",
         "parameters", "R-of-the-kinematic-size", "R_delta-short", "u_min-too-high",
-        "u_min-too-low"])
+        "u_min-too-low", "u_min-with-rate-bounds"])
 def test_refused_vehicle_keys_name_the_file_and_key(changes, key, words):
     with pytest.raises(ScenarioError) as info:
         _load(changes)
