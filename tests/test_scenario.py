@@ -345,9 +345,9 @@ REFUSALS = [
     case("solver.time_limit", ("solver", {"time_limit": INF}), id="inf-time-limit"),
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
     # version 2 keys this release refuses as not supported yet
-    case("vehicle.model", ("vehicle.model", "fossen3dof"), id="model-fossen3dof"),
+    case("vehicle.preset", ("vehicle.model", "fossen3dof"), id="fossen3dof-without-preset"),
     case("vehicle.model", ("vehicle.model", "submarine"), id="model-unknown"),
-    case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset"),
+    case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset-on-kinematic"),
     case("vehicle.parameters", ("vehicle.parameters", {"m": 1.0}), id="parameters"),
     # moving obstacles load (tests/test_moving_obstacles.py); their keys are still checked
     case("obstacles[2].times", ("obstacles[2].times", [0.0, 1.0]), id="path-times-alone"),
@@ -568,8 +568,7 @@ def test_solver_sections_override_key_by_key(tmp_path):
 
 
 @pytest.mark.parametrize("changes, key", [
-    ([("vehicle.model", "fossen3dof")], "vehicle.model"),
-    ([("vehicle.preset", "otter")], "vehicle.preset"),
+    ([("vehicle.parameters", {"m": 1.0})], "vehicle.parameters"),
     ([("obstacles[2].appears_at", 1.0)], "obstacles[2].appears_at"),
     ([("sensor", {"range": 8.0})], "sensor"),
 ], ids=lambda v: v if isinstance(v, str) else None)
@@ -688,7 +687,8 @@ def test_round_trip(tmp_path, data):
 
 
 def test_list_builtin_scenarios():
-    assert list_builtin_scenarios() == ("circle", "polyline")
+    assert list_builtin_scenarios() == ("circle", "otter-circle", "polyline",
+                                        "remus100-polyline", "supply-circle")
 
 
 def test_builtin_circle():
