@@ -101,7 +101,9 @@ def test_static_obstacles_are_the_same_numbers_at_every_stage():
 def test_builtin_scenes_are_bit_identical_to_before_moving_obstacles():
     # recorded with the commit before moving obstacles (1903923) by the same simulate()
     before = np.load(DATA / "static_scenes_before_moving.npz")
-    for name in rti_mpc.list_builtin_scenarios():
+    recorded = sorted({key.rsplit("_", 1)[0] for key in before.files})
+    assert {"circle", "polyline"} <= set(recorded)
+    for name in recorded:  # the built-ins that existed then (static obstacles only)
         result = simulate(rti_mpc.load_scenario(name))
         for field in ("states", "inputs", "clearance"):
             np.testing.assert_array_equal(getattr(result, field), before[f"{name}_{field}"],
