@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,10 @@ _SPEC = importlib.util.spec_from_file_location(
     "custom_model", Path(__file__).resolve().parents[1] / "examples" / "custom_model.py"
 )
 custom_model = importlib.util.module_from_spec(_SPEC)
+# registered before it runs: numba's cache records the module its kernels live in, and
+# one missing from sys.modules is recorded as '<dynamic>', which the next run (loading
+# the cache) cannot import
+sys.modules[_SPEC.name] = custom_model
 _SPEC.loader.exec_module(custom_model)
 MODEL = custom_model.unicycle_model()
 
