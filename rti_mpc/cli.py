@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import re
 import shlex
 import sys
@@ -167,6 +168,11 @@ def _run(args: argparse.Namespace) -> int:
             save(path)
             written.append(path)
     summary_path = out / "summary.json"
+    if scenario.sensor_range is not None or scenario.appears_at:
+        for row, result in zip(rows, results):
+            # NaN (never seen) as null: strict JSON has no NaN
+            row["obstacles"] = [{k: (None if math.isnan(v) else v) for k, v in seen.items()}
+                                for seen in metrics.first_seen(result)]
     summary_path.write_text(json.dumps({"scenario": scenario.name, "source": scenario.source,
                                         "runs": rows}, indent=2))
     written.append(summary_path)
@@ -175,6 +181,15 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{scenario.name}: {results[0].steps} samples of {scenario.dt} s, "
           f"{len(scenario.obstacles)} obstacles ({scenario.source})")
     print(_table(rows))
+    if scenario.sensor_range is not None or scenario.appears_at:
+        # what the sensor range / late appearance cost: when each obstacle was first
+        # given to the controller, and how close the vehicle came after that
+        for result in results:
+            for i, seen in enumerate(metrics.first_seen(result)):
+                when = ("never seen" if math.isnan(seen["first_seen_s"])
+                        else f"first seen at {seen['first_seen_s']:.2f} s, clearance after "
+                             f"{seen['clearance_after_m']:.3f} m")
+                print(f"{result.controller} obstacles[{i}]: {when}")
     print(f"wrote {len(written)} files to {out}")
     return 0
 

@@ -19,6 +19,7 @@ __all__ = [
     "max_jumps",
     "tracking_error",
     "min_clearance",
+    "first_seen",
     "step_time_percentiles",
     "summary",
 ]
@@ -110,6 +111,28 @@ def min_clearance(result: SimResult) -> np.ndarray:
     if result.clearance.shape[1] == 0:
         return np.zeros(0)
     return result.clearance.min(axis=0)
+
+
+def first_seen(result: SimResult) -> list[dict[str, float]]:
+    """Per obstacle: when the controller was first given it and the clearance after.
+
+    Returns
+    -------
+    list of dict
+        ``{"first_seen_s": t, "clearance_after_m": d}`` per obstacle: the time [s]
+        it was first given to the controller (NaN if never) and the smallest clearance
+        [m] from that sample on (NaN if never seen).
+    """
+    out = []
+    seen = getattr(result, "obstacle_first_seen", np.zeros(0))
+    for i in range(result.clearance.shape[1]):
+        t = float(seen[i]) if i < seen.size else 0.0
+        if math.isnan(t):
+            out.append({"first_seen_s": math.nan, "clearance_after_m": math.nan})
+            continue
+        after = result.clearance[result.time >= t - 1e-12, i]
+        out.append({"first_seen_s": t, "clearance_after_m": float(after.min())})
+    return out
 
 
 def step_time_percentiles(result: SimResult, skip: int = 1) -> dict[str, float]:

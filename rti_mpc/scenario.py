@@ -85,6 +85,13 @@ class Scenario:
     profile : str or None
         ``"paper"`` if the file asked for the paper's literal values for the keys it
         leaves out, else None (the library's defaults).
+    appears_at : tuple of float
+        Per obstacle, the time [s] from which it exists and can be seen (``0`` for
+        one there from the start); empty: every obstacle from t = 0.
+    sensor_range : float or None
+        ``[sensor] range`` [m]: the simulation gives the controller an obstacle only
+        once its inflated distance from the vehicle is within it (and keeps it);
+        None: every obstacle is known as soon as it exists.
     """
 
     name: str
@@ -100,6 +107,8 @@ class Scenario:
     backstepping: BacksteppingSettings
     source: str
     profile: str | None = None
+    appears_at: tuple[float, ...] = ()
+    sensor_range: float | None = None
 
 
 # --------------------------------------------------------------------------- values
@@ -422,8 +431,6 @@ def _path_start(keys: Mapping[str, Any]) -> tuple[float, float] | None:
 
 def _obstacle(src: str, index: int, raw: object) -> Obstacle:
     kind, obs = _typed(src, f"obstacles[{index}]", raw, _OBSTACLE, " for a {} obstacle")
-    if "appears_at" in obs.data:
-        raise obs.error("appears_at", f"{_NOT_YET} (late obstacles come later)")
     if kind == "segment":
         # start == end is allowed: the packed segment then has a == b, i.e. a point.
         return _construct(obs, SegmentObstacle, start=obs.vector("start", 2),
@@ -512,8 +519,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         values of :func:`file_defaults` (the Python settings' defaults, or the
         paper's with ``profile = "paper"``); an optional ``[backstepping]`` table,
         when present, must give both gains. Version-2 keys this release cannot run
-        yet (a vehicle model other than ``"kinematic"``, a preset, moving or late
-        obstacles, ``[sensor]``) are refused as "not supported yet".
+        yet (a vehicle model other than ``"kinematic"``, a preset) are refused as
+        "not supported yet".
     """
     top = _Table(source, "", data, _TOP)
     profile = _format_and_profile(top)
@@ -543,8 +550,13 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         raise top.error("obstacles", f"expected an array of tables ([[obstacles]]), "
                                      f"got {_show(raw_obstacles)}")
     obstacles = tuple(_obstacle(source, i, raw) for i, raw in enumerate(raw_obstacles))
-    if "sensor" in top.data:
-        raise top.error("sensor", f"{_NOT_YET} (a sensor range comes later)")
+    appears = tuple(
+        _Table(source, f"obstacles[{i}]", raw, tuple(raw)).number("appears_at", default=0.0, low=0)
+        for i, raw in enumerate(raw_obstacles)
+    )
+    appears_at = appears if any(appears) else ()
+    sensor = top.table("sensor", ("range",), default=None)
+    sensor_range = None if sensor is None else sensor.number("range", low=0, strict=True)
 
     shared = _solver_keys(top.table("solver", _SOLVER, default=None))
     rep = top.table("replanner", _REPLANNER)
@@ -575,7 +587,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     return Scenario(name=name, dt=dt, steps=steps, reference=reference,
                     initial_state=initial_state, vehicle_radius=vehicle_radius, limits=limits,
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
-                    backstepping=backstepping, source=source, profile=profile)
+                    backstepping=backstepping, source=source, profile=profile,
+                    appears_at=appears_at, sensor_range=sensor_range)
 
 
 # --------------------------------------------------------------------------- listing
@@ -648,7 +661,7 @@ def scenario_listing(scenario: Scenario) -> str:
     lim = scenario.limits
     lines += ["", "[limits]", *_lines({k: getattr(lim, k) for k in ("u", "v", "r", "du", "dv", "dr")},
                                       {k: "no rate bound" for k in ("du", "dv", "dr")})]
-    for obstacle in scenario.obstacles:
+    for index, obstacle in enumerate(scenario.obstacles):
         if isinstance(obstacle, PointObstacle):
             keys = {"type": "point", "position": obstacle.position}
         elif isinstance(obstacle, SegmentObstacle):
@@ -661,7 +674,12 @@ def scenario_listing(scenario: Scenario) -> str:
             if obstacle.path is not None:
                 keys["path"] = [list(p) for p in obstacle.path]
                 keys["times"] = obstacle.times
+        keys["appears_at"] = scenario.appears_at[index] if scenario.appears_at else 0.0
         lines += ["", "[[obstacles]]", *_lines(keys)]
+    if scenario.sensor_range is None:  # an empty [sensor] table would read back as an error
+        lines += ["", "# [sensor] not set: every obstacle is known once it exists"]
+    else:
+        lines += ["", "[sensor]", *_lines({"range": scenario.sensor_range})]
     for header, layer, extra in (
         ("replanner", rep, ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                             "clearance_margin")),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Callable, Literal
 
 import numpy as np
@@ -116,6 +116,9 @@ class SimResult:
         Obstacle cores (segments; a point has a == b) [m].
     obstacle_radius, obstacle_own_radius : ndarray, shape (n_obs,)
         Inflated radius and the obstacle's own radius (0 for points and segments).
+    obstacle_first_seen : ndarray, shape (n_obs,)
+        Time [s] each obstacle was first given to the controller (NaN: never), under
+        the scenario's ``appears_at`` and ``[sensor] range``.
     """
 
     scenario: str
@@ -141,6 +144,7 @@ class SimResult:
     obstacle_b: np.ndarray
     obstacle_radius: np.ndarray
     obstacle_own_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_first_seen: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def steps(self) -> int:
@@ -162,7 +166,9 @@ class SimResult:
     def load_npz(cls, path: str | os.PathLike) -> "SimResult":
         """Read a file written by :meth:`save_npz`."""
         with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in fields(cls)}
+            # a file from before a field with a default existed takes the default
+            values = {f.name: data[f.name] for f in fields(cls) if f.name in data.files
+                      or f.default_factory is MISSING}
         for name in ("scenario", "controller"):
             values[name] = str(values[name])
         values["dt"] = float(values["dt"])
@@ -297,14 +303,30 @@ def simulate(
     fallback = np.zeros(n, dtype=bool)
     clearance = np.zeros((n + 1, packed.count))
     states[0] = scenario.initial_state
+    # obstacles that appear late do not exist before (no clearance: inf); with a sensor
+    # range the controller is given an obstacle once it is within range, and keeps it
+    exists_from = (np.asarray(scenario.appears_at, dtype=float) if scenario.appears_at
+                   else np.zeros(packed.count))
+    sensor_range = scenario.sensor_range
+    gated = bool(scenario.appears_at) or sensor_range is not None
+    first_seen = np.full(packed.count, np.nan)
     if packed.count:
         clearance[0] = packed.nearest(states[0])[1]
+        clearance[0][exists_from > 0.0] = np.inf
 
     for k in range(n):
         t = time_s[k]
-        if appear is not None:
-            for i, t_on in enumerate(appear):
-                ctrl.replanner.set_obstacle_active(i, t_on is None or t >= t_on)
+        for i in range(packed.count):
+            if np.isnan(first_seen[i]) and t >= exists_from[i] and (
+                sensor_range is None or clearance[k, i] <= sensor_range
+            ):
+                first_seen[i] = t
+        if appear is not None or gated:
+            for i in range(packed.count):
+                on = not np.isnan(first_seen[i])
+                if appear is not None:
+                    on = on and (appear[i] is None or t >= appear[i])
+                ctrl.replanner.set_obstacle_active(i, on)
         measured = states[k] + (rng.normal(0.0, 1.0, 3) * noise if noise.any() else 0.0)
         measurements[k] = measured
         nu = ctrl.step(measured, t)
@@ -330,6 +352,7 @@ def simulate(
         if packed.count:
             # against where the obstacles are then (moving ones have moved)
             clearance[k + 1] = packed.nearest(states[k + 1], time_s[k + 1])[1]
+            clearance[k + 1][exists_from > time_s[k + 1]] = np.inf
         if progress is not None:
             progress(k + 1, n)
 
@@ -345,4 +368,5 @@ def simulate(
         iterations=iterations, fallback=fallback, clearance=clearance,
         limits=scenario.limits.upper, turning_times=turning, obstacle_a=packed.a,
         obstacle_b=packed.b, obstacle_radius=packed.radius, obstacle_own_radius=own,
+        obstacle_first_seen=first_seen,
     )

@@ -356,3 +356,54 @@ def test_scenario_refuses_bad_motion_keys_naming_them(obstacle, key):
 def test_obstacle_motion_is_validated_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=rf"PointObstacle\.{field}"):
         PointObstacle((0.0, 0.0), **kwargs)
+
+
+# ------------------------------------------------------- appears_at, sensor range
+
+
+def _with(changes):
+    data = _scenario_data()
+    for index, keys in changes.get("obstacles", {}).items():
+        data["obstacles"][index].update(keys)
+    if "sensor" in changes:
+        data["sensor"] = changes["sensor"]
+    return scenario_from_dict(data, "in-code")
+
+
+def test_scenario_reads_appears_at_and_sensor_range():
+    scenario = _with({"obstacles": {1: {"appears_at": 4.0}}, "sensor": {"range": 2.5}})
+    assert scenario.appears_at == (0.0, 4.0) + (0.0,) * (len(scenario.obstacles) - 2)
+    assert scenario.sensor_range == 2.5
+    assert _with({}).appears_at == () and _with({}).sensor_range is None
+
+
+def test_sensor_range_gives_each_obstacle_once_within_range():
+    # the circle runs at 5 m/s: a 2 m range is 0.4 s of warning (measured smallest
+    # clearances 0.738, 0.488, 2.528, 0.492 m, as without a sensor); a 1 m range (0.2 s)
+    # is too short and obstacle 3 is hit (-0.060 m), which no controller setting fixes
+    sensor = 2.0
+    scenario = _with({"sensor": {"range": sensor}})
+    result = simulate(scenario, steps=200)
+    seen = result.obstacle_first_seen
+    assert np.isfinite(seen).any()  # the run meets at least one obstacle
+    for i in range(result.clearance.shape[1]):
+        within = np.flatnonzero(result.clearance[:-1, i] <= sensor)
+        if within.size == 0:
+            assert np.isnan(seen[i])
+        else:  # the first sample within range, from the recorded clearances alone
+            assert seen[i] == result.time[within[0]]
+    assert np.all(result.clearance > 0.0)  # discovered in time: no collision
+    # what the CLI reports: the clearance after the first sighting
+    for i, report in enumerate(rti_mpc.metrics.first_seen(result)):
+        if np.isfinite(seen[i]):
+            assert report["clearance_after_m"] == result.clearance[result.time >= seen[i], i].min()
+
+
+def test_an_obstacle_that_appears_late_does_not_exist_before():
+    scenario = _with({"obstacles": {0: {"appears_at": 3.0}}})
+    result = simulate(scenario, steps=100)
+    before = result.time < 3.0
+    assert np.all(np.isinf(result.clearance[before, 0]))
+    assert np.all(np.isfinite(result.clearance[~before, 0]))
+    assert result.obstacle_first_seen[0] == result.time[np.flatnonzero(~before)[0]]
+    assert np.all(result.obstacle_first_seen[1:] == 0.0)

@@ -354,9 +354,10 @@ REFUSALS = [
     case("obstacles[0].path", ("obstacles[0].velocity", [1.0, 0.0]),
          ("obstacles[0].path", [[1.0, 3.0], [2.0, 3.0]]), ("obstacles[0].times", [0.0, 1.0]),
          id="velocity-and-path"),
-    case("obstacles[1].appears_at", ("obstacles[1].appears_at", 4.0), id="late-segment"),
+    case("obstacles[1].appears_at", ("obstacles[1].appears_at", -1.0), id="late-negative"),
     case("obstacles[1].velocity", ("obstacles[1].velocity", [1.0, 0.0]), id="moving-segment-unknown"),
-    case("sensor", ("sensor", {"range": 8.0}), id="sensor"),
+    case("sensor.range", ("sensor", {"range": 0.0}), id="sensor-zero-range"),
+    case("sensor.span", ("sensor", {"span": 8.0}), id="sensor-unknown-key"),
     # caps, checked before anything is built
     case("steps", ("steps", 10**8), id="steps-1e8"),
     case("steps", ("steps", MAX_STEPS + 1), id="steps-above-cap"),
@@ -570,8 +571,6 @@ def test_solver_sections_override_key_by_key(tmp_path):
 @pytest.mark.parametrize("changes, key", [
     ([("vehicle.model", "fossen3dof")], "vehicle.model"),
     ([("vehicle.preset", "otter")], "vehicle.preset"),
-    ([("obstacles[2].appears_at", 1.0)], "obstacles[2].appears_at"),
-    ([("sensor", {"range": 8.0})], "sensor"),
 ], ids=lambda v: v if isinstance(v, str) else None)
 def test_version_2_keys_not_run_yet_say_so(tmp_path, changes, key):
     err = assert_refused(write(tmp_path, mutate(VALID, changes)), key)
