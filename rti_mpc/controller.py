@@ -212,7 +212,7 @@ class Controller:
         self.replanner.set_obstacle_active(index, active)
 
     def update_obstacles(self, obstacles: Sequence[TrackedObstacle]) -> None:
-        """Replace every obstacle by those a sensor sees now; call before :meth:`step`.
+        """Replace every obstacle by those a sensor sees now; call before :meth:`step` or :meth:`prepare`.
 
         Each is a disc of its radius (plus the hull radius) around its position,
         predicted at constant velocity over the horizon from the next step's time

@@ -131,7 +131,7 @@ class ReplanningCost:
         self._slot_of: dict[object, int] = {}
         self._assign = [0] * capacity
         self._taken = [False] * capacity
-        self._all_free = [False] * capacity
+        self._none_taken = [False] * capacity
         self.pose_reference = np.zeros((N + 1, 3))
         self._pose_cols = np.array(
             list(model.position_indices)
@@ -200,7 +200,7 @@ class ReplanningCost:
                 "controller is built: pass max_obstacles=... to the Controller)"
             )
         slot_of, taken, assign = self._slot_of, self._taken, self._assign
-        taken[:] = self._all_free
+        taken[:] = self._none_taken
         new = 0
         # pass 1: check the entries; known ids keep their slot (and their passing side)
         for i in range(m):

@@ -348,8 +348,7 @@ _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin")
 _TRACKER = _LAYER + ("Q_terminal",)
-_NOT_YET = ("not supported yet: this release runs the kinematic model with obstacles fixed "
-            "and known from t = 0")
+_NOT_YET = "not supported yet: this release runs the kinematic model"
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],

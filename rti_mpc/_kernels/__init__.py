@@ -37,7 +37,8 @@ from .sparse import fill_sparse
 __all__ = [
     "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
     "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
-    "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances", "obstacle_stage_positions",
-    "path_reference_time", "potential_shape", "reference_fill", "reference_point", "rollout",
+    "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
+    "obstacle_stage_positions", "path_reference_time", "potential_shape", "reference_fill",
+    "reference_point", "rollout",
     "shift_and_linearise", "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",
 ]
