@@ -407,3 +407,17 @@ def test_an_obstacle_that_appears_late_does_not_exist_before():
     assert np.all(np.isfinite(result.clearance[~before, 0]))
     assert result.obstacle_first_seen[0] == result.time[np.flatnonzero(~before)[0]]
     assert np.all(result.obstacle_first_seen[1:] == 0.0)
+
+
+def test_a_moving_obstacle_from_a_file_is_avoided_and_its_clearance_follows_it():
+    # the polyline's first leg, crossed by a disc moving down across it
+    data = tomllib.loads((Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text())
+    data["obstacles"] = [{"type": "circle", "center": [5.0, 4.5], "radius": 0.4,
+                          "velocity": [0.0, -0.5]}]
+    scenario = scenario_from_dict(data, "in-code")
+    result = simulate(scenario, steps=200)
+    centres = np.array([5.0, 4.5]) + result.time[:, None] * np.array([0.0, -0.5])
+    want = np.hypot(*(result.states[:, :2] - centres).T) - 0.4 - scenario.vehicle_radius
+    np.testing.assert_allclose(result.clearance[:, 0], want, rtol=0, atol=1e-12)
+    assert want.min() < 1.0  # the disc does come near the vehicle
+    assert want.min() > 0.0  # and is not hit (measured: 0.102 m at t = 3.25 s, the 0.1 m margin)
