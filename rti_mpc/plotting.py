@@ -109,7 +109,7 @@ def _draw_obstacles(ax: "Axes", result: SimResult) -> None:
 
     core = dict(color="0.15", zorder=4)
     zone = dict(facecolor="tab:red", edgecolor="tab:red", alpha=0.3, linewidth=1.0, zorder=3)
-    labelled = {"core": False, "zone": False}
+    labelled = {"core": False, "zone": False, "trail": False}
 
     def label(key: str, text: str) -> str:
         first = not labelled[key]
@@ -131,6 +131,17 @@ def _draw_obstacles(ax: "Axes", result: SimResult) -> None:
                                  label=label("zone", "inflated obstacle"), **zone))
             ax.plot(*np.column_stack([a, b]), linewidth=2.0, solid_capstyle="butt",
                     label=label("core", "obstacle"), **core)
+    # moving obstacles: drawn above where they start; their path as a dotted trail and
+    # their inflated region again, fainter, where they end
+    track = getattr(result, "obstacle_track", np.zeros((0, 0, 2)))
+    for o in range(track.shape[1] if track.ndim == 3 else 0):
+        path = track[:, o]
+        if np.allclose(path, path[0]):
+            continue
+        ax.plot(path[:, 0], path[:, 1], linestyle=":", color="tab:red", zorder=3,
+                label=label("trail", "obstacle path"))
+        ax.add_patch(Circle(path[-1], result.obstacle_radius[o], facecolor="none",
+                            edgecolor="tab:red", linestyle="--", zorder=3))
 
 
 def _legend(ax: "Axes", where: str = "right", ncols: int = 1) -> None:

@@ -116,6 +116,9 @@ class SimResult:
         Obstacle cores (segments; a point has a == b) [m].
     obstacle_radius, obstacle_own_radius : ndarray, shape (n_obs,)
         Inflated radius and the obstacle's own radius (0 for points and segments).
+    obstacle_track : ndarray, shape (n+1, n_obs, 2)
+        Each obstacle's first segment end [m] at every sample (its centre for a point
+        or a circle): where moving obstacles were.
     obstacle_first_seen : ndarray, shape (n_obs,)
         Time [s] each obstacle was first given to the controller (NaN: never), under
         the scenario's ``appears_at`` and ``[sensor] range``.
@@ -145,6 +148,7 @@ class SimResult:
     obstacle_radius: np.ndarray
     obstacle_own_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obstacle_first_seen: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obstacle_track: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
     @property
     def steps(self) -> int:
@@ -369,4 +373,6 @@ def simulate(
         limits=scenario.limits.upper, turning_times=turning, obstacle_a=packed.a,
         obstacle_b=packed.b, obstacle_radius=packed.radius, obstacle_own_radius=own,
         obstacle_first_seen=first_seen,
+        obstacle_track=(np.stack([packed.at(t)[0] for t in time_s]) if packed.moving
+                        else np.broadcast_to(packed.a, (n + 1, packed.count, 2)).copy()),
     )

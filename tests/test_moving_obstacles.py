@@ -421,3 +421,26 @@ def test_a_moving_obstacle_from_a_file_is_avoided_and_its_clearance_follows_it()
     np.testing.assert_allclose(result.clearance[:, 0], want, rtol=0, atol=1e-12)
     assert want.min() < 1.0  # the disc does come near the vehicle
     assert want.min() > 0.0  # and is not hit (measured: 0.102 m at t = 3.25 s, the 0.1 m margin)
+
+
+def test_plots_draw_a_moving_obstacle_where_it_went():
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from rti_mpc import plotting
+
+    data = _scenario_data()
+    data["obstacles"] = [{"type": "circle", "center": [9.0, -6.0], "radius": 0.4,
+                          "velocity": [0.0, 1.0]}]
+    result = simulate(scenario_from_dict(data, "in-code"), steps=40)
+    np.testing.assert_allclose(result.obstacle_track[-1, 0], [9.0, -6.0 + result.time[-1]],
+                               rtol=0, atol=1e-12)
+    figure = plotting.plot_replanned_trajectory(result)
+    ax = figure.axes[0]
+    trails = [line for line in ax.lines if line.get_label() == "obstacle path"]
+    assert len(trails) == 1
+    np.testing.assert_allclose(trails[0].get_ydata(), result.obstacle_track[:, 0, 1])
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)

@@ -198,6 +198,7 @@ def test_field_shapes(scenarios, name, controller) -> None:
         "turning_times": (len(scenario.reference.times) - 2,) if name == "polyline" else (0,),
         "obstacle_a": (n_obs, 2), "obstacle_b": (n_obs, 2), "obstacle_radius": (n_obs,),
         "obstacle_own_radius": (n_obs,), "obstacle_first_seen": (n_obs,),
+        "obstacle_track": (n + 1, n_obs, 2),
     }
     names = {f.name for f in dataclasses.fields(SimResult)}
     assert names == set(expected) | {"scenario", "controller", "dt"}
