@@ -99,6 +99,13 @@ class Scenario:
     min_surge : float or None
         ``[limits] u_min`` [m/s]: the least surge speed the re-planner may plan (a
         dynamic vehicle's minimum steering speed); None: ``-limits.u``.
+    appears_at : tuple of float
+        Per obstacle, the time [s] from which it exists and can be seen (``0`` for
+        one there from the start); empty: every obstacle from t = 0.
+    sensor_range : float or None
+        ``[sensor] range`` [m]: the simulation gives the controller an obstacle only
+        once its inflated distance from the vehicle is within it (and keeps it);
+        None: every obstacle is known as soon as it exists.
     """
 
     name: str
@@ -117,6 +124,8 @@ class Scenario:
     vehicle_model: Model | None = None
     vehicle_preset: str | None = None
     min_surge: float | None = None
+    appears_at: tuple[float, ...] = ()
+    sensor_range: float | None = None
 
     @property
     def dynamic(self) -> bool:
@@ -381,8 +390,7 @@ _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin")
 _TRACKER = _LAYER + ("Q_terminal",)
-_NOT_YET = ("not supported yet: this release runs the kinematic model or a fossen3dof preset, "
-            "with obstacles fixed and known from t = 0")
+_NOT_YET = ("not supported yet: this release runs the kinematic model or a fossen3dof preset")
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
@@ -464,8 +472,6 @@ def _path_start(keys: Mapping[str, Any]) -> tuple[float, float] | None:
 
 def _obstacle(src: str, index: int, raw: object) -> Obstacle:
     kind, obs = _typed(src, f"obstacles[{index}]", raw, _OBSTACLE, " for a {} obstacle")
-    if "appears_at" in obs.data:
-        raise obs.error("appears_at", f"{_NOT_YET} (late obstacles come later)")
     if kind == "segment":
         # start == end is allowed: the packed segment then has a == b, i.e. a point.
         return _construct(obs, SegmentObstacle, start=obs.vector("start", 2),
@@ -562,8 +568,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         paper's with ``profile = "paper"``); an optional ``[backstepping]`` table,
         when present, must give both gains. ``[vehicle] model = "fossen3dof"`` needs
         a ``preset``; ``[tracker] R`` / ``R_delta`` then have one entry per preset
-        input. Version-2 keys this release cannot run yet (``[vehicle.parameters]``,
-        moving or late obstacles, ``[sensor]``) are refused as "not supported yet".
+        input. Version-2 keys this release cannot run yet (``[vehicle.parameters]``)
+        are refused as "not supported yet".
     """
     top = _Table(source, "", data, _TOP)
     profile = _format_and_profile(top)
@@ -625,8 +631,13 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         raise top.error("obstacles", f"expected an array of tables ([[obstacles]]), "
                                      f"got {_show(raw_obstacles)}")
     obstacles = tuple(_obstacle(source, i, raw) for i, raw in enumerate(raw_obstacles))
-    if "sensor" in top.data:
-        raise top.error("sensor", f"{_NOT_YET} (a sensor range comes later)")
+    appears = tuple(
+        _Table(source, f"obstacles[{i}]", raw, tuple(raw)).number("appears_at", default=0.0, low=0)
+        for i, raw in enumerate(raw_obstacles)
+    )
+    appears_at = appears if any(appears) else ()
+    sensor = top.table("sensor", ("range",), default=None)
+    sensor_range = None if sensor is None else sensor.number("range", low=0, strict=True)
 
     shared = _solver_keys(top.table("solver", _SOLVER, default=None))
     rep = top.table("replanner", _REPLANNER)
@@ -662,7 +673,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
                     backstepping=backstepping, source=source, profile=profile,
                     vehicle_model=vehicle_model, vehicle_preset=vehicle_preset,
-                    min_surge=min_surge)
+                    min_surge=min_surge, appears_at=appears_at, sensor_range=sensor_range)
 
 
 # --------------------------------------------------------------------------- listing
@@ -739,7 +750,7 @@ def scenario_listing(scenario: Scenario) -> str:
                                       {k: "no rate bound" for k in ("du", "dv", "dr")})]
     if scenario.min_surge is not None:
         lines.append(f"u_min = {_toml(scenario.min_surge)}")
-    for obstacle in scenario.obstacles:
+    for index, obstacle in enumerate(scenario.obstacles):
         if isinstance(obstacle, PointObstacle):
             keys = {"type": "point", "position": obstacle.position}
         elif isinstance(obstacle, SegmentObstacle):
@@ -752,7 +763,12 @@ def scenario_listing(scenario: Scenario) -> str:
             if obstacle.path is not None:
                 keys["path"] = [list(p) for p in obstacle.path]
                 keys["times"] = obstacle.times
+        keys["appears_at"] = scenario.appears_at[index] if scenario.appears_at else 0.0
         lines += ["", "[[obstacles]]", *_lines(keys)]
+    if scenario.sensor_range is None:  # an empty [sensor] table would read back as an error
+        lines += ["", "# [sensor] not set: every obstacle is known once it exists"]
+    else:
+        lines += ["", "[sensor]", *_lines({"range": scenario.sensor_range})]
     for header, layer, extra in (
         ("replanner", rep, ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                             "clearance_margin")),

@@ -23,10 +23,10 @@ _SPEC = importlib.util.spec_from_file_location(
     "custom_model", Path(__file__).resolve().parents[1] / "examples" / "custom_model.py"
 )
 custom_model = importlib.util.module_from_spec(_SPEC)
-# registered before it runs: numba's on-disk cache of its njit functions re-imports their
-# module by name when it loads them, and a module missing from sys.modules fails the second
-# run of this file with "No module named '<dynamic>'"
-sys.modules["custom_model"] = custom_model
+# registered before it runs: numba's cache records the module its kernels live in, and
+# one missing from sys.modules is recorded as '<dynamic>', which the next run (loading
+# the cache) cannot import
+sys.modules[_SPEC.name] = custom_model
 _SPEC.loader.exec_module(custom_model)
 MODEL = custom_model.unicycle_model()
 

@@ -358,3 +358,91 @@ def test_scenario_refuses_bad_motion_keys_naming_them(obstacle, key):
 def test_obstacle_motion_is_validated_naming_the_field(kwargs, field):
     with pytest.raises(ValueError, match=rf"PointObstacle\.{field}"):
         PointObstacle((0.0, 0.0), **kwargs)
+
+
+# ------------------------------------------------------- appears_at, sensor range
+
+
+def _with(changes):
+    data = _scenario_data()
+    for index, keys in changes.get("obstacles", {}).items():
+        data["obstacles"][index].update(keys)
+    if "sensor" in changes:
+        data["sensor"] = changes["sensor"]
+    return scenario_from_dict(data, "in-code")
+
+
+def test_scenario_reads_appears_at_and_sensor_range():
+    scenario = _with({"obstacles": {1: {"appears_at": 4.0}}, "sensor": {"range": 2.5}})
+    assert scenario.appears_at == (0.0, 4.0) + (0.0,) * (len(scenario.obstacles) - 2)
+    assert scenario.sensor_range == 2.5
+    assert _with({}).appears_at == () and _with({}).sensor_range is None
+
+
+def test_sensor_range_gives_each_obstacle_once_within_range():
+    # the circle runs at 5 m/s: a 2 m range is 0.4 s of warning (measured smallest
+    # clearances 0.738, 0.488, 2.528, 0.492 m, as without a sensor); a 1 m range (0.2 s)
+    # is too short and obstacle 3 is hit (-0.060 m), which no controller setting fixes
+    sensor = 2.0
+    scenario = _with({"sensor": {"range": sensor}})
+    result = simulate(scenario, steps=200)
+    seen = result.obstacle_first_seen
+    assert np.isfinite(seen).any()  # the run meets at least one obstacle
+    for i in range(result.clearance.shape[1]):
+        within = np.flatnonzero(result.clearance[:-1, i] <= sensor)
+        if within.size == 0:
+            assert np.isnan(seen[i])
+        else:  # the first sample within range, from the recorded clearances alone
+            assert seen[i] == result.time[within[0]]
+    assert np.all(result.clearance > 0.0)  # discovered in time: no collision
+    # what the CLI reports: the clearance after the first sighting
+    for i, report in enumerate(rti_mpc.metrics.first_seen(result)):
+        if np.isfinite(seen[i]):
+            assert report["clearance_after_m"] == result.clearance[result.time >= seen[i], i].min()
+
+
+def test_an_obstacle_that_appears_late_does_not_exist_before():
+    scenario = _with({"obstacles": {0: {"appears_at": 3.0}}})
+    result = simulate(scenario, steps=100)
+    before = result.time < 3.0
+    assert np.all(np.isinf(result.clearance[before, 0]))
+    assert np.all(np.isfinite(result.clearance[~before, 0]))
+    assert result.obstacle_first_seen[0] == result.time[np.flatnonzero(~before)[0]]
+    assert np.all(result.obstacle_first_seen[1:] == 0.0)
+
+
+def test_a_moving_obstacle_from_a_file_is_avoided_and_its_clearance_follows_it():
+    # the polyline's first leg, crossed by a disc moving down across it
+    data = tomllib.loads((Path(rti_mpc.__file__).parent / "scenarios" / "polyline.toml").read_text())
+    data["obstacles"] = [{"type": "circle", "center": [5.0, 4.5], "radius": 0.4,
+                          "velocity": [0.0, -0.5]}]
+    scenario = scenario_from_dict(data, "in-code")
+    result = simulate(scenario, steps=200)
+    centres = np.array([5.0, 4.5]) + result.time[:, None] * np.array([0.0, -0.5])
+    want = np.hypot(*(result.states[:, :2] - centres).T) - 0.4 - scenario.vehicle_radius
+    np.testing.assert_allclose(result.clearance[:, 0], want, rtol=0, atol=1e-12)
+    assert want.min() < 1.0  # the disc does come near the vehicle
+    assert want.min() > 0.0  # and is not hit (measured: 0.102 m at t = 3.25 s, the 0.1 m margin)
+
+
+def test_plots_draw_a_moving_obstacle_where_it_went():
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from rti_mpc import plotting
+
+    data = _scenario_data()
+    data["obstacles"] = [{"type": "circle", "center": [9.0, -6.0], "radius": 0.4,
+                          "velocity": [0.0, 1.0]}]
+    result = simulate(scenario_from_dict(data, "in-code"), steps=40)
+    np.testing.assert_allclose(result.obstacle_track[-1, 0], [9.0, -6.0 + result.time[-1]],
+                               rtol=0, atol=1e-12)
+    figure = plotting.plot_replanned_trajectory(result)
+    ax = figure.axes[0]
+    trails = [line for line in ax.lines if line.get_label() == "obstacle path"]
+    assert len(trails) == 1
+    np.testing.assert_allclose(trails[0].get_ydata(), result.obstacle_track[:, 0, 1])
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
