@@ -324,8 +324,31 @@ def path_reference_time(reference: Reference, position: Sequence[float], t: floa
     return float(best[2])
 
 
+class _MovingObstacle:
+    """What a point and a circle share once they can move (a mixin of the dataclasses)."""
+
+    @property
+    def moving(self) -> bool:
+        """Whether it has a non-zero velocity or a path."""
+        return self.path is not None or (self.velocity is not None and any(self.velocity))
+
+    def position_at(self, t: float | np.ndarray) -> np.ndarray:
+        """Where it is [m] at time(s) ``t`` (a point's position, a circle's centre).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time or times [s].
+
+        Returns
+        -------
+        ndarray, shape (2,) or (len(t), 2)
+        """
+        return _moving_position(self._anchor, self.velocity, self.path, self.times, t)
+
+
 @dataclass(frozen=True)
-class PointObstacle:
+class PointObstacle(_MovingObstacle):
     """A point obstacle at ``position`` [m] (inflated by the hull radius), possibly moving.
 
     Parameters
@@ -358,19 +381,8 @@ class PointObstacle:
         _check_path_start(owner, "position", self.position, path, times)
 
     @property
-    def moving(self) -> bool:
-        """Whether it has a non-zero velocity or a path."""
-        return self.path is not None or (self.velocity is not None and any(self.velocity))
-
-    def position_at(self, t: float | np.ndarray) -> np.ndarray:
-        """Its position [m] at time(s) ``t``: shape (2,) or (len(t), 2).
-
-        Parameters
-        ----------
-        t : float or array_like
-            Time or times [s].
-        """
-        return _moving_position(self.position, self.velocity, self.path, self.times, t)
+    def _anchor(self) -> tuple[float, float]:
+        return self.position
 
     def core(self) -> tuple[tuple[float, float], tuple[float, float], float]:
         """The segment ``(a, b)`` and own radius the obstacle reduces to (at t = 0)."""
@@ -400,7 +412,7 @@ class SegmentObstacle:
 
 
 @dataclass(frozen=True)
-class CircleObstacle:
+class CircleObstacle(_MovingObstacle):
     """A disc obstacle of ``radius`` [m] > 0 around ``center`` [m], possibly moving.
 
     Parameters
@@ -437,19 +449,8 @@ class CircleObstacle:
         _check_path_start(owner, "center", self.center, path, times)
 
     @property
-    def moving(self) -> bool:
-        """Whether it has a non-zero velocity or a path."""
-        return self.path is not None or (self.velocity is not None and any(self.velocity))
-
-    def position_at(self, t: float | np.ndarray) -> np.ndarray:
-        """Its centre [m] at time(s) ``t``: shape (2,) or (len(t), 2).
-
-        Parameters
-        ----------
-        t : float or array_like
-            Time or times [s].
-        """
-        return _moving_position(self.center, self.velocity, self.path, self.times, t)
+    def _anchor(self) -> tuple[float, float]:
+        return self.center
 
     def core(self) -> tuple[tuple[float, float], tuple[float, float], float]:
         """The segment ``(a, b)`` and own radius the obstacle reduces to (at t = 0)."""

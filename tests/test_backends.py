@@ -95,6 +95,19 @@ def _dense_solution(qp: dense_qp.DenseQp) -> np.ndarray:
     return solution.x
 
 
+def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
+    """The layer's backend solving the stage QP at this linearisation point (a copy)."""
+    core = layer.core
+    layer.cost.reference[:] = ref
+    core.x_lin[:] = x_lin
+    core.w_lin[:] = w_lin
+    core.qp.u_prev[:] = nu_prev
+    core._linearise(layer.cost)
+    core.qp.x0[:] = x0
+    assert core.backend.feedback(False) is SolverStatus.SOLVED
+    return core.qp.z.copy()
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 @pytest.mark.parametrize("kind", ["tracker", "replanner"])
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -112,16 +125,7 @@ def test_backend_solution_equals_the_dense_reference_qp(backend, kind, seed):
     active = inequality & ((np.abs(Az - dense.l) < 1e-7) | (np.abs(Az - dense.u) < 1e-7))
     assert active[3 + 3 * settings.horizon:].any()
 
-    core = layer.core
-    layer.cost.reference[:] = ref
-    core.x_lin[:] = x_lin
-    core.w_lin[:] = w_lin
-    core.qp.u_prev[:] = nu_prev
-    core._linearise(layer.cost)
-    core.qp.x0[:] = x0
-    status = core.backend.feedback(False)
-    assert status is SolverStatus.SOLVED
-    got = core.qp.z
+    got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
     scale = max(1.0, float(np.abs(expected).max()))
     assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
 
@@ -138,16 +142,9 @@ def test_backend_soft_rows_become_active_when_the_start_is_inside_an_obstacle():
         expected = _dense_solution(dense)
         n_states = 3 * (settings.horizon + 1) + 3 * settings.control_horizon
         assert expected[n_states:].max() > 1e-3  # slacks in use
-        core = layer.core
-        layer.cost.reference[:] = ref
-        core.x_lin[:] = x_lin
-        core.w_lin[:] = w_lin
-        core.qp.u_prev[:] = nu_prev
-        core._linearise(layer.cost)
-        core.qp.x0[:] = x0
-        assert core.backend.feedback(False) is SolverStatus.SOLVED
+        got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
         scale = max(1.0, np.abs(expected).max())
-        assert np.max(np.abs(core.qp.z - expected)) <= TOLERANCE[backend] * scale
+        assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
 
 
 def _with_backend(scenario, backend):
