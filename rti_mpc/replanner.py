@@ -146,12 +146,20 @@ class ReplanningCost:
         self.sin_tilt = math.sin(settings.symmetry_angle)
         self.side_memory = np.zeros(packed.count if settings.side_hysteresis else 0)
         self.side_chosen = np.zeros_like(self.side_memory)
+        # an obstacle with no side chosen yet takes the preferred one (0: by the plan's lean)
+        self.preferred_side = {"auto": 0.0, "port": 1.0, "starboard": -1.0}[settings.pass_side]
+        self.seed_sides()
         """The side (+1 left, -1 right, 0 none) each obstacle is being passed on while it
         lies dead ahead; kept between steps so the choice does not flip."""
         self._heading = -1 if model.heading_index is None else model.heading_index
         self._px, self._py = model.position_indices
         self._speed_u, self._speed_v = model.speed_indices
         self._kinematic_layout = model.nx == 3 and tuple(self._pose_cols) == (0, 1, 2)
+
+    def seed_sides(self) -> None:
+        """Give every obstacle with no side chosen the preferred passing side."""
+        if self.preferred_side != 0.0:
+            np.copyto(self.side_memory, self.preferred_side, where=self.side_memory == 0.0)
 
     @property
     def n_halfspaces(self) -> int:
@@ -237,7 +245,7 @@ class ReplanningCost:
                 ids[s] = ob.id
                 slot_of[ob.id] = s
                 if memory.shape[0]:
-                    memory[s] = 0.0  # a new track: no side chosen yet
+                    memory[s] = self.preferred_side  # a new track: no side chosen yet
             # byte copy of the packed row: a tenth of a numpy row assignment's time
             rows[40 * s : 40 * s + 40] = ob._bytes  # type: ignore[attr-defined]
         active = self._active_flags
@@ -375,6 +383,7 @@ class Replanner:
         """Forget the previous solution."""
         self.core.reset()
         self.cost.side_memory[:] = 0.0
+        self.cost.seed_sides()
         self.cost.side_chosen[:] = 0.0
         self._plan[:] = 0.0
 
@@ -512,6 +521,7 @@ class Replanner:
             self.cost.set_reference(self._position, self._t)
         core.feedback(x, self.cost)
         self.cost.side_memory[:] = self.cost.side_chosen  # once per sample (see the kernel)
+        self.cost.seed_sides()
         self._plan[:] = core.x_solution
         if self.model.heading_index is not None:
             self._plan[:, self.model.heading_index] += core.heading_offset

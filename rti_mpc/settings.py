@@ -351,6 +351,13 @@ class ReplannerSettings(_LayerSettings):
         would cut into it: it is a local minimum even for the converged NLP, and
         the vehicle stops in front of it, clear of it. With the tilt active the
         converged plan differs from the NLP optimum (it keeps the chosen side).
+    pass_side : {"auto", "port", "starboard"}
+        The side to pass an obstacle that lies dead ahead on: ``"auto"`` (default) the
+        side the plan leans to; ``"starboard"`` alters course to starboard (the vehicle
+        passes to the right of it, the obstacle on its port side: what seafarers' rules
+        ask in head-on and crossing encounters, so two vehicles running this controller
+        toward each other pass port to port instead of mirroring each other);
+        ``"port"`` the other way. Needs ``side_hysteresis``.
     side_hysteresis : bool
         Keep the side chosen for a dead-ahead obstacle from step to step while the
         tilt acts on it (default); ``False`` chooses afresh at every stage and step
@@ -366,6 +373,7 @@ class ReplannerSettings(_LayerSettings):
     clearance_margin: float = 0.1
     symmetry_angle: float = 0.35
     side_hysteresis: bool = True
+    pass_side: Literal["auto", "port", "starboard"] = "auto"
 
     def __post_init__(self) -> None:
         owner = "ReplannerSettings"
@@ -388,6 +396,11 @@ class ReplannerSettings(_LayerSettings):
             raise ValueError(f"{owner}.symmetry_angle: expected an angle in [0, pi/2), got {angle}")
         object.__setattr__(self, "symmetry_angle", angle)
         flag(f"{owner}.side_hysteresis", self.side_hysteresis)
+        if self.pass_side not in ("auto", "port", "starboard"):
+            raise ValueError(
+                f"{owner}.pass_side: expected 'auto', 'port' or 'starboard', got {self.pass_side!r}")
+        if self.pass_side != "auto" and not self.side_hysteresis:
+            raise ValueError(f"{owner}.pass_side: a preferred side needs side_hysteresis = True")
 
 
 @dataclass(frozen=True)
