@@ -25,7 +25,6 @@ from .geometry import (
 from .models import Model, check_jacobians, kinematic_model
 from .replanner import Replanner
 from .rti import RtiCore, SolverStatus, StepInfo
-from .stage_qp import StageQp
 from .scenario import Scenario, list_builtin_scenarios, load_scenario, scenario_from_dict
 from .settings import (
     BacksteppingSettings,
@@ -35,6 +34,7 @@ from .settings import (
     TrackerSettings,
 )
 from .simulate import Disturbances, SimResult, simulate
+from .stage_qp import StageQp
 from .tracker import Tracker
 
 try:

@@ -26,10 +26,10 @@ The layer (tracker or re-planner) owns only its cost: an object with a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
-import dataclasses
 from dataclasses import dataclass
 from typing import Protocol
 

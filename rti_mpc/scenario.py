@@ -32,7 +32,8 @@ from rti_mpc.geometry import (
     WaypointReference,
     pack_obstacles,
 )
-from rti_mpc.models import PRESETS, Model, kinematic_model, preset as _preset_model
+from rti_mpc.models import PRESETS, Model, kinematic_model
+from rti_mpc.models import preset as _preset_model
 from rti_mpc.settings import (
     BacksteppingSettings,
     Limits,
@@ -365,8 +366,11 @@ def _planner_model(limits: Limits, min_surge: float) -> Model:
 
 
 def _vehicle_model(name: str) -> Model:
-    """The preset's Model, one per process: the first costs 2-3 s of numba linking, and
-    sharing it makes two loads of one file equal scenarios (a Model compares by identity)."""
+    """The preset's Model, one per process.
+
+    The first costs 2-3 s of numba linking, and sharing it makes two loads of one file
+    equal scenarios (a Model compares by identity).
+    """
     if name not in _VEHICLE_MODELS:
         _VEHICLE_MODELS[name] = _preset_model(name)
     return _VEHICLE_MODELS[name]

@@ -7,8 +7,8 @@ import math
 import numpy as np
 
 from . import _kernels as K
-from .models import Model
 from .model import read_state, read_vector
+from .models import Model
 from .rti import RtiCore, StepInfo
 from .settings import TrackerSettings
 

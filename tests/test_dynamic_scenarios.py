@@ -18,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import velocity_loop
 
 import rti_mpc
 import rti_mpc.metrics
 from rti_mpc.errors import ScenarioError
 from rti_mpc.models import preset
 from rti_mpc.scenario import load_scenario, scenario_from_dict
-
-import velocity_loop
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 DYNAMIC = ("otter-circle", "remus100-polyline", "supply-circle")

@@ -634,7 +634,8 @@ def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
     normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([[3.0, 0.0]], x_lin),
                            staged([[3.0, 0.0]], x_lin),
-                           np.array([0.5]), np.array([True]), 0.1, 0.5, np.zeros(1), np.zeros(1), normals, rhs)
+                           np.array([0.5]), np.array([True]), 0.1, 0.5, np.zeros(1), np.zeros(1),
+                           normals, rhs)
     np.testing.assert_allclose(normals[0, 0], [-math.sqrt(3) / 2, 0.5], atol=1e-15)
     np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
 

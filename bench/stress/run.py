@@ -140,7 +140,8 @@ def scaled(scenario: rti_mpc.Scenario, k: float = SCALE) -> rti_mpc.Scenario:
     Positions, radii, margins and ranges x k; dt and reference times x k; speeds
     unchanged; yaw rates / k. Every weight is scaled so each cost term keeps its value:
     a weight on a position error / k^2, on a heading unchanged, on a yaw rate (and its
-    increment, and its Levenberg-Marquardt damping) x k^2; the potential S_obs (u^2 + v^2) g(d)^2 has g ~ 1/length, so S_obs x k^2
+    increment, and its Levenberg-Marquardt damping) x k^2; the potential
+    S_obs (u^2 + v^2) g(d)^2 has g ~ 1/length, so S_obs x k^2
     and zeta (a length^2) x k^2. The exact problem is then the same one in other units; any
     difference in the closed loop is the solver's (or the library's) unit dependence.
     """

@@ -16,8 +16,8 @@ from .dynamics import (
     linear_rollout,
     linearise_dynamics,
     rollout,
-    shift_duals,
     shift_and_linearise,
+    shift_duals,
     shift_primal,
 )
 from .geometry import (
@@ -35,7 +35,8 @@ from .geometry import (
 from .sparse import fill_sparse
 
 __all__ = [
-    "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
+    "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense",
+    "condensed_feedback",
     "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "obstacle_stage_positions", "path_reference_time", "potential_shape", "reference_fill",

@@ -30,7 +30,8 @@ def condense(
     ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
     (rate rows, then soft position rows); the position rows' lower bound still lacks
     ``- Bx x0`` (Bx (N nh, nx)). ``M`` (N+1, nx, nx), ``G`` (N+1, nx, n_w), ``e``
-    (N+1, nx), ``T`` (nz, n_w), ``HM`` (nz, nx) and ``lin`` (nz,) are scratch. See :mod:`rti_mpc.stage_qp` for the QP.
+    (N+1, nx), ``T`` (nz, n_w), ``HM`` (nz, nx) and ``lin`` (nz,) are scratch. See
+    :mod:`rti_mpc.stage_qp` for the QP.
     """
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]

@@ -12,7 +12,7 @@ import math
 
 from numba import njit
 
-from .geometry import INF, _TINY, nearest_on_segment, potential_shape, wrap_angle
+from .geometry import _TINY, INF, nearest_on_segment, potential_shape, wrap_angle
 
 
 @njit(cache=True, inline="always")
@@ -144,11 +144,11 @@ def clearance_halfspaces(
     flip). ``side_chosen`` (same shape) receives the side of the first stage that tilts
     per obstacle (0 where none does): the caller commits it to ``side_memory`` once per
     sample, so repeated linearisations within a sample see the same memory. An empty
-    ``side_memory`` (shape (0,)) gives the memoryless rule of the first release. Writes ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns how many
+    ``side_memory`` (shape (0,)) gives the memoryless rule of the first release. Writes
+    ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns how many
     (stage, obstacle) pairs were tilted.
     """
     n_stages = x_lin.shape[0] - 1
-    n_obs = obs_radius.shape[0]
     tilted_any = 0
     chosen = side_chosen
     chosen[:] = 0.0

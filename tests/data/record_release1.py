@@ -1,7 +1,16 @@
-"""Recorded once on the first release (commit 973bc56): python tests/data/record_release1.py from the repository root."""
-import numpy as np, rti_mpc, sys
+"""Recorded once on the first release (commit 973bc56).
+
+Run from the repository root: python tests/data/record_release1.py
+"""
+import sys
+
+import numpy as np
+
+import rti_mpc
+
 sys.path.insert(0, "tests")
 from closed_loop import simulate
+
 out = {}
 for name in ("circle", "polyline"):
     r = simulate(rti_mpc.load_scenario(name))
