@@ -212,6 +212,7 @@ class RtiCore:
                                                                  rescue=None)))
         self._cold = True
         self._prepared = False
+        self._rescued_last = False
 
     # ------------------------------------------------------------ the stage QP
 
@@ -318,6 +319,7 @@ class RtiCore:
         """Forget the previous solution; the next step starts cold, as after construction."""
         self._cold = True
         self._prepared = False
+        self._rescued_last = False
         self.heading_offset = 0.0
         self._nominal()
         self.backend.reset(cold=True)
@@ -445,6 +447,7 @@ class RtiCore:
                 qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
                 qp.slack_quadratic, qp.slack_linear,
             )
+        self._rescued_last = info.rescued
         if self._adaptive:
             K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
                             self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
@@ -492,11 +495,12 @@ class RtiCore:
             return failed
         info.rescued = True
         info.rescue_count += 1
-        if info.consecutive_failures == 0 or info.rescue_count == 1:
+        if not self._rescued_last:  # once per streak of rescued steps
             warnings.warn(
                 f"QP {failed.name} ({self.backend.name}): solved by the rescue backend "
                 f"{rescue.name} (see StepInfo.rescued)", RtiMpcWarning, stacklevel=4,
             )
+        self._rescued_last = True
         # the primary's duals and adapted rho belong to the failed solve
         self.backend.reset(cold=False)
         info.status = SolverStatus.SOLVED

@@ -833,3 +833,16 @@ def test_the_rescue_backend_solves_what_osqp_fails_on(name):
     first = scenario.replanner.solver.first_step_iterations
     assert faulty.info.replanner.rescue_count == 120 + first - 1
     assert faulty.info.replanner.fallback_count == 0
+
+
+def test_a_streak_of_rescued_steps_warns_once():
+    scenario = rti_mpc.load_scenario("circle")
+    controller = Controller.from_scenario(scenario)
+    controller.replanner.core.backend._solver.update_settings(max_iter=1)
+    eta = np.array(scenario.initial_state, dtype=float)
+    with pytest.warns(rti_mpc.RtiMpcWarning) as caught:
+        for n in range(30):
+            eta = euler_step(eta, controller.step(eta, n * scenario.dt), scenario.dt)
+    rescued = [w for w in caught if "rescue backend" in str(w.message)]
+    assert len(rescued) == 1
+    assert controller.info.replanner.rescue_count >= 30
