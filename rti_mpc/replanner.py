@@ -344,6 +344,7 @@ class Replanner:
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, self.cost.n_halfspaces, settings.rate_limits, settings.damping,
             settings.adaptive_damping,
+            settings.length_scale,
         )
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)

@@ -140,6 +140,9 @@ class RtiCore:
     adaptive_damping : bool, optional
         Apply ``damping`` to an input only while its first planned value alternates
         from sample to sample (see ``_kernels.adapt_damping``).
+    length_scale : float, optional
+        A length [m] typical of the problem, e.g. the way covered over the horizon at
+        the speed bound: the OSQP backend measures positions in it (unit-free solving).
     """
 
     def __init__(
@@ -154,6 +157,7 @@ class RtiCore:
         rate_limits: np.ndarray | tuple[float, ...] | None = None,
         damping: np.ndarray | tuple[float, ...] | None = None,
         adaptive_damping: bool = False,
+        length_scale: float = 1.0,
     ) -> None:
         if not isinstance(model, Model):
             raise ValueError(f"model: expected a Model, got {type(model).__name__}")
@@ -178,6 +182,7 @@ class RtiCore:
             solver.slack_weight, solver.slack_weight_linear,
         )
         qp = self.qp
+        qp.length_scale = float(length_scale)
         self.input_lower = qp.u_lower
         self.input_upper = qp.u_upper
         self.rate_step = rates * self.dt

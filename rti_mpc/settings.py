@@ -135,6 +135,15 @@ class SolverSettings:
     scaling : int
         OSQP's Ruiz equilibration passes (0 for none); it is redone at every update
         of the matrices, which is most of OSQP's preparation time.
+    unit_scaling : bool
+        Hand OSQP the QP with positions measured in the layer's length scale (the way
+        covered in one sample at the speed bound), inputs in their bounds and each row
+        in the unit of what it constrains: its absolute tolerances then mean the same
+        in any units (measured on the stress scenes: the x25 copies of hairpin,
+        lawnmower and long_horizon end 0.00-0.16 % of the scene off, against 1-4 % in
+        SI units). Off by default (SI units, the first release): with very small speed
+        bounds the length scale makes OSQP's tolerance on positions very tight and its
+        solves slow (the property tests with 0.1 m/s bounds took minutes).
     rescue : str or None
         Backend that solves the same QP when ``backend`` fails (iteration cap, time
         limit, inaccurate or non-finite result) before the core falls back: default
@@ -159,11 +168,13 @@ class SolverSettings:
     backend: str = "osqp"
     rescue: str | None = "daqp"
     scaling: int = 10
+    unit_scaling: bool = False
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
         _check_backend(owner, self.backend)
         count(f"{owner}.scaling", self.scaling, 0)
+        flag(f"{owner}.unit_scaling", self.unit_scaling)
         if self.rescue is not None:
             _check_backend(owner, self.rescue, "rescue")
         flag(f"{owner}.warm_start", self.warm_start)
@@ -210,6 +221,16 @@ class _LayerSettings:
         if self.model is not None:
             return self.model
         return _kinematic(tuple(float(v) for v in self.limits.upper))
+
+    @property
+    def length_scale(self) -> float:
+        """The way [m] covered in one sample at the planned speed bound (``limits``).
+
+        The OSQP backend measures positions in it, so the same problem in other units
+        is the same problem to OSQP (one sample's way, not the horizon's: OSQP's
+        tolerance on a position is then tighter than 1e-4 m at the paper's scale).
+        """
+        return max(self.limits.u, self.limits.v) * self.dt
 
     @property
     def rate_limits(self) -> np.ndarray:
@@ -354,10 +375,10 @@ class ReplannerSettings(_LayerSettings):
     pass_side : {"auto", "port", "starboard"}
         The side to pass an obstacle that lies dead ahead on: ``"auto"`` (default) the
         side the plan leans to; ``"starboard"`` alters course to starboard (the vehicle
-        passes to the right of it, the obstacle on its port side: what seafarers' rules
-        ask in head-on and crossing encounters, so two vehicles running this controller
-        toward each other pass port to port instead of mirroring each other);
-        ``"port"`` the other way. Needs ``side_hysteresis``.
+        passes to the right of it, the obstacle on its port side, as seafarers' rules
+        ask in head-on encounters); ``"port"`` the other way. It decides the side where
+        the head-on tilt acts, which two vehicles running this controller toward each
+        other do not always keep through the encounter. Needs ``side_hysteresis``.
     side_hysteresis : bool
         Keep the side chosen for a dead-ahead obstacle from step to step while the
         tilt acts on it (default); ``False`` chooses afresh at every stage and step

@@ -108,6 +108,9 @@ class StageQp:
         self.lm_weight = np.broadcast_to(np.asarray(lm_weight, dtype=float), (nu,)).copy()
         self.slack_quadratic = float(slack_quadratic)
         self.slack_linear = float(slack_linear)
+        self.length_scale = 1.0
+        """A length [m] typical of the problem (the way covered over the horizon at the
+        speed bound): backends that need a scale for the positions use it."""
 
         self.x_offset = 0
         self.w_offset = nx * (N + 1)

@@ -94,6 +94,7 @@ class Tracker:
         self.core = RtiCore(
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, 0, settings.rate_limits, settings.damping, settings.adaptive_damping,
+            settings.length_scale,
         )
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)

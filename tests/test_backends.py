@@ -199,13 +199,14 @@ def test_daqp_closed_loop_holds_clearance_without_fallbacks(name):
 
 def _first_release(name):
     """The built-in with the first release's formulation: the defaults changed since (the
-    memoryless side choice, no Levenberg-Marquardt damping) put back."""
+    memoryless side choice, no Levenberg-Marquardt damping, OSQP in SI units) put back."""
     scenario = rti_mpc.load_scenario(name)
-    undamped = dict(damping=(0.0, 0.0, 0.0))
-    return dataclasses.replace(
-        scenario,
-        replanner=dataclasses.replace(scenario.replanner, side_hysteresis=False, **undamped),
-        tracker=dataclasses.replace(scenario.tracker, **undamped))
+
+    def first(settings, **changes):
+        solver = dataclasses.replace(settings.solver, unit_scaling=False)
+        return dataclasses.replace(settings, damping=(0.0, 0.0, 0.0), solver=solver, **changes)
+    return dataclasses.replace(scenario, replanner=first(scenario.replanner, side_hysteresis=False),
+                               tracker=first(scenario.tracker))
 
 
 def test_polyline_is_the_first_release_closed_loop():
@@ -292,3 +293,25 @@ def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
         twice.prepare(t)
         np.testing.assert_allclose(twice.feedback(x), nu, rtol=0.0, atol=tolerance)
         x = rti_mpc.model.euler_step(x, nu, scenario.dt)
+
+
+@pytest.mark.parametrize("kind", ["tracker", "replanner"])
+def test_osqp_in_unit_free_variables_solves_the_same_qp(kind):
+    """With ``unit_scaling`` OSQP solves for scaled variables; unscaled, its solution is the
+    dense reference's (the scaling is undone exactly, duals included)."""
+    settings, layer, obstacles = _layer(kind, "osqp")
+    accurate = dataclasses.replace(settings.solver, unit_scaling=True)
+    settings = dataclasses.replace(settings, solver=accurate)
+    layer = (Tracker(settings) if kind == "tracker"
+             else Replanner(settings, LINE, [CircleObstacle((0.4, 0.35), 0.1),
+                                              SegmentObstacle((0.0, -0.4), (0.6, -0.5)),
+                                              PointObstacle((0.8, 0.1))], HULL))
+    for seed in range(3):
+        ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, seed)
+        if kind == "tracker":
+            dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
+        else:
+            dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
+        expected = _dense_solution(dense)
+        got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
+        assert np.max(np.abs(got - expected)) <= 1e-6 * max(1.0, np.abs(expected).max())

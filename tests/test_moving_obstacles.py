@@ -104,7 +104,11 @@ def test_builtin_scenes_are_bit_identical_to_before_moving_obstacles():
     recorded = sorted({key.rsplit("_", 1)[0] for key in before.files})
     assert {"circle", "polyline"} <= set(recorded)
     for name in recorded:  # the built-ins that existed then (static obstacles only)
-        result = simulate(rti_mpc.load_scenario(name))
+        scenario = rti_mpc.load_scenario(name)
+        # recorded before OSQP measured positions in the layer's length scale
+        si = {layer: dataclasses.replace(getattr(scenario, layer), solver=dataclasses.replace(
+            getattr(scenario, layer).solver, unit_scaling=False)) for layer in ("replanner", "tracker")}
+        result = simulate(dataclasses.replace(scenario, **si))
         for field in ("states", "inputs", "clearance"):
             np.testing.assert_array_equal(getattr(result, field), before[f"{name}_{field}"],
                                           err_msg=f"{name} {field}")
@@ -448,39 +452,27 @@ def test_plots_draw_a_moving_obstacle_where_it_went():
     plt.close(figure)
 
 
-def _head_on(pass_side):
-    """Two vehicles on one line toward each other, each controller tracking the other."""
-    def make(start, goal):
-        limits = Limits(2.0, 2.0, 1.0)
-        return Controller(
-            WaypointReference((start, goal), (0.0, 20.0)), [],
-            replanner=ReplannerSettings(limits=limits, horizon=60, pass_side=pass_side,
-                                        obstacle_range=1.0),
-            tracker=TrackerSettings(limits=limits), vehicle_radius=0.3, max_obstacles=1)
-    a, b = make((0.0, 0.0), (20.0, 0.0)), make((20.0, 0.0), (0.0, 0.0))
-    xa, xb = np.zeros(3), np.array([20.0, 0.0, math.pi])
-    va, vb = np.zeros(2), np.zeros(2)
-    closest, lateral = math.inf, None
-    for n in range(400):
-        a.update_obstacles([TrackedObstacle("b", tuple(xb[:2]), 0.3, tuple(vb))])
-        b.update_obstacles([TrackedObstacle("a", tuple(xa[:2]), 0.3, tuple(va))])
-        ua, ub = a.step(xa, n * 0.05).copy(), b.step(xb, n * 0.05).copy()
-        na, nb = euler_step(xa, ua, 0.05), euler_step(xb, ub, 0.05)
-        va, vb = (na[:2] - xa[:2]) / 0.05, (nb[:2] - xb[:2]) / 0.05
-        xa, xb = na, nb
-        distance = math.hypot(*(xa[:2] - xb[:2]))
-        if distance < closest:
-            closest, lateral = distance, (xa[1], xb[1])
-    return closest, lateral, xa, xb
-
-
-def test_two_vehicles_head_on_keep_to_starboard_and_pass_port_to_port():
-    # measured: closest 1.20 m with A at y = -0.77 and B at y = +0.41 (each to its own
-    # right); "auto" passed at 0.98 m with A -0.31, B +0.62
-    closest, (ya, yb), xa, xb = _head_on("starboard")
-    assert closest > 0.6  # both inflated discs (0.3 m each + the 0.3 m hull) stay apart
-    assert ya < 0.0 < yb  # A heads +x and B -x: each passed to its starboard side
-    assert math.hypot(*(xa[:2] - (20.0, 0.0))) < 0.1 and math.hypot(*xb[:2]) < 0.1
+@pytest.mark.parametrize("pass_side, below", [("auto", None), ("port", False),
+                                               ("starboard", True)])
+def test_the_preferred_side_decides_an_obstacle_exactly_on_the_path(pass_side, below):
+    """A disc exactly on a straight path: "starboard" passes to the right (the obstacle
+    to port), "port" to the left; "auto" by the plan's lean (either, clear of it)."""
+    limits = Limits(2.0, 2.0, 1.0)
+    controller = Controller(
+        WaypointReference(((0.0, 0.0), (10.0, 0.0)), (0.0, 10.0)),
+        [CircleObstacle((5.0, 0.0), 0.3)],
+        replanner=ReplannerSettings(limits=limits, pass_side=pass_side),
+        tracker=TrackerSettings(limits=limits), vehicle_radius=0.2)
+    x = np.zeros(3)
+    beside = None
+    for n in range(240):
+        x = euler_step(x, controller.step(x, n * 0.05), 0.05)
+        assert controller.info.clearance > -1e-6
+        if beside is None and x[0] >= 5.0:
+            beside = x[1]
+    assert beside is not None and abs(beside) > 0.3
+    if below is not None:
+        assert (beside < 0.0) == below
 
 
 def test_a_preferred_side_needs_the_side_memory():

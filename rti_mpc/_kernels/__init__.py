@@ -32,12 +32,13 @@ from .geometry import (
     reference_point,
     wrap_angle,
 )
-from .sparse import fill_sparse
+from .sparse import fill_sparse, scale_bounds, scale_data
 
 __all__ = [
     "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense",
     "condensed_feedback",
-    "expand_condensed", "fill_sparse", "gauss_newton_value", "guess_active_set", "linear_rollout",
+    "expand_condensed", "fill_sparse", "scale_bounds", "scale_data", "gauss_newton_value",
+    "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "obstacle_stage_positions", "path_reference_time", "potential_shape", "reference_fill",
     "reference_point", "rollout",

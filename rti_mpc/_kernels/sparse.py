@@ -100,3 +100,22 @@ def fill_sparse(
             lower[row] = rhs[k, o]
             upper[row] = INF
     return constant
+
+
+@njit(cache=True)
+def scale_data(p_data, p_factor, a_data, a_factor, q, d, p_out, a_out, q_out):
+    """The sparse QP in scaled variables ``z = D z~`` and rows ``E^-1``: D P D, E^-1 A D, D q."""
+    for i in range(p_data.shape[0]):
+        p_out[i] = p_data[i] * p_factor[i]
+    for i in range(a_data.shape[0]):
+        a_out[i] = a_data[i] * a_factor[i]
+    for i in range(q.shape[0]):
+        q_out[i] = q[i] * d[i]
+
+
+@njit(cache=True)
+def scale_bounds(lower, upper, e, lower_out, upper_out):
+    """Row bounds divided by their row scales ``e``, infinite ones kept infinite."""
+    for r in range(lower.shape[0]):
+        lower_out[r] = -INF if lower[r] <= -INF else lower[r] / e[r]
+        upper_out[r] = INF if upper[r] >= INF else upper[r] / e[r]

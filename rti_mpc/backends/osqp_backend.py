@@ -14,7 +14,7 @@ import time
 import numpy as np
 import osqp
 
-from .._kernels import all_finite, shift_duals
+from .._kernels import all_finite, scale_bounds, scale_data, shift_duals
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
 from .base import SolverStatus
@@ -49,6 +49,7 @@ class OsqpBackend:
         self.qp = qp
         self.settings = settings
         self.form = SparseForm(qp)
+        self._scales(settings.unit_scaling)
         self.y = np.zeros(self.form.layout.n_con)
         self._zeros_n = np.zeros(qp.n_primal)
         self._zeros_m = np.zeros(self.form.layout.n_con)
@@ -56,10 +57,57 @@ class OsqpBackend:
         self.solve_time = 0.0
         self._setup()
 
+    def _scales(self, on: bool) -> None:
+        """Variable scales d and row scales e: OSQP solves for ``z~ = z / d`` with rows ``/ e``.
+
+        A position (and a clearance slack) is measured in the layer's length scale, an
+        input in its bound, a heading in radians; each row in the unit of the quantity it
+        constrains. The same problem in other units is then the same numbers to OSQP.
+        """
+        qp, lay = self.qp, self.form.layout
+        nx, nu, N, Nc, nh = qp.nx, qp.nu, qp.n_stages, qp.n_free, qp.n_rows
+        state = np.ones(nx)
+        if on:
+            state[list(qp.position_indices)] = qp.length_scale
+        bound = np.maximum(np.abs(qp.u_lower), np.abs(qp.u_upper))
+        inputs = np.where(np.isfinite(bound) & (bound > 0) & (bound < 1e29), bound, 1.0) if on \
+            else np.ones(nu)
+        slack = qp.length_scale if on else 1.0
+        d = np.concatenate([np.tile(state, N + 1), np.tile(inputs, Nc), np.full(N * nh, slack)])
+        rows = [np.tile(state, N + 1), np.tile(inputs, Nc)]  # x0 + dynamics rows, input box
+        if qp.has_rates:
+            rows.append(np.tile(inputs, Nc))
+        rows += [np.full(N * nh, slack), np.full(N * nh, slack)]  # clearance, slack >= 0
+        e = np.concatenate(rows)
+        assert d.shape == (lay.n_var,) and e.shape == (lay.n_con,)
+        P, A = lay.P.tocoo(), lay.A.tocoo()
+        self._d, self._e = d, e
+        # per stored entry, in CSC order (tocoo keeps it): D P D and E^-1 A D
+        self._p_factor = d[P.row] * d[P.col]
+        self._a_factor = d[A.col] / e[A.row]
+        self._ps = np.zeros_like(self.form.p_data)
+        self._as = np.zeros_like(self.form.a_data)
+        self._qs = np.zeros(lay.n_var)
+        self._ls = np.zeros(lay.n_con)
+        self._us = np.zeros(lay.n_con)
+        self._zs = np.zeros(lay.n_var)
+        self._ys = np.zeros(lay.n_con)
+
+    def _scaled(self) -> None:
+        form = self.form
+        scale_data(form.p_data, self._p_factor, form.a_data, self._a_factor, form.q, self._d,
+                   self._ps, self._as, self._qs)
+
     def _setup(self) -> None:
         s = self.settings
         self.form.fill()
-        P, q, A, lower, upper = self.form.matrices()
+        self._scaled()
+        scale_bounds(self.form.lower, self.form.upper, self._e, self._ls, self._us)
+        lay = self.form.layout
+        P, A = lay.P.copy(), lay.A.copy()
+        P.data[:] = self._ps
+        A.data[:] = self._as
+        q, lower, upper = self._qs.copy(), self._ls.copy(), self._us.copy()
         solver = osqp.OSQP()
         solver.setup(
             P, q, A, lower, upper,
@@ -75,33 +123,36 @@ class OsqpBackend:
 
     def prepare(self) -> None:
         """Write the sparse QP and hand P, A and q to OSQP, which refactorises now."""
-        form = self.form
-        form.fill()
+        self.form.fill()
+        self._scaled()
         if self._ext is not None:
-            self._ext.update_data_mat(P_x=form.p_data, P_i=None, A_x=form.a_data, A_i=None)
-            self._ext.update_data_vec(q=form.q, l=None, u=None)
+            self._ext.update_data_mat(P_x=self._ps, P_i=None, A_x=self._as, A_i=None)
+            self._ext.update_data_vec(q=self._qs, l=None, u=None)
         else:  # pragma: no cover - only if osqp's wrapper changes shape
-            self._solver.update(Px=form.p_data, Ax=form.a_data, q=form.q)
+            self._solver.update(Px=self._ps, Ax=self._as, q=self._qs)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Pin x0, warm-start from ``qp.z`` and the shifted duals, solve."""
         form, qp = self.form, self.qp
         form.pin_initial_state()
+        scale_bounds(form.lower, form.upper, self._e, self._ls, self._us)
+        np.divide(qp.z, self._d, out=self._zs)
+        np.multiply(self.y, self._e, out=self._ys)
         t0 = time.perf_counter_ns()
         if self._ext is not None:
             ext = self._ext
-            ext.update_data_vec(q=None, l=form.lower, u=form.upper)
+            ext.update_data_vec(q=None, l=self._ls, u=self._us)
             if warm_start:
-                ext.warm_start(qp.z, self.y)
+                ext.warm_start(self._zs, self._ys)
             else:
                 ext.warm_start(self._zeros_n, self._zeros_m)
             ext.solve()
             result = ext.info
             solution = ext.solution
         else:  # pragma: no cover
-            self._solver.update(l=form.lower, u=form.upper)
-            self._solver.warm_start(x=qp.z if warm_start else self._zeros_n,
-                                    y=self.y if warm_start else self._zeros_m)
+            self._solver.update(l=self._ls, u=self._us)
+            self._solver.warm_start(x=self._zs if warm_start else self._zeros_n,
+                                    y=self._ys if warm_start else self._zeros_m)
             out = self._solver.solve(raise_error=False)
             result, solution = out.info, out
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
@@ -112,8 +163,8 @@ class OsqpBackend:
         x = solution.x
         if not all_finite(x):
             return SolverStatus.NON_FINITE_SOLUTION
-        qp.z[:] = x
-        self.y[:] = solution.y
+        np.multiply(x, self._d, out=qp.z)
+        np.divide(solution.y, self._e, out=self.y)
         return status
 
     def shift_duals(self) -> None:
