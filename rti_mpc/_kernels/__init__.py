@@ -18,7 +18,6 @@ from .dynamics import (
     rollout,
     shift_and_linearise,
     shift_duals,
-    shift_primal,
 )
 from .geometry import (
     INF,
@@ -42,5 +41,5 @@ __all__ = [
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "obstacle_stage_positions", "path_reference_time", "potential_shape", "reference_fill",
     "reference_point", "rollout",
-    "shift_and_linearise", "shift_duals", "shift_primal", "stage_gauss_newton", "wrap_angle",
+    "shift_and_linearise", "shift_duals", "stage_gauss_newton", "wrap_angle",
 ]

@@ -49,7 +49,7 @@ def shift_and_linearise(dynamics, jacobians, z, x_view, w_view, slack_offset, n_
                         slack_per_stage, h, heading, A, B, c, x_next, z_lin):
     """The preparation phase's model work in one call: shift, heading branch, linearise.
 
-    Shifts the primal iterate (:func:`shift_primal`), moves the predicted headings
+    Shifts the primal iterate (:func:`_shift`), moves the predicted headings
     (state ``heading``, -1 for none) to the branch nearest zero, linearises the model
     there (:func:`linearise_dynamics`) and copies the iterate into ``z_lin``. Returns
     the whole turns subtracted from the headings (the model's functions cross the
@@ -98,17 +98,12 @@ def linear_rollout(x0, w, A, B, c, out):
 
 
 @njit(cache=True)
-def shift_primal(dynamics, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h):
+def _shift(f, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h):
     """Shift a primal iterate one sample forward, in place.
 
     ``x_view`` (N+1, nx) and ``w_view`` (Nc, nu) are views into ``z``; the last
-    state is extrapolated with the held input, the last free input is kept.
+    state is extrapolated with the held input ``f`` steps, the last free input is kept.
     """
-    _shift(dynamics[0], z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
-
-
-@njit(cache=True)
-def _shift(f, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h):
     n_stages = x_view.shape[0] - 1
     last = w_view.shape[0] - 1
     for k in range(n_stages):

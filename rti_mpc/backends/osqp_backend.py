@@ -49,7 +49,9 @@ class OsqpBackend:
         self.qp = qp
         self.settings = settings
         self.form = SparseForm(qp)
-        self._scales(settings.unit_scaling)
+        self._unit = settings.unit_scaling
+        if self._unit:
+            self._scales()
         self.y = np.zeros(self.form.layout.n_con)
         self._zeros_n = np.zeros(qp.n_primal)
         self._zeros_m = np.zeros(self.form.layout.n_con)
@@ -57,7 +59,7 @@ class OsqpBackend:
         self.solve_time = 0.0
         self._setup()
 
-    def _scales(self, on: bool) -> None:
+    def _scales(self) -> None:
         """Variable scales d and row scales e: OSQP solves for ``z~ = z / d`` with rows ``/ e``.
 
         A position (and a clearance slack) is measured in the layer's length scale, an
@@ -65,14 +67,12 @@ class OsqpBackend:
         constrains. The same problem in other units is then the same numbers to OSQP.
         """
         qp, lay = self.qp, self.form.layout
-        nx, nu, N, Nc, nh = qp.nx, qp.nu, qp.n_stages, qp.n_free, qp.n_rows
+        nx, N, Nc, nh = qp.nx, qp.n_stages, qp.n_free, qp.n_rows
         state = np.ones(nx)
-        if on:
-            state[list(qp.position_indices)] = qp.length_scale
+        state[list(qp.position_indices)] = qp.length_scale
         bound = np.maximum(np.abs(qp.u_lower), np.abs(qp.u_upper))
-        inputs = np.where(np.isfinite(bound) & (bound > 0) & (bound < 1e29), bound, 1.0) if on \
-            else np.ones(nu)
-        slack = qp.length_scale if on else 1.0
+        inputs = np.where(np.isfinite(bound) & (bound > 0) & (bound < 1e29), bound, 1.0)
+        slack = qp.length_scale
         d = np.concatenate([np.tile(state, N + 1), np.tile(inputs, Nc), np.full(N * nh, slack)])
         rows = [np.tile(state, N + 1), np.tile(inputs, Nc)]  # x0 + dynamics rows, input box
         if qp.has_rates:
@@ -93,21 +93,32 @@ class OsqpBackend:
         self._zs = np.zeros(lay.n_var)
         self._ys = np.zeros(lay.n_con)
 
-    def _scaled(self) -> None:
+    def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """P.data, A.data and q as OSQP gets them: scaled, or the sparse form's own arrays."""
         form = self.form
+        if not self._unit:
+            return form.p_data, form.a_data, form.q
         scale_data(form.p_data, self._p_factor, form.a_data, self._a_factor, form.q, self._d,
                    self._ps, self._as, self._qs)
+        return self._ps, self._as, self._qs
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        form = self.form
+        if not self._unit:
+            return form.lower, form.upper
+        scale_bounds(form.lower, form.upper, self._e, self._ls, self._us)
+        return self._ls, self._us
 
     def _setup(self) -> None:
         s = self.settings
         self.form.fill()
-        self._scaled()
-        scale_bounds(self.form.lower, self.form.upper, self._e, self._ls, self._us)
+        p_data, a_data, q = self._data()
+        lower, upper = self._bounds()
         lay = self.form.layout
         P, A = lay.P.copy(), lay.A.copy()
-        P.data[:] = self._ps
-        A.data[:] = self._as
-        q, lower, upper = self._qs.copy(), self._ls.copy(), self._us.copy()
+        P.data[:] = p_data
+        A.data[:] = a_data
+        q, lower, upper = q.copy(), lower.copy(), upper.copy()
         solver = osqp.OSQP()
         solver.setup(
             P, q, A, lower, upper,
@@ -124,35 +135,36 @@ class OsqpBackend:
     def prepare(self) -> None:
         """Write the sparse QP and hand P, A and q to OSQP, which refactorises now."""
         self.form.fill()
-        self._scaled()
+        p_data, a_data, q = self._data()
         if self._ext is not None:
-            self._ext.update_data_mat(P_x=self._ps, P_i=None, A_x=self._as, A_i=None)
-            self._ext.update_data_vec(q=self._qs, l=None, u=None)
+            self._ext.update_data_mat(P_x=p_data, P_i=None, A_x=a_data, A_i=None)
+            self._ext.update_data_vec(q=q, l=None, u=None)
         else:  # pragma: no cover - only if osqp's wrapper changes shape
-            self._solver.update(Px=self._ps, Ax=self._as, q=self._qs)
+            self._solver.update(Px=p_data, Ax=a_data, q=q)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Pin x0, warm-start from ``qp.z`` and the shifted duals, solve."""
         form, qp = self.form, self.qp
         form.pin_initial_state()
-        scale_bounds(form.lower, form.upper, self._e, self._ls, self._us)
-        np.divide(qp.z, self._d, out=self._zs)
-        np.multiply(self.y, self._e, out=self._ys)
+        lower, upper = self._bounds()
+        z, y = qp.z, self.y
+        if self._unit:
+            z, y = np.divide(qp.z, self._d, out=self._zs), np.multiply(self.y, self._e, out=self._ys)
         t0 = time.perf_counter_ns()
         if self._ext is not None:
             ext = self._ext
-            ext.update_data_vec(q=None, l=self._ls, u=self._us)
+            ext.update_data_vec(q=None, l=lower, u=upper)
             if warm_start:
-                ext.warm_start(self._zs, self._ys)
+                ext.warm_start(z, y)
             else:
                 ext.warm_start(self._zeros_n, self._zeros_m)
             ext.solve()
             result = ext.info
             solution = ext.solution
         else:  # pragma: no cover
-            self._solver.update(l=self._ls, u=self._us)
-            self._solver.warm_start(x=self._zs if warm_start else self._zeros_n,
-                                    y=self._ys if warm_start else self._zeros_m)
+            self._solver.update(l=lower, u=upper)
+            self._solver.warm_start(x=z if warm_start else self._zeros_n,
+                                    y=y if warm_start else self._zeros_m)
             out = self._solver.solve(raise_error=False)
             result, solution = out.info, out
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
@@ -163,8 +175,12 @@ class OsqpBackend:
         x = solution.x
         if not all_finite(x):
             return SolverStatus.NON_FINITE_SOLUTION
-        np.multiply(x, self._d, out=qp.z)
-        np.divide(solution.y, self._e, out=self.y)
+        if self._unit:
+            np.multiply(x, self._d, out=qp.z)
+            np.divide(solution.y, self._e, out=self.y)
+        else:
+            qp.z[:] = x
+            self.y[:] = solution.y
         return status
 
     def shift_duals(self) -> None:
