@@ -11,7 +11,6 @@ after a warm-up; ratios are only meaningful within one run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import platform
@@ -24,14 +23,6 @@ import rti_mpc
 from rti_mpc.model import euler_step
 
 BACKENDS = ("osqp", "daqp")
-
-
-def with_backend(scenario, backend):
-    def layer(settings):
-        return dataclasses.replace(settings, solver=dataclasses.replace(settings.solver,
-                                                                        backend=backend))
-    return dataclasses.replace(scenario, replanner=layer(scenario.replanner),
-                               tracker=layer(scenario.tracker))
 
 
 def controller_times(scenario, steps, split):
@@ -94,7 +85,7 @@ def main() -> None:
     for name in ("circle", "polyline"):
         base = rti_mpc.load_scenario(name)
         for backend in BACKENDS:
-            scenario = with_backend(base, backend)
+            scenario = base.with_solver(backend=backend)
             controller_times(scenario, 50, False)  # JIT and caches warm
             step = controller_times(scenario, args.steps, False)
             split = controller_times(scenario, args.steps, True)

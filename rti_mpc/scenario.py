@@ -133,6 +133,31 @@ class Scenario:
         """Whether the vehicle is a dynamic (force-driven) model rather than the kinematic one."""
         return self.vehicle_model is not None
 
+    def with_solver(self, layers: Sequence[str] = ("replanner", "tracker"),
+                    **changes: Any) -> "Scenario":
+        """A copy of the scenario with ``changes`` to the :class:`SolverSettings` of ``layers``.
+
+        Parameters
+        ----------
+        layers : sequence of {"replanner", "tracker"}
+            The layers whose solver settings change (default both).
+        **changes
+            :class:`SolverSettings` fields and their new values, e.g. ``backend="daqp"``.
+
+        Returns
+        -------
+        Scenario
+            A new scenario; the settings are validated again.
+        """
+        replaced = {}
+        for layer in layers:
+            if layer not in ("replanner", "tracker"):
+                raise ValueError(f"layers: expected 'replanner' or 'tracker', got {layer!r}")
+            settings = getattr(self, layer)
+            replaced[layer] = dataclasses.replace(
+                settings, solver=dataclasses.replace(settings.solver, **changes))
+        return dataclasses.replace(self, **replaced)
+
 
 # --------------------------------------------------------------------------- values
 

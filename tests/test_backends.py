@@ -52,8 +52,8 @@ HULL = 0.1
 RELEASE1 = np.load(__import__("pathlib").Path(__file__).parent / "data" / "release1_closed_loops.npz")
 
 
-def _layer(kind: str, backend: str):
-    solver = SolverSettings(backend=backend, **ACCURATE[backend])
+def _layer(kind: str, backend: str, **solver_changes):
+    solver = SolverSettings(backend=backend, **{**ACCURATE[backend], **solver_changes})
     if kind == "tracker":
         settings = TrackerSettings(limits=Limits(1.0, 0.5, 0.5, du=5.0), R_delta=(0.1, 0.1, 0.1),
                                    solver=solver)
@@ -95,6 +95,15 @@ def _dense_solution(qp: dense_qp.DenseQp) -> np.ndarray:
     return solution.x
 
 
+def _dense_reference(kind, settings, obstacles, ref, x_lin, w_lin, x0, nu_prev):
+    """The dense QP of ``dense_qp`` at the point, and its exact solution."""
+    if kind == "tracker":
+        dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
+    else:
+        dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
+    return dense, _dense_solution(dense)
+
+
 def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
     """The layer's backend solving the stage QP at this linearisation point (a copy)."""
     core = layer.core
@@ -113,19 +122,15 @@ def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_backend_solution_equals_the_dense_reference_qp(backend, kind, seed):
     settings, layer, obstacles = _layer(kind, backend)
-    ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, seed)
-    if kind == "tracker":
-        dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
-    else:
-        dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
-    expected = _dense_solution(dense)
+    point = _random_point(settings, layer, seed)
+    dense, expected = _dense_reference(kind, settings, obstacles, *point)
     # the reference QP is not trivial: some box, rate or clearance row is active there
     Az = dense.A @ expected
     inequality = dense.l != dense.u
     active = inequality & ((np.abs(Az - dense.l) < 1e-7) | (np.abs(Az - dense.u) < 1e-7))
     assert active[3 + 3 * settings.horizon:].any()
 
-    got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
+    got = _backend_solution(layer, *point)
     scale = max(1.0, float(np.abs(expected).max()))
     assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
 
@@ -138,21 +143,13 @@ def test_backend_soft_rows_become_active_when_the_start_is_inside_an_obstacle():
         ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, 7)
         x0[:2] = (0.4, 0.33)
         x_lin[:, :2] = x0[:2]
-        dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
-        expected = _dense_solution(dense)
+        _, expected = _dense_reference("replanner", settings, obstacles, ref, x_lin, w_lin, x0,
+                                       nu_prev)
         n_states = 3 * (settings.horizon + 1) + 3 * settings.control_horizon
         assert expected[n_states:].max() > 1e-3  # slacks in use
         got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
         scale = max(1.0, np.abs(expected).max())
         assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
-
-
-def _with_backend(scenario, backend):
-    def layer(settings):
-        return dataclasses.replace(settings, solver=dataclasses.replace(settings.solver,
-                                                                        backend=backend))
-    return dataclasses.replace(scenario, replanner=layer(scenario.replanner),
-                               tracker=layer(scenario.tracker))
 
 
 def _closed_loop(scenario, split: bool):
@@ -173,7 +170,7 @@ def _closed_loop(scenario, split: bool):
 @pytest.mark.parametrize("name", ["circle", "polyline"])
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
 def test_prepare_then_feedback_is_step(backend, name):
-    scenario = _with_backend(rti_mpc.load_scenario(name), backend)
+    scenario = rti_mpc.load_scenario(name).with_solver(backend=backend)
     scenario = dataclasses.replace(scenario, steps=150)
     np.testing.assert_array_equal(_closed_loop(scenario, True), _closed_loop(scenario, False))
 
@@ -190,7 +187,7 @@ def test_feedback_without_prepare_is_refused():
 
 @pytest.mark.parametrize("name", ["circle", "polyline"])
 def test_daqp_closed_loop_holds_clearance_without_fallbacks(name):
-    scenario = _with_backend(rti_mpc.load_scenario(name), "daqp")
+    scenario = rti_mpc.load_scenario(name).with_solver(backend="daqp")
     result = simulate(scenario)
     assert not result["fallback"].any()
     assert result["clearance"].min() > 0.0
@@ -276,7 +273,7 @@ def test_each_backend_reports_its_name():
 
 @pytest.mark.parametrize("mode, backend", [("time", "daqp"), ("path", "daqp")])
 def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
-    scenario = _with_backend(rti_mpc.load_scenario("polyline"), backend)
+    scenario = rti_mpc.load_scenario("polyline").with_solver(backend=backend)
     scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(scenario.replanner,
                                                                             reference=mode))
     # checked on DAQP, which keeps no state between solves and so repeats itself
@@ -299,19 +296,9 @@ def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
 def test_osqp_in_unit_free_variables_solves_the_same_qp(kind):
     """With ``unit_scaling`` OSQP solves for scaled variables; unscaled, its solution is the
     dense reference's (the scaling is undone exactly, duals included)."""
-    settings, layer, obstacles = _layer(kind, "osqp")
-    accurate = dataclasses.replace(settings.solver, unit_scaling=True)
-    settings = dataclasses.replace(settings, solver=accurate)
-    layer = (Tracker(settings) if kind == "tracker"
-             else Replanner(settings, LINE, [CircleObstacle((0.4, 0.35), 0.1),
-                                              SegmentObstacle((0.0, -0.4), (0.6, -0.5)),
-                                              PointObstacle((0.8, 0.1))], HULL))
+    settings, layer, obstacles = _layer(kind, "osqp", unit_scaling=True)
     for seed in range(3):
-        ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, seed)
-        if kind == "tracker":
-            dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
-        else:
-            dense = dense_qp.replanner_qp(settings, ref, obstacles, x_lin, w_lin, x0, nu_prev)
-        expected = _dense_solution(dense)
-        got = _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev)
+        point = _random_point(settings, layer, seed)
+        _, expected = _dense_reference(kind, settings, obstacles, *point)
+        got = _backend_solution(layer, *point)
         assert np.max(np.abs(got - expected)) <= 1e-6 * max(1.0, np.abs(expected).max())

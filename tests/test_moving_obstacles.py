@@ -104,11 +104,8 @@ def test_builtin_scenes_are_bit_identical_to_before_moving_obstacles():
     recorded = sorted({key.rsplit("_", 1)[0] for key in before.files})
     assert {"circle", "polyline"} <= set(recorded)
     for name in recorded:  # the built-ins that existed then (static obstacles only)
-        scenario = rti_mpc.load_scenario(name)
-        # recorded before OSQP measured positions in the layer's length scale
-        si = {layer: dataclasses.replace(getattr(scenario, layer), solver=dataclasses.replace(
-            getattr(scenario, layer).solver, unit_scaling=False)) for layer in ("replanner", "tracker")}
-        result = simulate(dataclasses.replace(scenario, **si))
+        # recorded with OSQP in SI units
+        result = simulate(rti_mpc.load_scenario(name).with_solver(unit_scaling=False))
         for field in ("states", "inputs", "clearance"):
             np.testing.assert_array_equal(getattr(result, field), before[f"{name}_{field}"],
                                           err_msg=f"{name} {field}")

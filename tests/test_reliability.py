@@ -54,15 +54,8 @@ def assert_bounded(nu: np.ndarray, limits: Limits) -> None:
 
 
 def with_solver(scenario: rti_mpc.Scenario, layer: str, **changes) -> rti_mpc.Scenario:
-    """``scenario`` with ``changes`` applied to the solver settings of ``layer``."""
-    replanner, tracker = scenario.replanner, scenario.tracker
-    if layer in ("replanner", "both"):
-        replanner = dataclasses.replace(
-            replanner, solver=dataclasses.replace(replanner.solver, **changes))
-    if layer in ("tracker", "both"):
-        tracker = dataclasses.replace(
-            tracker, solver=dataclasses.replace(tracker.solver, **changes))
-    return dataclasses.replace(scenario, replanner=replanner, tracker=tracker)
+    """``scenario`` with ``changes`` applied to the solver settings of ``layer`` (or "both")."""
+    return scenario.with_solver(("replanner", "tracker") if layer == "both" else (layer,), **changes)
 
 
 def closed_loop(scenario: rti_mpc.Scenario, steps: int, *, controller: Controller | None = None,

@@ -65,13 +65,6 @@ def converged(scenario: rti_mpc.Scenario) -> rti_mpc.Scenario:
     )
 
 
-def on_backend(scenario: rti_mpc.Scenario, backend: str) -> rti_mpc.Scenario:
-    """The scenario with both layers on ``backend``."""
-    def layer(settings):
-        return replace(settings, solver=replace(settings.solver, backend=backend))
-    return replace(scenario, replanner=layer(scenario.replanner), tracker=layer(scenario.tracker))
-
-
 def _rti_failures(controller: rti_mpc.Controller) -> int:
     return (controller.replanner.info.fallback_count + controller.tracker.info.fallback_count)
 
@@ -169,9 +162,9 @@ def run_scenario(name: str, steps: int | None, selected: set[str] | None) -> dic
         (RTI, RTI, lambda: rti_mpc.Controller.from_scenario(scenario)),
         (RTI_CONVERGED, RTI_CONVERGED,
          lambda: rti_mpc.Controller.from_scenario(converged(scenario))),
-        (RTI_DAQP, RTI_DAQP, lambda: rti_mpc.Controller.from_scenario(on_backend(scenario, "daqp"))),
+        (RTI_DAQP, RTI_DAQP, lambda: rti_mpc.Controller.from_scenario(scenario.with_solver(backend="daqp"))),
         (RTI_QPSOLVERS, RTI_QPSOLVERS,
-         lambda: rti_mpc.Controller.from_scenario(on_backend(scenario, "qpsolvers:clarabel"))),
+         lambda: rti_mpc.Controller.from_scenario(scenario.with_solver(backend="qpsolvers:clarabel"))),
     ]
     for spec, reason in peers.available_peers():
         if selected is not None and spec.key not in selected:

@@ -83,13 +83,7 @@ def scene_files(folder: Path = HERE) -> dict[str, Path]:
 
 def with_solver(scenario: rti_mpc.Scenario, **changes: Any) -> rti_mpc.Scenario:
     """``scenario`` with the same solver changes in both layers."""
-    return dataclasses.replace(
-        scenario,
-        replanner=dataclasses.replace(
-            scenario.replanner, solver=dataclasses.replace(scenario.replanner.solver, **changes)),
-        tracker=dataclasses.replace(
-            scenario.tracker, solver=dataclasses.replace(scenario.tracker.solver, **changes)),
-    )
+    return scenario.with_solver(**changes)
 
 
 def converged(scenario: rti_mpc.Scenario) -> rti_mpc.Scenario:
