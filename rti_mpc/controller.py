@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from . import _kernels as K
 from .errors import RtiMpcWarning
 from .geometry import Obstacle, Reference, TrackedObstacle
 from .model import read_state, read_time
@@ -133,6 +134,7 @@ class Controller:
         plan_model, track_model = self.replanner.model, self.tracker.model
         self._same_models = (plan_model.state_names == track_model.state_names
                              and plan_model.input_names == track_model.input_names)
+        self._plan_state_cols = np.arange(plan_model.nx)
         if not self._same_models:
             # e.g. a kinematic re-planner ([x, y, psi], inputs [u, v, r]) over a dynamic
             # tracker ([x, y, psi, u, v, r], forces): the planner's states are tracker
@@ -348,12 +350,11 @@ class Controller:
         self._prepared = False
         if self._same_models:
             plan = self.replanner._feedback_checked(self._x)
-            np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
         else:
             np.take(self._x, self._plan_state_cols, out=self._plan_x)
             plan = self.replanner._feedback_checked(self._plan_x)
-            # the plan's states into their columns of the tracker's reference (the rest unweighted)
-            self.tracker.cost.reference[:, self._plan_state_cols] = plan[self._plan_rows]
+        # the plan's states into their columns of the tracker's reference (the rest unweighted)
+        K.place_rows(plan, self._plan_rows, self._plan_state_cols, self.tracker.cost.reference)
         self.tracker._prepare_checked(self._nu)
         nu = self.tracker._feedback_checked(self._x)
         self._nu[:] = nu
@@ -367,20 +368,12 @@ class Controller:
 
     def _watch_progress(self, info: ControllerInfo) -> None:
         """Flag a stall: the vehicle stays put while the reference moves away from it."""
-        row = info.steps % self._window
-        history = self._history
-        reference = self.replanner.cost.reference[0]
-        history[row, 0] = self._x[self._px]
-        history[row, 1] = self._x[self._py]
-        history[row, 2] = reference[self._px]
-        history[row, 3] = reference[self._py]
+        moved, reference_moved, lag = K.record_progress(
+            self._history, info.steps % self._window, info.steps > self._window, self._x,
+            self._px, self._py, self.replanner.cost.reference[0],
+        )
         if info.steps <= self._window:
             return
-        oldest = (row + 1) % self._window
-        moved = math.hypot(history[row, 0] - history[oldest, 0], history[row, 1] - history[oldest, 1])
-        reference_moved = math.hypot(history[row, 2] - history[oldest, 2],
-                                     history[row, 3] - history[oldest, 3])
-        lag = math.hypot(history[row, 2] - history[row, 0], history[row, 3] - history[row, 1])
         stalled = (reference_moved >= _STALL_MIN_REFERENCE and lag >= _STALL_MIN_LAG
                    and moved < _STALL_RATIO * reference_moved)
         if stalled and not info.stalled:

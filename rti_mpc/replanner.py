@@ -354,6 +354,7 @@ class Replanner:
         """Clearance [m] of the last measured state to the nearest active inflated obstacle
         (negative inside one; ``inf`` without obstacles)."""
         self._plan = np.zeros((settings.horizon + 1, model.nx))
+        self._heading_index = -1 if model.heading_index is None else model.heading_index
         self._plan_view = self._plan.view()
         self._plan_view.flags.writeable = False
         self._reference_view = self.cost.reference.view()
@@ -521,15 +522,12 @@ class Replanner:
             self._position[1] = x[py]
             self.cost.set_reference(self._position, self._t)
         core.feedback(x, self.cost)
-        self.cost.side_memory[:] = self.cost.side_chosen  # once per sample (see the kernel)
-        self.cost.seed_sides()
-        self._plan[:] = core.x_solution
-        if self.model.heading_index is not None:
-            self._plan[:, self.model.heading_index] += core.heading_offset
-        self._plan[0] = x
         cost = self.cost
-        # stage 0 of the prediction: where the obstacles are now
-        self.clearance = K.min_active_clearance(
-            x[px], x[py], cost._now_a, cost._now_b, cost.obstacles.radius, cost.obstacle_active
+        # the sides chosen this sample are remembered once per sample (see the kernel);
+        # the clearance is of stage 0 of the prediction: where the obstacles are now
+        self.clearance = K.publish_plan(
+            core.x_solution, self._heading_index, core.heading_offset, x, self._plan,
+            cost.side_memory, cost.side_chosen, cost.preferred_side, px, py, cost._now_a,
+            cost._now_b, cost.obstacles.radius, cost.obstacle_active,
         )
         return self._plan_view

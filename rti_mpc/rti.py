@@ -396,19 +396,10 @@ class RtiCore:
         self._prepared = False
         info = self.info
         qp = self.qp
-        qp.x0[:] = x0
-        h = self._heading
-        if h >= 0:
-            if self._cold:
-                self.heading_offset = _TWO_PI * round(float(qp.x0[h]) / _TWO_PI)
-            qp.x0[h] -= self.heading_offset
-            if not self._cold:
-                # the measurement on the prediction's branch (a 2 pi shift changes nothing else)
-                turns = round(float(qp.x0[h] - qp.x[0, h]) / _TWO_PI)
-                if turns != 0:
-                    qp.x0[h] -= turns * _TWO_PI
-                    self.heading_offset += turns * _TWO_PI
-        if self._cold:
+        cold = self._cold
+        self.heading_offset = K.pin_measurement(x0, qp.x0, qp.x[0], self._heading,
+                                                self.heading_offset, cold)
+        if cold:
             qp.z[:] = 0.0
             qp.x[:] = qp.x0
             # start from the last applied input, not from rest: after a cold restart a
@@ -427,7 +418,7 @@ class RtiCore:
         info.fallback = False
         info.rescued = False
         warm = self.solver_settings.warm_start
-        for _ in range(iterations):
+        for it in range(iterations):
             if not linearised:
                 t_prep = time.perf_counter_ns()
                 self._linearise(cost)
@@ -443,17 +434,17 @@ class RtiCore:
             if status is not SolverStatus.SOLVED:
                 self._fall_back()
                 break
-            # the initial state is pinned by an equality row that an iterative solver
-            # meets only to its tolerance: make the prediction start exactly there
-            qp.x[0] = qp.x0
             info.consecutive_failures = 0
-            info.objective = K.gauss_newton_value(
-                qp.x, qp.w, qp.slack, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
+            # the damping adapts once per step, to the step's last solution
+            adapt = self._adaptive and it == iterations - 1
+            info.objective = K.accept_solution(
+                qp.x, qp.w, qp.slack, qp.x0, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
                 qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
-                qp.slack_quadratic, qp.slack_linear,
+                qp.slack_quadratic, qp.slack_linear, adapt, self._last_first_input,
+                self._last_change, self._chatter_threshold, self._damping, self._lm_base,
             )
         self._rescued_last = info.rescued
-        if self._adaptive:
+        if self._adaptive and info.fallback:
             K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
                             self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
         info.steps += 1

@@ -98,7 +98,6 @@ class Tracker:
         )
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)
-        self._first = np.zeros((1, model.nu))
         self._output = np.zeros(model.nu)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
@@ -221,8 +220,6 @@ class Tracker:
         core = self.core
         core.feedback(x, self.cost)
         # iterative solvers meet bounds only to their tolerance: clip into the rate band and the box
-        self._first[0] = core.w_solution[0]
-        K.clip_inputs(self._first, core.input_lower, core.input_upper, self._u_prev,
-                      core.rate_step)
-        self._output[:] = self._first[0]
+        K.first_input(core.w_solution, core.input_lower, core.input_upper, self._u_prev,
+                      core.rate_step, self._output)
         return self._output_view

@@ -31,15 +31,24 @@ from .geometry import (
     reference_point,
     wrap_angle,
 )
+from .phases import (
+    accept_solution,
+    first_input,
+    pin_measurement,
+    place_rows,
+    publish_plan,
+    record_progress,
+)
 from .sparse import fill_sparse, scale_bounds, scale_data
 
 __all__ = [
-    "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense",
-    "condensed_feedback",
+    "INF", "accept_solution", "adapt_damping", "all_finite", "clearance_halfspaces",
+    "clip_inputs", "condense", "condensed_feedback",
     "expand_condensed", "fill_sparse", "scale_bounds", "scale_data", "gauss_newton_value",
     "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
-    "obstacle_stage_positions", "path_reference_time", "potential_shape", "reference_fill",
+    "obstacle_stage_positions", "path_reference_time", "first_input", "pin_measurement",
+    "place_rows", "publish_plan", "record_progress", "potential_shape", "reference_fill",
     "reference_point", "rollout",
     "shift_and_linearise", "shift_duals", "stage_gauss_newton", "wrap_angle",
 ]

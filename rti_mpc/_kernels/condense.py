@@ -9,6 +9,8 @@ matrix-vector products), and :func:`expand_condensed` rebuilds the states.
 
 from __future__ import annotations
 
+import math
+
 from numba import njit
 
 from .dynamics import linear_rollout
@@ -76,22 +78,22 @@ def condense(
         Hk = stage_hessian[k - 1]
         gk = stage_gradient[k - 1]
         col = nu * min(k - 1, last)
-        # T = Hk Zw (nz, n_w): Zw = [G_k; selection of w_{k-1}]
+        # T = Hk Zw (nz, n_w): Zw = [G_k; selection of w_{k-1}], and HM = Hk Zx (nz, nx):
+        # Zx = [M_k; 0]; the tracker's Hk is diagonal, so its zeros are skipped (adding
+        # their products would add exact zeros: the sums are the same numbers)
+        T[:, :] = 0.0
+        HM[:, :] = 0.0
         for a in range(nz):
-            for m in range(n_w):
-                value = 0.0
-                for b in range(nx):
-                    value += Hk[a, b] * G[k, b, m]
-                T[a, m] = value
+            for b in range(nx):
+                h = Hk[a, b]
+                if h == 0.0:
+                    continue
+                for m in range(n_w):
+                    T[a, m] += h * G[k, b, m]
+                for p in range(nx):
+                    HM[a, p] += h * M[k, b, p]
             for j in range(nu):
                 T[a, col + j] += Hk[a, nx + j]
-        # HM = Hk Zx (nz, nx): Zx = [M_k; 0]
-        for a in range(nz):
-            for p in range(nx):
-                value = 0.0
-                for b in range(nx):
-                    value += Hk[a, b] * M[k, b, p]
-                HM[a, p] = value
         # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0]
         for a in range(nz):
             value = gk[a]
@@ -262,3 +264,31 @@ def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense):
             sense[i] = flag | 1
         else:
             sense[i] = flag
+
+
+@njit(cache=True)
+def condensed_measurement(f0, F, lower0, Bx, x0, first_position_row, f, lower, warm, w, slack, A,
+                          upper, first_soft, soft_flag, sense):
+    """:func:`condensed_feedback`, then the warm start's active set (or none), in one call.
+
+    Cold (``warm`` false), every constraint starts inactive and the soft rows from
+    ``first_soft`` on keep ``soft_flag``.
+    """
+    condensed_feedback(f0, F, lower0, Bx, x0, first_position_row, f, lower)
+    if warm:
+        guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, sense)
+    else:
+        for i in range(sense.shape[0]):
+            sense[i] = soft_flag if i >= first_soft else 0
+
+
+@njit(cache=True)
+def expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_out, slack_out,
+                  x_out):
+    """:func:`expand_condensed` if every entry of ``v`` is finite; returns whether it was."""
+    for value in v:
+        if not math.isfinite(value):
+            return False
+    expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_out, slack_out,
+                     x_out)
+    return True

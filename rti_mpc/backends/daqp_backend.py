@@ -13,7 +13,7 @@ import time
 import daqp
 import numpy as np
 
-from .._kernels import all_finite, condense, condensed_feedback, expand_condensed, guess_active_set
+from .._kernels.condense import condense, condensed_measurement, expand_finite
 from .._kernels.geometry import INF
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
@@ -122,27 +122,21 @@ class DaqpBackend:
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
         qp = self.qp
-        condensed_feedback(self.f0, self.F, self.lower0, self.Bx, qp.x0,
-                           self.first_position_row, self.f, self.lower)
-        if warm_start:
-            guess_active_set(qp.w, qp.slack, self.A, self.lower, self.upper0, self.first_soft,
-                             1e-9, self.sense)
-        else:
-            self.sense[:] = 0
-            self.sense[self.first_soft:] = _SOFT
+        condensed_measurement(self.f0, self.F, self.lower0, self.Bx, qp.x0,
+                              self.first_position_row, self.f, self.lower, warm_start, qp.w,
+                              qp.slack, self.A, self.upper0, self.first_soft, _SOFT, self.sense)
         t0 = time.perf_counter_ns()
         model = self._model
         model.update(f=self.f, bupper=self.upper0, blower=self.lower, sense=self.sense)
         x, fval, exitflag, info = model.solve()
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
-        self.iterations = int(info["iterations"])
-        status = _STATUS.get(int(exitflag), SolverStatus.UNSOLVED)
+        self.iterations = info["iterations"]
+        status = _STATUS.get(exitflag, SolverStatus.UNSOLVED)
         if status is not SolverStatus.SOLVED:
             return status
-        if not all_finite(x):
+        if not expand_finite(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower,
+                             self.first_position_row, qp.w, qp.slack, qp.x):
             return SolverStatus.NON_FINITE_SOLUTION
-        expand_condensed(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower,
-                         self.first_position_row, qp.w, qp.slack, qp.x)
         return status
 
     def shift_duals(self) -> None:

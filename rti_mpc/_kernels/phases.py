@@ -1,0 +1,131 @@
+"""Kernels that do a phase's bookkeeping in one call.
+
+Each call from Python into numba costs about 0.2 us plus 40-60 ns per array
+argument, and a NumPy slice assignment on these small arrays about 0.4 us: as
+much as the arithmetic they carry. The steps that run every sample after a solve
+(and before it, on the measurement) are therefore gathered here, each one call,
+doing exactly what the separate steps did, in the same order (the results are the
+same numbers).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .costs import adapt_damping, gauss_newton_value
+from .geometry import min_active_clearance
+
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True)
+def pin_measurement(measured, x0, x_predicted, heading, offset, cold):
+    """Copy the measurement into ``x0`` (nx,) with its heading on the prediction's branch.
+
+    The heading (index ``heading``, none if negative) loses ``offset`` [rad] (the
+    multiple of 2 pi the core keeps off its numbers); on a cold start ``offset`` is
+    first set from the measurement, otherwise the heading moves by whole turns to the
+    branch of ``x_predicted[heading]``. Returns the new offset.
+    """
+    for i in range(x0.shape[0]):
+        x0[i] = measured[i]
+    if heading < 0:
+        return offset
+    if cold:
+        offset = _TWO_PI * round(x0[heading] / _TWO_PI)
+    x0[heading] -= offset
+    if not cold:
+        turns = round((x0[heading] - x_predicted[heading]) / _TWO_PI)
+        if turns != 0:
+            x0[heading] -= turns * _TWO_PI
+            offset += turns * _TWO_PI
+    return offset
+
+
+@njit(cache=True)
+def accept_solution(
+    x, w, slack, x0, x_lin, w_lin, stage_hessian, stage_gradient, stage_cost, r_delta, u_prev,
+    lm_weight, slack_quadratic, slack_linear, adapt, last_input, last_change, threshold,
+    damping, lm_base,
+):
+    """Start the predicted states exactly at ``x0``; return the QP's objective there.
+
+    An iterative solver meets the initial-state rows only to its tolerance, hence the
+    copy. With ``adapt`` the Levenberg-Marquardt weights are then adapted to the new
+    first input (:func:`~rti_mpc._kernels.costs.adapt_damping`).
+    """
+    for i in range(x0.shape[0]):
+        x[0, i] = x0[i]
+    value = gauss_newton_value(x, w, slack, x_lin, w_lin, stage_hessian, stage_gradient,
+                               stage_cost, r_delta, u_prev, lm_weight, slack_quadratic,
+                               slack_linear)
+    if adapt:
+        adapt_damping(w[0], last_input, last_change, threshold, damping, lm_base, lm_weight)
+    return value
+
+
+@njit(cache=True)
+def publish_plan(
+    x_solution, heading, offset, measured, plan, side_memory, side_chosen, preferred_side,
+    position_x, position_y, obs_a, obs_b, obs_radius, obs_active,
+):
+    """The re-planner's output: ``plan`` (N+1, nx) and the clearance [m] of the measurement.
+
+    ``plan`` is the prediction with its headings on the caller's branch (plus
+    ``offset``) and row 0 the measurement itself. The sides chosen this sample become
+    the remembered ones, obstacles with none taking ``preferred_side`` (0: none).
+    """
+    for o in range(side_memory.shape[0]):
+        side = side_chosen[o]
+        side_memory[o] = preferred_side if side == 0.0 else side
+    for k in range(plan.shape[0]):
+        for i in range(plan.shape[1]):
+            plan[k, i] = x_solution[k, i]
+        if heading >= 0:
+            plan[k, heading] += offset
+    for i in range(plan.shape[1]):
+        plan[0, i] = measured[i]
+    return min_active_clearance(measured[position_x], measured[position_y], obs_a, obs_b,
+                                obs_radius, obs_active)
+
+
+@njit(cache=True)
+def first_input(w, lower, upper, u_prev, rate_step, out):
+    """The first free input (w[0]) clipped into the rate band from ``u_prev`` and the box, into ``out``."""
+    for i in range(out.shape[0]):
+        value = min(max(w[0, i], u_prev[i] - rate_step[i]), u_prev[i] + rate_step[i])
+        out[i] = min(max(value, lower[i]), upper[i])
+
+
+@njit(cache=True)
+def place_rows(source, rows, cols, out):
+    """``out[k, cols[i]] = source[rows[k], i]``: rows of ``source`` into columns of ``out``.
+
+    NumPy's fancy indexing does this with a temporary and ten times the overhead.
+    """
+    for k in range(out.shape[0]):
+        for i in range(cols.shape[0]):
+            out[k, cols[i]] = source[rows[k], i]
+
+
+@njit(cache=True)
+def record_progress(history, row, full, x, position_x, position_y, reference):
+    """Write the vehicle's and the reference's positions into ``history[row]`` (a ring).
+
+    Returns how far the vehicle and the reference moved [m] since the oldest row and
+    how far the reference is ahead now; all three are 0 until the ring is ``full``.
+    """
+    history[row, 0] = x[position_x]
+    history[row, 1] = x[position_y]
+    history[row, 2] = reference[position_x]
+    history[row, 3] = reference[position_y]
+    if not full:
+        return 0.0, 0.0, 0.0
+    oldest = (row + 1) % history.shape[0]
+    moved = math.hypot(history[row, 0] - history[oldest, 0], history[row, 1] - history[oldest, 1])
+    reference_moved = math.hypot(history[row, 2] - history[oldest, 2],
+                                 history[row, 3] - history[oldest, 3])
+    lag = math.hypot(history[row, 2] - history[row, 0], history[row, 3] - history[row, 1])
+    return moved, reference_moved, lag
