@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
         # the backstepping baseline commands velocities: it cannot drive forces or a rudder
         if args.controller == "backstepping":
             return _fail(f"--controller backstepping: {scenario.source} has a dynamic vehicle "
-                         f"({scenario.vehicle_preset}), which only the MPC drives")
+                         f"({scenario.vehicle_model.name}), which only the MPC drives")
         controllers = ("mpc",)
     show = sys.stderr.isatty() if args.progress is None else args.progress
     results: list[SimResult] = []

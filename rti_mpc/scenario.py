@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
+import numpy as np
+
 from rti_mpc.errors import ScenarioError
 from rti_mpc.geometry import (
     CircleObstacle,
@@ -32,8 +34,9 @@ from rti_mpc.geometry import (
     WaypointReference,
     pack_obstacles,
 )
-from rti_mpc.models import PRESETS, Model, kinematic_model
+from rti_mpc.models import PRESETS, FossenParameters, Model, fossen3dof_model, kinematic_model
 from rti_mpc.models import preset as _preset_model
+from rti_mpc.models.fossen import fossen_parameters, mass_matrix_problem, pack_parameters
 from rti_mpc.settings import (
     BacksteppingSettings,
     Limits,
@@ -92,11 +95,16 @@ class Scenario:
         ``"paper"`` if the file asked for the paper's literal values for the keys it
         leaves out, else None (the library's defaults).
     vehicle_model : Model or None
-        ``[vehicle] model = "fossen3dof"``: the preset's 3-DOF maneuvering model (states
+        ``[vehicle] model = "fossen3dof"``: the vehicle's 3-DOF maneuvering model (states
         [x, y, psi, u, v, r], its own force inputs and bounds), which the tracker predicts
         with and the simulation's plant simulates; None for the kinematic model.
     vehicle_preset : str or None
-        The preset's name (``rti_mpc.models.PRESETS``), None for the kinematic model.
+        The preset's name (``rti_mpc.models.PRESETS``), None for the kinematic model and
+        for a vehicle given by its parameters alone.
+    vehicle_parameters : FossenParameters or None
+        With ``[vehicle.parameters]``: the vehicle's parameters, the preset's with the
+        file's overrides or the file's full set (``vehicle_model`` is then built from
+        them); None otherwise.
     min_surge : float or None
         ``[limits] u_min`` [m/s]: the least surge speed the re-planner may plan (a
         dynamic vehicle's minimum steering speed); None: ``-limits.u``.
@@ -124,6 +132,7 @@ class Scenario:
     profile: str | None = None
     vehicle_model: Model | None = None
     vehicle_preset: str | None = None
+    vehicle_parameters: FossenParameters | None = None
     min_surge: float | None = None
     appears_at: tuple[float, ...] = ()
     sensor_range: float | None = None
@@ -401,6 +410,121 @@ def _vehicle_model(name: str) -> Model:
     return _VEHICLE_MODELS[name]
 
 
+def _parameters_model(params: FossenParameters) -> Model:
+    """The Model of a file's ``[vehicle.parameters]``, one per parameter set and process.
+
+    Keyed by the content (the packed equations, the names, units and bounds): numba
+    cannot cache these closures, so each new set costs about 3 s of JIT; two files with
+    the same numbers share one model, and so load as equal scenarios.
+    """
+    key = ("fossen3dof", params.name, pack_parameters(params).tobytes(), params.input_names,
+           params.input_units, params.input_lower, params.input_upper)
+    if key not in _VEHICLE_MODELS:
+        _VEHICLE_MODELS[key] = fossen3dof_model(params)
+    return _VEHICLE_MODELS[key]
+
+
+# [vehicle.parameters]: FossenParameters' own fields, read from the dataclass (no drift)
+_PARAMETERS = tuple(f.name for f in dataclasses.fields(FossenParameters) if f.init)
+_SQUARE = ("mass_rigid", "mass_added", "damping_linear", "damping_quadratic", "lift")
+_PER_INPUT = ("actuation", "actuation_uu")  # 3 x nf
+_INPUT_STRINGS = ("input_names", "input_units")
+_INPUT_BOUNDS = ("input_lower", "input_upper")
+# keys a file without a preset may leave out, and what they are then
+_PARAMETER_DEFAULTS = ("name", "added_mass_yaw_coriolis")
+
+
+def _matrix(table: _Table, name: str, rows: int, cols: int | None) -> tuple:
+    """``table[name]`` as ``rows`` arrays of ``cols`` finite numbers (``cols`` None: any >= 1)."""
+    value = table.data[name]
+    shape = f"{rows}x{cols}" if cols is not None else f"{rows} x nf"
+    if not _is_array(value) or len(value) != rows or not all(_is_array(row) for row in value):
+        raise table.error(name, f"expected a {shape} matrix ({rows} arrays of numbers, one per "
+                                f"row), got {_show(value)}")
+    width = len(value[0]) if cols is None else cols
+    if width < 1:
+        raise table.error(name, f"expected a {shape} matrix with nf >= 1 columns, got empty rows")
+    out = []
+    for i, row in enumerate(value):
+        if len(row) != width:
+            raise table.error(name, f"expected a {rows}x{width} matrix, row {i} has {len(row)} "
+                                    f"numbers")
+        for j, item in enumerate(row):
+            problem = number_problem(item, None, False, _show)
+            if problem:
+                raise table.error(name, f"row {i}, element {j}: {problem}")
+        out.append(tuple(float(v) for v in row))
+    return tuple(out)
+
+
+def _vehicle_parameters(vehicle: _Table, preset_name: str | None,
+                        default_name: str) -> FossenParameters:
+    """The FossenParameters of ``[vehicle.parameters]``: a full set, or a preset's with overrides.
+
+    Every key is checked on its own and named in the error: its shape (3x3, 3 x nf, nf
+    items with nf the number of inputs, from ``actuation`` or the preset), finite
+    numbers, a positive definite ``M_RB + M_A`` and ``input_lower <= input_upper``.
+    """
+    table = vehicle.table("parameters", _PARAMETERS)
+    assert table is not None  # the caller checked the key is there
+    data = table.data
+    if preset_name is None:
+        for name in _PARAMETERS:
+            if name not in _PARAMETER_DEFAULTS:
+                table.get(name, expected="a value: without a preset every parameter is "
+                                         "required, " + ", ".join(
+                                             k for k in _PARAMETERS if k not in _PARAMETER_DEFAULTS))
+        base: dict[str, Any] = {"name": default_name}
+    else:
+        preset_parameters = fossen_parameters(preset_name)[0]
+        base = {name: getattr(preset_parameters, name) for name in _PARAMETERS}
+    values = dict(base)
+    if "name" in data:
+        values["name"] = table.string("name")
+        if not values["name"]:
+            raise table.error("name", "expected a non-empty string")
+    if "added_mass_yaw_coriolis" in data:
+        values["added_mass_yaw_coriolis"] = table.boolean("added_mass_yaw_coriolis", True)
+    for name in _SQUARE:
+        if name in data:
+            values[name] = _matrix(table, name, 3, 3)
+    nf = np.asarray(values["actuation"]).shape[1] if "actuation" not in data else \
+        len(_matrix(table, "actuation", 3, None)[0])
+    for name in _PER_INPUT:
+        if name in data:
+            values[name] = _matrix(table, name, 3, nf)
+        elif np.asarray(values[name]).shape != (3, nf):  # a preset's, for another input count
+            raise table.error(name, f"missing: actuation has {nf} columns, the preset's {name} "
+                                    f"{np.asarray(values[name]).shape[1]}; give {name} too")
+    for name in _INPUT_STRINGS:
+        if name in data:
+            value = data[name]
+            if not _is_array(value) or len(value) != nf or not all(
+                    isinstance(v, str) and v for v in value):
+                raise table.error(name, f"expected {nf} non-empty strings (one per input), "
+                                        f"got {_show(value)}")
+            values[name] = tuple(value)
+        elif len(values[name]) != nf:
+            raise table.error(name, f"missing: the vehicle has {nf} inputs, the preset's {name} "
+                                    f"{len(values[name])}; give {name} too")
+    for name in _INPUT_BOUNDS:
+        if name in data:
+            values[name] = table.vector(name, nf)
+        elif len(values[name]) != nf:
+            raise table.error(name, f"missing: the vehicle has {nf} inputs, the preset's {name} "
+                                    f"{len(values[name])}; give {name} too")
+    for i, (lo, hi) in enumerate(zip(values["input_lower"], values["input_upper"])):
+        if lo > hi:
+            key = "input_lower" if "input_lower" in data else "input_upper"
+            raise table.error(key, f"element {i}: expected input_lower <= input_upper, got "
+                                   f"{lo!r} > {hi!r}")
+    problem = mass_matrix_problem(np.asarray(values["mass_rigid"]) + np.asarray(values["mass_added"]))
+    if problem:
+        key = "mass_added" if "mass_added" in data and "mass_rigid" not in data else "mass_rigid"
+        raise table.error(key, problem)
+    return _construct(table, FossenParameters, **values)
+
+
 _TOP = ("format", "profile", "name", "dt", "steps", "reference", "vehicle", "limits", "obstacles",
         "replanner", "tracker", "solver", "backstepping", "sensor")
 _REFERENCE = {
@@ -419,7 +543,6 @@ _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin")
 _TRACKER = _LAYER + ("Q_terminal",)
-_NOT_YET = ("not supported yet: this release runs the kinematic model or a fossen3dof preset")
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
@@ -596,9 +719,10 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
         values of :func:`file_defaults` (the Python settings' defaults, or the
         paper's with ``profile = "paper"``); an optional ``[backstepping]`` table,
         when present, must give both gains. ``[vehicle] model = "fossen3dof"`` needs
-        a ``preset``; ``[tracker] R`` / ``R_delta`` then have one entry per preset
-        input. Version-2 keys this release cannot run yet (``[vehicle.parameters]``)
-        are refused as "not supported yet".
+        a ``preset``, ``[vehicle.parameters]`` (the keys of
+        :class:`~rti_mpc.models.FossenParameters`, all of them without a preset) or both
+        (the table then overrides the preset's values); ``[tracker] R`` / ``R_delta`` have
+        one entry per vehicle input.
     """
     top = _Table(source, "", data, _TOP)
     profile = _format_and_profile(top)
@@ -610,24 +734,28 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
 
     vehicle = top.table("vehicle", _VEHICLE)
     model_name = vehicle.string("model", _MODELS, default="kinematic")
-    if "parameters" in vehicle.data:
-        raise vehicle.error("parameters", f"{_NOT_YET} (use a preset: "
-                                          f"{', '.join(map(repr, PRESETS))})")
     vehicle_model: Model | None = None
     vehicle_preset: str | None = None
+    vehicle_parameters: FossenParameters | None = None
     if model_name == "kinematic":
-        if "preset" in vehicle.data:
-            raise vehicle.error("preset", 'the kinematic model has no preset (expected '
-                                          'model = "fossen3dof" with a preset)')
+        for key in ("preset", "parameters"):
+            if key in vehicle.data:
+                raise vehicle.error(key, f'the kinematic model has no {key} (expected '
+                                         f'model = "fossen3dof" with a preset or parameters)')
         initial_state = vehicle.vector("initial_state", 3)
     else:
-        vehicle_preset = vehicle.string("preset", PRESETS)
+        if "preset" in vehicle.data or "parameters" not in vehicle.data:
+            vehicle_preset = vehicle.string("preset", PRESETS)
         raw_state = vehicle.get("initial_state", expected="an array of 3 or 6 numbers")
         n_state = 3 if _is_array(raw_state) and len(raw_state) == 3 else 6
         initial_state = _vector(source, vehicle.key("initial_state"), raw_state, n_state)
         if n_state == 3:  # a pose alone: the vehicle starts at rest
             initial_state = initial_state + (0.0, 0.0, 0.0)
-        vehicle_model = _vehicle_model(vehicle_preset)
+        if "parameters" in vehicle.data:
+            vehicle_parameters = _vehicle_parameters(vehicle, vehicle_preset, name)
+            vehicle_model = _parameters_model(vehicle_parameters)
+        else:
+            vehicle_model = _vehicle_model(vehicle_preset)
     vehicle_radius = vehicle.number("radius", default=defaults["vehicle.radius"], low=0)
 
     lim = top.table("limits", ("u", "v", "r", "du", "dv", "dr", "u_min"))
@@ -702,7 +830,8 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
                     obstacles=obstacles, replanner=replanner, tracker=tracker,
                     backstepping=backstepping, source=source, profile=profile,
                     vehicle_model=vehicle_model, vehicle_preset=vehicle_preset,
-                    min_surge=min_surge, appears_at=appears_at, sensor_range=sensor_range)
+                    vehicle_parameters=vehicle_parameters, min_surge=min_surge,
+                    appears_at=appears_at, sensor_range=sensor_range)
 
 
 # --------------------------------------------------------------------------- listing
@@ -770,10 +899,18 @@ def scenario_listing(scenario: Scenario) -> str:
     else:
         reference = {"type": "waypoints", "points": ref.points, "times": ref.times}
     lines += ["", "[reference]", *_lines({**reference, "goal": ref.goal}, {"goal": "no goal"})]
-    model_lines = ['model = "kinematic"'] if scenario.vehicle_preset is None else \
-        ['model = "fossen3dof"', f"preset = {_toml(scenario.vehicle_preset)}"]
+    model_lines = ['model = "kinematic"'] if scenario.vehicle_model is None else \
+        ['model = "fossen3dof"']
+    if scenario.vehicle_preset is not None:
+        model_lines.append(f"preset = {_toml(scenario.vehicle_preset)}")
     lines += ["", "[vehicle]", *model_lines,
               *_lines({"initial_state": scenario.initial_state, "radius": scenario.vehicle_radius})]
+    if scenario.vehicle_parameters is not None:
+        # the effective set in full (the preset's values with the file's overrides)
+        params = scenario.vehicle_parameters
+        lines += ["", "[vehicle.parameters]", *_lines({
+            k: (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k in _PARAMETERS for v in (getattr(params, k),)})]
     lim = scenario.limits
     lines += ["", "[limits]", *_lines({k: getattr(lim, k) for k in ("u", "v", "r", "du", "dv", "dr")},
                                       {k: "no rate bound" for k in ("du", "dv", "dr")})]

@@ -306,7 +306,7 @@ def simulate(
         raise ValueError(f"controller: expected 'mpc' or 'backstepping', got {controller!r}")
     if controller == "backstepping" and scenario.dynamic:
         raise ValueError("controller: 'backstepping' commands velocities and cannot drive the "
-                         f"dynamic vehicle {scenario.vehicle_preset!r}: expected 'mpc'")
+                         f"dynamic vehicle {scenario.vehicle_model.name!r}: expected 'mpc'")
     n = scenario.steps if steps is None else int(steps)
     if n < 1:
         raise ValueError(f"steps: expected an integer >= 1, got {steps!r}")

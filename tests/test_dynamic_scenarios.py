@@ -215,7 +215,7 @@ def test_the_same_file_loads_as_equal_scenarios():
     ({"vehicle.initial_state": [0.0, 0.0, 0.0, 1.0]}, "vehicle.initial_state", "6 numbers"),
     ({"vehicle.initial_state": [0.0, 0.0, 0.0, 1.0, 0.0, math.nan]}, "vehicle.initial_state",
      "element 5"),
-    ({"vehicle.parameters": {"m": 1.0}}, "vehicle.parameters", "not supported yet"),
+    ({"vehicle.parameters": {"m": 1.0}}, "vehicle.parameters.m", "unknown key"),
     ({"tracker.R": [1e-4, 1e-4, 1e-4]}, "tracker.R", "2 numbers"),
     ({"tracker.R_delta": [1e-3]}, "tracker.R_delta", "2 numbers"),
     ({"limits.u_min": 2.0}, "limits.u_min", "below limits.u"),

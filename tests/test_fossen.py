@@ -14,7 +14,11 @@ References used here, none of them the module's code:
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,9 +27,12 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
+import rti_mpc
+from rti_mpc.errors import ScenarioError
 from rti_mpc.models import PRESETS, FossenParameters, check_jacobians, fossen3dof_model, preset
 from rti_mpc.models.fossen import fossen_parameters
 from rti_mpc.plant import DynamicPlant
+from rti_mpc.scenario import scenario_from_dict, scenario_listing
 
 KNOT = 1852.0 / 3600.0
 # Per preset, the states drawn: speed scale [m/s], largest sway as a fraction of it, largest
@@ -433,7 +440,9 @@ def test_models_reject_bad_arguments():
         "actuation", "actuation_uu", "input_names", "input_units", "input_lower", "input_upper")}
     for key, value in [("mass_rigid", np.eye(2)), ("lift", [[math.nan] * 3] * 3),
                        ("actuation_uu", np.zeros((3, 3))), ("input_names", ("a",)),
-                       ("input_upper", (-100.0, -100.0)), ("mass_added", -fields["mass_rigid"])]:
+                       ("input_upper", (-100.0, -100.0)), ("mass_added", -fields["mass_rigid"]),
+                       # invertible but not positive definite: a sign error in X_udot
+                       ("mass_added", np.diag([-100.0, 0.0, 0.0]))]:
         with pytest.raises(ValueError, match=f"FossenParameters.{key}|FossenParameters.input_lower"
                                              f"|FossenParameters.mass_rigid"):
             FossenParameters(**{**fields, key: value})
@@ -455,3 +464,129 @@ def test_presets_document_their_inputs():
         assert model.input_lower == pytest.approx(lower) and model.input_upper == pytest.approx(upper)
         assert model.state_names == ("x", "y", "psi", "u", "v", "r")
         assert model.nx == 6
+
+
+# --------------------------------------------------------------------------- [vehicle.parameters]
+OTTER_FILE = tomllib.loads(
+    (Path(__file__).resolve().parent / "fixtures" / "otter-circle.toml").read_text())
+FIELDS = tuple(f.name for f in dataclasses.fields(FossenParameters) if f.init)
+# the override: the Otter with twice its linear surge and yaw damping (a fouled hull)
+_OTTER = fossen_parameters("otter")[0]
+HEAVY = dataclasses.replace(_OTTER, damping_linear=np.diag([2.0, 1.0, 2.0]) @ _OTTER.damping_linear)
+
+
+def vehicle_file(parameters: dict, with_preset: bool = True) -> dict:
+    data = copy.deepcopy(OTTER_FILE)
+    if not with_preset:
+        del data["vehicle"]["preset"]
+    data["vehicle"]["parameters"] = parameters
+    return data
+
+
+def as_toml_values(params: FossenParameters) -> dict:
+    """Every field of ``params`` as a file writes it (matrices as arrays of rows)."""
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+            for k in FIELDS for v in (getattr(params, k),)}
+
+
+@pytest.fixture(scope="module")
+def heavy_scenario():
+    """otter-circle with one parameter overridden in its file: one closure model (~3 s JIT)."""
+    return scenario_from_dict(vehicle_file({"damping_linear": HEAVY.damping_linear.tolist()}),
+                              "heavy.toml")
+
+
+def test_a_preset_override_is_the_model_of_the_modified_parameters(heavy_scenario):
+    """The file's model steps as fossen3dof_model(modified) does, to the bit, and as RK4 of the
+    independent ODE; the override changes the preset's dynamics."""
+    model = heavy_scenario.vehicle_model
+    params = fossen_parameters(model)[0]
+    assert heavy_scenario.vehicle_parameters is params and heavy_scenario.vehicle_preset == "otter"
+    for name in FIELDS:
+        assert np.array_equal(getattr(params, name), getattr(HEAVY, name)), name
+    reference = fossen3dof_model(HEAVY)  # the second closure model of this section
+    otter = preset("otter")
+    rng = np.random.default_rng(11)
+    A, B = np.zeros((6, 6)), np.zeros((6, 2))
+    A_ref, B_ref = np.zeros((6, 6)), np.zeros((6, 2))
+    for _ in range(20):
+        x = np.r_[rng.uniform(-20, 20, 2), rng.uniform(-math.pi, math.pi),
+                  rng.uniform(0.2, 3.0), rng.uniform(-0.3, 0.3), rng.uniform(-0.4, 0.4)]
+        u = rng.uniform(model.lower, model.upper)
+        dt = rng.uniform(0.05, 0.2)
+        step = model.step(x, u, dt)
+        np.testing.assert_array_equal(step, reference.step(x, u, dt))
+        model.jacobians(x, u, dt, A, B)
+        reference.jacobians(x, u, dt, A_ref, B_ref)
+        np.testing.assert_array_equal(A, A_ref)
+        np.testing.assert_array_equal(B, B_ref)
+        assert np.allclose(step, rk4(lambda y: ode(HEAVY, y, u), x, dt), rtol=1e-10, atol=1e-10)
+        # the surge damping doubled: at u >= 0.2 m/s the surge acceleration differs
+        assert abs(step[3] - otter.step(x, u, dt)[3]) > 1e-6
+
+
+def test_a_full_parameter_set_without_a_preset(heavy_scenario):
+    """The same numbers written in full load as the same vehicle; it runs, and lists back."""
+    full = scenario_from_dict(vehicle_file(as_toml_values(HEAVY), with_preset=False), "full.toml")
+    assert full.vehicle_preset is None and full.dynamic
+    # the same content: the same model (no second JIT), so the scenarios compare equal
+    assert full.vehicle_model is heavy_scenario.vehicle_model
+    text = scenario_listing(full)
+    assert "[vehicle.parameters]" in text and "preset =" not in text
+    again = scenario_from_dict(tomllib.loads(text), "listed.toml")
+    assert again.vehicle_model is full.vehicle_model and again.vehicle_preset is None
+    # name and added_mass_yaw_coriolis may be left out: the scenario's name, the Munk moment
+    values = as_toml_values(HEAVY)
+    del values["name"], values["added_mass_yaw_coriolis"]
+    values["added_mass_yaw_coriolis"] = False  # written, as the Otter's source drops it
+    named = scenario_from_dict(vehicle_file(values, with_preset=False), "named.toml")
+    assert named.vehicle_parameters.name == "otter-circle"
+    result = rti_mpc.simulate(full, steps=5)
+    assert result.states.shape == (6, 6) and np.isfinite(result.states).all()
+    assert np.all(result.forces <= np.array(HEAVY.input_upper) + 1e-9)
+
+
+_M = _OTTER.mass_rigid.tolist()
+
+
+@pytest.mark.parametrize("parameters, with_preset, key, words", [
+    ({"mass": _M}, True, "mass", "unknown key"),
+    ({"mass_rigid": _M[:2]}, True, "mass_rigid", "3x3 matrix"),
+    ({"mass_rigid": [_M[0], _M[1][:2], _M[2]]}, True, "mass_rigid", "row 1 has 2"),
+    ({"lift": [[0.0, 0.0, 0.0], [0.0, math.inf, 0.0], [0.0, 0.0, 0.0]]}, True, "lift",
+     "row 1, element 1: expected a finite number"),
+    ({"damping_quadratic": [[0.0, 0.0, 0.0], [0.0, "a", 0.0], [0.0, 0.0, 0.0]]}, True,
+     "damping_quadratic", "expected a number"),
+    ({"actuation": [[1.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.4, -0.4, 0.0]]}, True,
+     "actuation_uu", "give actuation_uu too"),
+    ({"input_names": ["T_port"]}, True, "input_names", "expected 2 non-empty strings"),
+    ({"input_lower": [-66.7, math.nan]}, True, "input_lower", "element 1"),
+    # M_RB + M_A with X_udot = +100 kg: invertible, but surge has a negative mass
+    ({"mass_added": [[-100.0, 0.0, 0.0], [0.0, 82.5, 0.0], [0.0, 0.0, 23.4]]}, True,
+     "mass_added", "not positive definite"),
+    ({"mass_rigid": [[80.0, 0.0, 0.0], [0.0, 80.0, 200.0], [0.0, 200.0, 30.0]]}, True,
+     "mass_rigid", "not positive definite"),
+    ({"input_lower": [-66.7, 150.0]}, True, "input_lower", "element 1: expected input_lower <= "
+                                                           "input_upper"),
+    ({"input_upper": [119.7, -70.0]}, True, "input_upper", "element 1: expected input_lower <= "
+                                                           "input_upper"),
+    ({"added_mass_yaw_coriolis": 0}, True, "added_mass_yaw_coriolis", "true or false"),
+    ({"mass_rigid": _M}, False, "mass_added", "without a preset every parameter is required"),
+], ids=["unknown", "short", "ragged", "inf", "string", "nf-changed", "names", "nan-bound",
+        "negative-added-mass", "indefinite", "lower-above-upper", "upper-below-lower",
+        "not-a-bool", "no-preset-incomplete"])
+def test_bad_parameters_name_the_file_and_key(parameters, with_preset, key, words):
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict(vehicle_file(parameters, with_preset), "bad.toml")
+    err = info.value
+    assert err.key == f"vehicle.parameters.{key}", str(err)
+    assert str(err).startswith("bad.toml: ") and words in str(err), str(err)
+
+
+def test_parameters_on_the_kinematic_model_are_refused():
+    data = vehicle_file({"mass_rigid": _M})
+    data["vehicle"]["model"] = "kinematic"
+    del data["vehicle"]["preset"]
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict(data, "kin.toml")
+    assert info.value.key == "vehicle.parameters" and "kinematic model has no" in str(info.value)

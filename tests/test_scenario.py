@@ -344,7 +344,8 @@ REFUSALS = [
     case("solver.time_limit", ("solver", {"time_limit": 0.0}), id="zero-time-limit"),
     case("solver.time_limit", ("solver", {"time_limit": INF}), id="inf-time-limit"),
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
-    # version 2 keys this release refuses as not supported yet
+    # version 2 vehicle keys in the wrong places (dynamic vehicles: tests/test_fossen.py,
+    # tests/test_dynamic_scenarios.py)
     case("vehicle.preset", ("vehicle.model", "fossen3dof"), id="fossen3dof-without-preset"),
     case("vehicle.model", ("vehicle.model", "submarine"), id="model-unknown"),
     case("vehicle.preset", ("vehicle.preset", "remus100"), id="preset-on-kinematic"),
@@ -566,14 +567,6 @@ def test_solver_sections_override_key_by_key(tmp_path):
     assert s.tracker.solver == SolverSettings(backend="qpsolvers:clarabel", max_iter=50, eps_abs=1e-5,
                                               warm_start=False, polishing=True,
                                               first_step_iterations=4)
-
-
-@pytest.mark.parametrize("changes, key", [
-    ([("vehicle.parameters", {"m": 1.0})], "vehicle.parameters"),
-], ids=lambda v: v if isinstance(v, str) else None)
-def test_version_2_keys_not_run_yet_say_so(tmp_path, changes, key):
-    err = assert_refused(write(tmp_path, mutate(VALID, changes)), key)
-    assert "not supported yet" in str(err)
 
 
 def test_kinematic_model_is_accepted(tmp_path):

@@ -46,7 +46,7 @@ from ..validation import flag, vector
 from .base import DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE, Model
 
 __all__ = ["FossenParameters", "fossen3dof_model", "fossen_parameters", "preset", "PRESETS",
-           "pack_parameters", "integrate"]
+           "pack_parameters", "integrate", "mass_matrix_problem"]
 
 # --------------------------------------------------------------------------- the parameter array
 # p[0] = nf (inputs), p[1] = 1.0 if actuator-lag states follow the 6 vehicle states, then
@@ -282,33 +282,68 @@ def _coriolis_tensor(M: np.ndarray, yaw_row: bool) -> np.ndarray:
     return Q
 
 
+def mass_matrix_problem(M: np.ndarray) -> str | None:
+    """Why the total mass matrix ``M`` (3, 3) is not positive definite, or None if it is.
+
+    Positive definite in the sense of its symmetric part (M itself need not be
+    symmetric: Fossen's ``Y_rdot`` and ``N_vdot`` may differ).
+    """
+    smallest = float(np.linalg.eigvalsh(0.5 * (M + M.T))[0])
+    if smallest > 0.0:
+        return None
+    return (f"M_RB + M_A is not positive definite (the smallest eigenvalue of its symmetric "
+            f"part is {smallest:.6g})")
+
+
 @dataclass(frozen=True, eq=False)
 class FossenParameters:
     """The physical parameters of a 3-DOF maneuvering model (SI units throughout).
 
+    Body axes: x forward, y to starboard, z down; the origin is the point the mass
+    matrix and the damping are written about (the CG or the CB, as the source uses).
+    Velocities ``nu = [u, v, r]`` [m/s, m/s, rad/s], generalized forces
+    ``tau = [X, Y, N]`` [N, N, N m]. These fields are also the keys of a scenario's
+    ``[vehicle.parameters]`` table (``docs/scenario-format.md``), matrices written as
+    arrays of rows.
+
     Parameters
     ----------
     name : str
-        Short name of the vehicle.
-    mass_rigid, mass_added : array_like, shape (3, 3)
-        ``M_RB`` (m, ``m x_g``, ``I_z`` about the origin) and ``M_A``
-        (``-[[X_udot, 0, 0], [0, Y_vdot, Y_rdot], [0, N_vdot, N_rdot]]``) [kg, kg m, kg m^2].
+        Short name of the vehicle (the Model's name).
+    mass_rigid : array_like, shape (3, 3)
+        ``M_RB = [[m, 0, 0], [0, m, m x_g], [0, m x_g, I_z]]`` with the mass m [kg], the
+        CG's distance ahead of the origin x_g [m] and the yaw inertia about the origin
+        I_z [kg m^2]: entries [kg], [kg m] (the off-diagonal ones) and [kg m^2] (yaw).
+    mass_added : array_like, shape (3, 3)
+        ``M_A = -[[X_udot, 0, 0], [0, Y_vdot, Y_rdot], [0, N_vdot, N_rdot]]``, the added
+        mass in the same units as ``mass_rigid``. ``M_RB + M_A`` must be positive
+        definite (its symmetric part: the kinetic energy of any motion is positive).
     damping_linear : array_like, shape (3, 3)
-        ``D``: the damping force is ``-D nu`` [N s/m, N s, N m s].
+        ``D``: the damping force is ``-D nu``; ``D[i, j]`` is force i per velocity j:
+        [N s/m] (force per speed), [N s] (force per yaw rate, moment per speed),
+        [N m s] (moment per yaw rate).
     damping_quadratic : array_like, shape (3, 3)
-        ``D_q``: the damping force ``i`` is ``-sum_j D_q[i, j] |nu_j| nu_j``.
+        ``D_q``: the damping force ``i`` is ``-sum_j D_q[i, j] |nu_j| nu_j``: [N s^2/m^2],
+        [N s^2] (force per yaw rate squared), [N s^2/m] (moment per speed squared),
+        [N m s^2] (moment per yaw rate squared).
     lift : array_like, shape (3, 3)
         ``L``: a force ``u L nu`` (body and fin lift of slender hulls: ``Y_uv``, ``Y_ur``,
-        ``N_uv``, ``N_ur`` without their added-mass parts, which C_A already holds).
+        ``N_uv``, ``N_ur`` without their added-mass parts, which C_A already holds), in
+        the units of ``damping_quadratic`` (force per speed times velocity).
     actuation : array_like, shape (3, nf)
-        ``B``: the inputs' generalized forces [X, Y, N] per unit input.
+        ``B``: the inputs' generalized forces [X, Y, N] per unit input (for an input in N:
+        1 for a force along the axis, the lever arm [m] for its yaw moment); its column
+        count sets the number of inputs nf >= 1.
     actuation_uu : array_like, shape (3, nf)
-        ``B_uu``: forces ``u^2 B_uu f`` (a rudder: ``Y_uudr``, ``N_uudr``).
+        ``B_uu``: forces ``u^2 B_uu f`` (a rudder: ``Y_uudr`` [N s^2/(m^2 rad)],
+        ``N_uudr`` [N s^2/rad]); zeros without a rudder.
     input_names, input_units : sequence of str, length nf
+        Name and unit of each input (``"thrust"``, ``"N"``; ``"rudder"``, ``"rad"``).
     input_lower, input_upper : sequence of float, length nf
-        Box on the inputs (the actuators' physical limits).
+        Box on the inputs (the actuators' physical limits), in their units,
+        ``input_lower <= input_upper`` element by element.
     added_mass_yaw_coriolis : bool
-        Keep the yaw row of C_A (the Munk moment). Fossen's Otter drops it.
+        Keep the yaw row of C_A (the Munk moment). Fossen's Otter drops it. Default true.
     """
 
     name: str
@@ -357,6 +392,11 @@ class FossenParameters:
         M = self.mass_rigid + self.mass_added
         if np.linalg.cond(M) > 1e12:
             raise ValueError("FossenParameters.mass_rigid: M_RB + M_A is singular")
+        # Fossen's M > 0: a mass matrix whose symmetric part has a non-positive eigenvalue
+        # gives some motion zero or negative kinetic energy (a sign error in M_A, usually)
+        smallest = mass_matrix_problem(M)
+        if smallest is not None:
+            raise ValueError(f"FossenParameters.mass_rigid: {smallest}")
         M.flags.writeable = False
         set_(self, "mass", M)
 
