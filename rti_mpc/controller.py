@@ -14,6 +14,7 @@ import numpy as np
 from .errors import RtiMpcWarning
 from .geometry import Obstacle, Reference, TrackedObstacle
 from .model import read_state, read_time
+from .multirate import PlanSampler, replan_every
 from .replanner import Replanner
 from .rti import StepInfo
 from .settings import ReplannerSettings, TrackerSettings
@@ -49,6 +50,10 @@ class ControllerInfo:
         Whether the vehicle has made almost no progress over the last
         ``STALL_WINDOW`` seconds while its reference moved on (see
         :class:`Controller`); one :class:`~rti_mpc.RtiMpcWarning` per stall says why.
+    replanned : bool
+        Whether the last sample re-planned: always with ``Controller.replan_every``
+        = 1, every k-th sample otherwise (``replanner`` then holds the last re-plan's
+        information).
     """
 
     replanner: StepInfo
@@ -58,6 +63,7 @@ class ControllerInfo:
     steps: int = 0
     clearance: float = math.inf
     stalled: bool = False
+    replanned: bool = False
 
     @property
     def inside_obstacle(self) -> bool:
@@ -89,7 +95,14 @@ class Controller:
     replanner : ReplannerSettings
         Re-planner settings.
     tracker : TrackerSettings
-        Tracker settings; its ``dt`` must equal the re-planner's.
+        Tracker settings; its ``dt`` is the controller's sample time. The re-planner's
+        ``dt`` is that or an integer multiple k of it: the re-planner then runs at every
+        k-th sample (:attr:`replan_every`), from the first on, and the tracker follows
+        the last plan in between, sampled at its own times (linear interpolation, the
+        heading on the shortest arc). A re-planner k times slower looks k times further
+        ahead with the same stages, at a k-th of the average cost; on a sample without a
+        re-plan, :meth:`prepare` also does the tracker's preparation, so
+        :meth:`feedback` is the tracker's feedback alone.
     vehicle_radius : float
         Hull radius [m] that inflates every obstacle.
     max_obstacles : int, optional
@@ -123,11 +136,16 @@ class Controller:
             raise ValueError(
                 f"replanner: expected ReplannerSettings, got {type(replanner).__name__}"
             )
-        if tracker.dt != replanner.dt:
+        every = replan_every(replanner.dt, tracker.dt)
+        if every is None:
             raise ValueError(
-                f"tracker.dt: expected the re-planner's dt ({replanner.dt}), got {tracker.dt}"
+                f"replanner.dt: expected the tracker's dt ({tracker.dt}) or an integer "
+                f"multiple of it, got {replanner.dt}"
             )
-        self.dt = replanner.dt
+        self.dt = tracker.dt
+        """The sample time [s] (the tracker's)."""
+        self.replan_every = every
+        """k: the re-planner runs at every k-th sample (its dt over the tracker's)."""
         self.replanner = Replanner(replanner, reference, obstacles, vehicle_radius, max_obstacles)
         self.tracker = Tracker(tracker)
         plan_model, track_model = self.replanner.model, self.tracker.model
@@ -165,6 +183,12 @@ class Controller:
         self._window = max(2, int(round(STALL_WINDOW / self.dt)) + 1)
         self._history = np.zeros((self._window, 4))
         self._px, self._py = plan_model.position_indices
+        self._phase = 0  # samples since the last re-plan (always 0 with replan_every = 1)
+        self._sampler: PlanSampler | None = None
+        if every > 1:
+            columns = np.arange(plan_model.nx) if self._same_models else self._plan_state_cols
+            self._sampler = PlanSampler(every, self.replanner, tracker.horizon, columns,
+                                        (self._px, self._py))
 
     @classmethod
     def from_scenario(cls, scenario: "Scenario") -> "Controller":
@@ -190,7 +214,9 @@ class Controller:
     def plan(self) -> np.ndarray:
         """The latest re-planned trajectory eta_plan, shape (Np+1, nx), read-only.
 
-        The next step overwrites it: copy it to keep it.
+        Its stages are the re-planner's dt apart, from the last re-plan's time (with
+        :attr:`replan_every` > 1, up to k - 1 samples ago). The next re-plan overwrites
+        it: copy it to keep it.
         """
         return self.replanner.plan
 
@@ -206,6 +232,7 @@ class Controller:
         self._nu[:] = 0.0
         self._last_t = -math.inf
         self._prepared = False
+        self._phase = 0
         self.info.stalled = False
         self.info.steps = 0
 
@@ -306,7 +333,9 @@ class Controller:
         """
         t_start = time.perf_counter_ns()
         t = read_time(t, self._last_t)
-        if self._same_models:
+        if self._phase > 0:
+            self._prepare_between_plans(t)
+        elif self._same_models:
             self.replanner._prepare_checked(t, self._nu)
         else:
             # the planner's last input is the velocity last measured
@@ -346,24 +375,60 @@ class Controller:
         """:meth:`feedback` on the measurement already checked into ``self._x``."""
         t_start = time.perf_counter_ns()
         self._prepared = False
-        if self._same_models:
-            plan = self.replanner._feedback_checked(self._x)
-            np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+        info = self.info
+        if self._sampler is not None:
+            self._feedback_multirate(info)
         else:
-            np.take(self._x, self._plan_state_cols, out=self._plan_x)
-            plan = self.replanner._feedback_checked(self._plan_x)
-            # the plan's states into their columns of the tracker's reference (the rest unweighted)
-            self.tracker.cost.reference[:, self._plan_state_cols] = plan[self._plan_rows]
-        self.tracker._prepare_checked(self._nu)
+            if self._same_models:
+                plan = self.replanner._feedback_checked(self._x)
+                np.take(plan, self._plan_rows, axis=0, out=self.tracker.cost.reference)
+            else:
+                np.take(self._x, self._plan_state_cols, out=self._plan_x)
+                plan = self.replanner._feedback_checked(self._plan_x)
+                # the plan's states into their columns of the tracker's reference (the rest unweighted)
+                self.tracker.cost.reference[:, self._plan_state_cols] = plan[self._plan_rows]
+            self.tracker._prepare_checked(self._nu)
+            info.clearance = self.replanner.clearance
+            info.replanned = True
         nu = self.tracker._feedback_checked(self._x)
         self._nu[:] = nu
-        info = self.info
-        info.clearance = self.replanner.clearance
         self._watch_progress(info)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
         return self._nu_view
+
+    def _prepare_between_plans(self, t: float) -> None:
+        """:meth:`prepare` at a sample without a re-plan (``replan_every`` > 1).
+
+        Everything but the tracker's feedback: the last plan sampled at this sample's
+        stages into the tracker's reference and the tracker's preparation (it needs no
+        measurement), and the obstacles predicted for now (tracked ones reported since the
+        last sample are taken in with this time as their "now", and :meth:`feedback`
+        measures the clearance against them).
+        """
+        self.replanner.cost.set_time(t)
+        assert self._sampler is not None
+        self._sampler.fill(self.replanner.plan, self._phase, self.tracker.cost.reference)
+        self.tracker._prepare_checked(self._nu)
+
+    def _feedback_multirate(self, info: ControllerInfo) -> None:
+        """:meth:`feedback` up to the tracker's feedback with ``replan_every`` > 1."""
+        sampler = self._sampler
+        assert sampler is not None
+        if self._phase == 0:
+            if self._same_models:
+                plan = self.replanner._feedback_checked(self._x)
+            else:
+                np.take(self._x, self._plan_state_cols, out=self._plan_x)
+                plan = self.replanner._feedback_checked(self._plan_x)
+            sampler.fill(plan, 0, self.tracker.cost.reference)
+            self.tracker._prepare_checked(self._nu)
+            info.clearance = self.replanner.clearance
+        else:
+            info.clearance = sampler.clearance(self._x)
+        info.replanned = self._phase == 0
+        self._phase = (self._phase + 1) % self.replan_every
 
     def _watch_progress(self, info: ControllerInfo) -> None:
         """Flag a stall: the vehicle stays put while the reference moves away from it."""

@@ -37,6 +37,7 @@ from rti_mpc.geometry import (
 from rti_mpc.models import PRESETS, FossenParameters, Model, fossen3dof_model, kinematic_model
 from rti_mpc.models import preset as _preset_model
 from rti_mpc.models.fossen import fossen_parameters, mass_matrix_problem, pack_parameters
+from rti_mpc.multirate import replan_every
 from rti_mpc.settings import (
     BacksteppingSettings,
     Limits,
@@ -541,7 +542,7 @@ _VEHICLE = ("model", "preset", "parameters", "initial_state", "radius")
 _MODELS = ("kinematic", "fossen3dof")
 _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
-                       "clearance_margin")
+                       "clearance_margin", "dt")
 _TRACKER = _LAYER + ("Q_terminal",)
 
 
@@ -689,6 +690,20 @@ def _layer(table: _Table, defaults: Mapping[str, Any], shared: Mapping[str, Any]
     )
 
 
+def _replanner_dt(rep: _Table, dt: float) -> float:
+    """``[replanner] dt`` (an extension of the format): the sample time or a multiple k of it.
+
+    The re-planner then runs at every k-th sample (see :class:`~rti_mpc.Controller`).
+    """
+    if "dt" not in rep.data:
+        return dt
+    value = rep.number("dt", low=0, strict=True)
+    if replan_every(value, dt) is None:
+        raise rep.error("dt", f"expected the sample time dt ({dt:g}) or an integer multiple of "
+                              f"it, got {value:g}")
+    return value
+
+
 def _format_and_profile(top: _Table) -> str | None:
     if "format" in top.data:
         value = top.data["format"]
@@ -799,7 +814,7 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     shared = _solver_keys(top.table("solver", _SOLVER, default=None))
     rep = top.table("replanner", _REPLANNER)
     replanner = _construct(
-        rep, ReplannerSettings, dt=dt, limits=limits, **_layer(rep, defaults, shared),
+        rep, ReplannerSettings, dt=_replanner_dt(rep, dt), limits=limits, **_layer(rep, defaults, shared),
         **planner_model,
         S_obs=rep.number("S_obs", low=0),
         zeta=rep.number("zeta", default=defaults["replanner.zeta"], low=0, strict=True),
@@ -942,6 +957,10 @@ def scenario_listing(scenario: Scenario) -> str:
     ):
         keys = ("horizon", "control_horizon", "Q", "R", "R_delta") + extra
         lines += ["", f"[{header}]", *_lines({k: getattr(layer, k) for k in keys})]
+        if header == "replanner":
+            # an extension of the format: written only where it differs from the sample time
+            lines += _lines({"dt": None if layer.dt == scenario.dt else layer.dt},
+                            {"dt": "the sample time (re-planned every sample)"})
         lines += _solver_lines(f"[{header}.solver]", layer.solver)
     bs = scenario.backstepping
     lines += ["", "[backstepping]", *_lines({"k1": bs.k1, "k2": bs.k2})]

@@ -103,9 +103,11 @@ class SimResult:
     references : ndarray, shape (n+1, 3)
         Global reference eta_ref(t).
     plans : ndarray, shape (n, Np+1, 3)
-        Re-planned trajectory of every step.
+        The plan the tracker followed at every step, its stages the re-planner's dt
+        apart (with a slower re-planner, the last re-plan's).
     step_time, replanner_time, tracker_time : ndarray, shape (n,)
-        Seconds per step, whole and per layer (tracker time 0 for backstepping).
+        Seconds per step, whole and per layer (tracker time 0 for backstepping;
+        re-planner time 0 at a sample without a re-plan).
     replanner_status, tracker_status : ndarray of int, shape (n,)
         :class:`~rti_mpc.SolverStatus` codes (tracker 0 for backstepping).
     iterations : ndarray of int, shape (n, 2)
@@ -386,7 +388,8 @@ def simulate(
         rp = ctrl.replanner.info
         if layered:
             tk = ctrl.info.tracker
-            timing[k] = (ctrl.info.total_time, rp.total_time, tk.total_time)
+            timing[k] = (ctrl.info.total_time, rp.total_time if ctrl.info.replanned else 0.0,
+                         tk.total_time)
             status[k] = (int(rp.status), int(tk.status))
             iterations[k] = (rp.iterations, tk.iterations)
             fallback[k] = rp.fallback or tk.fallback
