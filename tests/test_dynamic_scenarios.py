@@ -32,12 +32,12 @@ CURRENT = (0.2, 0.0)  # [m/s] along +x: a head current on parts of every run
 
 # measured RMS [m] of the dynamic MPC at CURRENT -> the bound the test holds it to
 RMS_BOUND = {"otter-circle": 0.30,        # measured 0.190
-             "remus100-polyline": 0.90,   # measured 0.658
+             "remus100-polyline": 0.80,   # measured 0.584 (re-planner at 0.3 s, 9 s ahead)
              "supply-circle": 1.50}       # measured 1.101
 # the goal: the polyline's last waypoint passed within this [m] (an AUV without astern
-# thrust cannot hold station: it passes its goal, measured 0.29 m), a circle's end of the
+# thrust cannot hold station: it passes its goal, measured 0.08 m), a circle's end of the
 # reference within this at the last sample (measured 0.09 and 0.07 m)
-GOAL_BOUND = {"otter-circle": 0.5, "remus100-polyline": 1.0, "supply-circle": 0.5}
+GOAL_BOUND = {"otter-circle": 0.5, "remus100-polyline": 0.5, "supply-circle": 0.5}
 
 _RUNS: dict = {}
 
@@ -87,8 +87,9 @@ def test_dynamic_mpc_beats_the_kinematic_mpc_through_a_velocity_loop(name):
 
     Measured at a 0.2 m/s current along +x (dynamic MPC vs baseline, RMS [m], collisions,
     min clearance [m]): otter-circle 0.190 vs 7.73 (the baseline stalls in front of the
-    obstacle), 0 vs 0, 0.08 vs 0.29; remus100-polyline 0.658 vs 1.67, 0 vs 1, 0.18 vs
-    -0.13; supply-circle 1.10 vs 2.48, 0 vs 0, 0.95 vs 1.77.
+    obstacle), 0 vs 0, 0.08 vs 0.29; remus100-polyline 0.584 vs 1.46, 0 vs 0, 0.79 vs
+    0.58 (both with the file's re-planner at 0.3 s; at 0.1 s and 40 stages the baseline
+    collided, 1.67 m, clearance -0.13 m); supply-circle 1.10 vs 2.48, 0 vs 0, 0.95 vs 1.77.
     """
     mpc, baseline = _run(name, "mpc"), _run(name, "baseline")
     assert mpc["collisions"] == 0
@@ -113,8 +114,8 @@ def test_other_current_directions_stay_clear_and_inside_the_bounds(name, current
     """The same 0.2 m/s from the other three directions: no collision, inputs inside, RMS bounded.
 
     The halving is claimed at CURRENT only. Measured (dynamic MPC vs baseline RMS [m],
-    north / west / south): remus100-polyline 1.09 / 1.01 / 1.12 vs 1.26 / 1.73 / 1.42
-    (better, not half; the baseline collides from the south); otter-circle 0.18 / 0.18 /
+    north / west / south): remus100-polyline 0.88 / 0.56 / 0.60 vs 0.98 / 1.01 / 1.08
+    (better, not half); otter-circle 0.18 / 0.18 /
     0.17 vs 0.91 / 0.47 / 1.03; supply-circle 5.35 / 1.44 / 1.14 vs 1.84 / 1.57 / 2.02.
     """
     r = _run(name, "mpc", current)

@@ -189,6 +189,28 @@ def test_a_sample_without_a_re_plan_does_only_the_trackers_work(monkeypatch):
     assert calls == {"prepare": 20, "feedback": 20}  # 10 re-plans for each controller
 
 
+def test_a_slower_re_planner_on_the_remus_is_clear_and_reaches_the_goal():
+    """remus100-polyline with the re-planner at 0.3 s and its 30 stages: 9 s of look-ahead.
+
+    Measured (DynamicPlant, 10 RK4 sub-steps, 0.2 m/s current along +x): min clearance
+    0.79 m, nearest pass to the goal 0.08 m, RMS 0.584 m (at 0.1 s and 40 stages, 4 s:
+    0.18 m, 0.29 m, 0.658 m).
+    """
+    scenario = load_scenario(HERE / "fixtures" / "remus100-polyline.toml")
+    assert rti_mpc.Controller.from_scenario(scenario).replan_every == 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)
+        result = rti_mpc.simulate(scenario, disturbances=CURRENT)
+    assert np.min(result.clearance) > 0.5
+    goal = np.asarray(scenario.reference.goal[:2])
+    assert np.min(np.hypot(*(result.states[:, :2] - goal).T)) < 0.5
+    model = scenario.vehicle_model
+    assert np.all(result.forces >= np.array(model.input_lower) - 1e-9)
+    assert np.all(result.forces <= np.array(model.input_upper) + 1e-9)
+    # the re-planner's time is spent at every third sample only
+    assert np.count_nonzero(result.replanner_time) == math.ceil(scenario.steps / 3)
+
+
 def test_the_clearance_is_measured_at_every_sample_against_moving_obstacles():
     """Between re-plans info.clearance is the measured state's, against the obstacles now."""
     obstacle = rti_mpc.CircleObstacle((6.0, 0.5), 0.3, velocity=(-0.5, 0.0))
