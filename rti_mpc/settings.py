@@ -333,8 +333,13 @@ class ReplannerSettings(_LayerSettings):
 
     Parameters
     ----------
-    horizon, control_horizon, dt, limits, R, R_delta, solver, model, damping, adaptive_damping
+    horizon, control_horizon, limits, R, R_delta, solver, model, damping, adaptive_damping
         As in :class:`TrackerSettings`.
+    dt : float
+        The re-planner's sample time [s], the spacing of its stages: the tracker's dt,
+        or an integer multiple k of it, with which the :class:`~rti_mpc.Controller`
+        re-plans at every k-th sample (``horizon`` stages then look ``horizon * dt``
+        ahead) and the tracker follows the last plan in between.
     Q : tuple of 3 float
         Weights on the plan's deviation from the global reference.
     S_obs : float
