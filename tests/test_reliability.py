@@ -345,7 +345,8 @@ def test_settings_accept_the_edge_values():
 
 
 def test_controller_refuses_mismatched_layers(circle):
-    with pytest.raises(ValueError, match=r"^tracker\.dt:"):
+    # the re-planner's dt is the tracker's or a multiple of it (tests/test_multirate.py)
+    with pytest.raises(ValueError, match=r"^replanner\.dt:"):
         Controller(circle.reference, replanner=ReplannerSettings(dt=0.05),
                    tracker=TrackerSettings(dt=0.1))
     with pytest.raises(ValueError, match=r"^tracker:"):
