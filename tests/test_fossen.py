@@ -301,9 +301,10 @@ def test_turning_circle_diameter(name, command):
 
     Figures (reported by this test's assertion): REMUS 100 at 3.86 N and 15 deg rudder,
     diameter 11.7 m (radius 5.8 m, 12.5 deg/s at 1.27 m/s). The issue's "turn radius
-    21-24 m" comes from Fossen's 6-DOF remus100.py, whose rudder (0.005 m^2, C_L 0.5) has
-    a sixth of Prestero's fin authority; with Prestero's coefficients the craft turns
-    tighter. Otter, port full ahead and starboard full astern: diameter 3.3 m.
+    21-24 m" comes from Fossen's 6-DOF remus100.py as a whole, whose rudder (0.005 m^2,
+    C_L 0.5) has a sixth of Prestero's fin authority; that rudder alone in this hull turns
+    on about 10 m (test below). Otter, port full ahead and starboard full astern:
+    diameter 3.3 m.
     """
     model = preset(name)
     params = fossen_parameters(name)[0]
@@ -315,6 +316,30 @@ def test_turning_circle_diameter(name, command):
     assert diameter == pytest.approx(2 * math.hypot(u, v) / abs(r), rel=1e-2)
     expected = {"remus100": 11.7, "otter": 3.3}[name]
     assert diameter == pytest.approx(expected, rel=2e-2)
+
+
+@pytest.mark.parametrize("rudder, degrees, radius", [
+    # Fossen's remus100.py rudder: 0.5 rho A_r C_L with rho 1026, A_r 0.10 x 0.05 m^2,
+    # C_L 0.5, at x_r = -0.8 m
+    ((0.5 * 1026 * 0.005 * 0.5, -0.8 * 0.5 * 1026 * 0.005 * 0.5), 15, 9.9),
+    ((0.5 * 1026 * 0.005 * 0.5, -0.8 * 0.5 * 1026 * 0.005 * 0.5), 30, 8.4),
+    # Fodrea's revised linear rudder terms: rho c_L_alpha S_fin [1, x_fin] / 3.5
+    ((1030 * 3.12 * 0.00665 / 3.5, 1030 * 3.12 * 0.00665 * -0.6827 / 3.5), 15, 6.7),
+], ids=["fossen-15deg", "fossen-30deg", "fodrea-15deg"])
+def test_other_published_rudders_in_the_remus_hull(rudder, degrees, radius):
+    """The turning radii the REMUS preset's docstring quotes for other rudder coefficients.
+
+    The independent ODE at full thrust, RK4 at 0.05 s for 300 s (the steady turn), within 2 %:
+    none of them gives the 21-24 m of Fossen's whole 6-DOF model, whose hull terms differ.
+    """
+    params = dataclasses.replace(fossen_parameters("remus100")[0],
+                                 actuation_uu=[[0.0, 0.0], [0.0, rudder[0]], [0.0, rudder[1]]])
+    f = np.array([3.86, math.radians(degrees)])
+    x = np.array([0.0, 0.0, 0.0, 1.5, 0.0, 0.0])
+    for _ in range(6000):
+        x = rk4(lambda y: ode(params, y, f), x, 0.05)
+    u, v, r = x[3:]
+    assert math.hypot(u, v) / abs(r) == pytest.approx(radius, rel=2e-2)
 
 
 # --------------------------------------------------------------------------- plant

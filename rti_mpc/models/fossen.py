@@ -522,6 +522,21 @@ def _remus100() -> FossenParameters:
     allows 30 deg on its weaker rudder model); a positive angle gives a negative yaw
     moment (N_uudr < 0: the craft turns to port). At full thrust and rudder it turns on a
     circle of 11.7 m diameter at 1.27 m/s (tests/test_fossen.py).
+
+    Turning radius, and why the rudder is Prestero's: the 21-24 m of issue 11 is what
+    Fossen's whole 6-DOF ``remus100.py`` gives, not a published trial of the vehicle (none
+    was found in the sources searched). Its rudder is a single 0.10 x 0.05 m fin with
+    C_L = 0.5 per rad at x_r = -0.8 m, i.e. Y_uudr = 0.5 rho A_r C_L = 1.28 and N_uudr =
+    -1.03, a sixth of Prestero's; put into this hull it turns on a 9.9 m radius at 15 deg
+    (8.4 m at 30 deg), so most of that model's wide turn comes from its hull terms (linear
+    damping from time constants, cross-flow drag), which are estimates, not Prestero's
+    fitted and trial-checked coefficients. Fodrea's revised linear rudder terms (in
+    Sgarioto's DSTO coefficient file, used by Hall and Anstee, DSTO-TR-2576) are the
+    theoretical fin lift ``rho c_L_alpha S_fin`` (rho 1030, c_L_alpha 3.12, S_fin
+    0.00665 m^2, x_fin -0.6827 m) divided by 3.5: Y_uudr 6.11, N_uudr -4.17, a 6.7 m radius at
+    15 deg. So the preset keeps Prestero's tabled values; a weaker rudder is one override
+    away (``[vehicle.parameters] actuation_uu``, docs/scenario-format.md). The radii are
+    checked in tests/test_fossen.py.
     """
     x_udot, y_vdot, y_rdot, n_vdot, n_rdot = -0.93, -35.5, 1.93, 1.93, -4.88
     mass_rigid = np.diag([30.48, 30.48, 3.45])
