@@ -38,6 +38,7 @@ from .phases import (
     place_rows,
     publish_plan,
     record_progress,
+    sample_plan,
 )
 from .sparse import fill_sparse, scale_bounds, scale_data
 
@@ -48,7 +49,7 @@ __all__ = [
     "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "obstacle_stage_positions", "path_reference_time", "first_input", "pin_measurement",
-    "place_rows", "publish_plan", "record_progress", "potential_shape", "reference_fill",
+    "place_rows", "publish_plan", "record_progress", "sample_plan", "potential_shape", "reference_fill",
     "reference_point", "rollout",
     "shift_and_linearise", "shift_duals", "stage_gauss_newton", "wrap_angle",
 ]

@@ -129,3 +129,19 @@ def record_progress(history, row, full, x, position_x, position_y, reference):
                                  history[row, 3] - history[oldest, 3])
     lag = math.hypot(history[row, 2] - history[row, 0], history[row, 3] - history[row, 1])
     return moved, reference_moved, lag
+
+
+@njit(cache=True)
+def sample_plan(plan, lo, hi, w, heading, columns, out):
+    """``out[j, columns[c]]`` = the plan's column c interpolated at row j of (lo, hi, w).
+
+    The heading column ``heading`` (-1: none) is interpolated on the shortest arc from
+    the ``lo`` row's branch, so the result stays on the plan's branch.
+    """
+    for j in range(lo.shape[0]):
+        a, b, f = lo[j], hi[j], w[j]
+        for c in range(columns.shape[0]):
+            d = plan[b, c] - plan[a, c]
+            if c == heading:
+                d -= _TWO_PI * math.floor((d + math.pi) / _TWO_PI)
+            out[j, columns[c]] = plan[a, c] + f * d
