@@ -81,6 +81,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--no-plots", action="store_true", help="write data only, no figures")
     run.add_argument("--steps", type=int, default=None,
                      help="closed-loop samples (default: the scenario's steps)")
+    run.add_argument("--animate", type=Path, default=None, metavar="FILE",
+                     help="also write the MPC run (else the first) as an animation: FILE "
+                          "ending in .gif, or .mp4 where ffmpeg is installed")
+    run.add_argument("--animate-stride", type=int, default=None, metavar="N",
+                     help="samples per animation frame (default: about 100 frames)")
     run.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                      help="show a progress bar (default: on a terminal)")
     bench = commands.add_parser(
@@ -137,11 +142,18 @@ def _run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as error:
         return _fail(str(error))
-    if not args.no_plots:
+    if not args.no_plots or args.animate is not None:
         try:
             from . import plotting
         except ImportError as error:
             return _fail(f"{error} (or pass --no-plots)")
+    if args.animate is not None:
+        # refused before the run, not after minutes of it
+        if args.animate.suffix.lower() not in plotting.ANIMATION_FORMATS:
+            return _fail(f"--animate: expected a file ending in "
+                         f"{' or '.join(plotting.ANIMATION_FORMATS)}, got {args.animate}")
+        if args.animate_stride is not None and args.animate_stride < 1:
+            return _fail(f"--animate-stride: expected an integer >= 1, got {args.animate_stride}")
     stem = _file_stem(scenario.name)
     out = Path("out") / stem if args.out is None else args.out
     try:
@@ -184,6 +196,15 @@ def _run(args: argparse.Namespace) -> int:
     written.append(summary_path)
     if not args.no_plots:
         written += plotting.save_all(results, out, stem)
+    if args.animate is not None:
+        shown = next((r for r in results if r.controller == "mpc"), results[0])
+        stride = (args.animate_stride if args.animate_stride is not None
+                  else max(1, math.ceil(shown.steps / 100)))
+        try:
+            written.append(plotting.animate(shown, args.animate, fps=1.0 / (stride * shown.dt),
+                                            stride=stride))
+        except (RuntimeError, OSError) as error:
+            return _fail(f"--animate: {error}")
     print(f"{scenario.name}: {results[0].steps} samples of {scenario.dt} s, "
           f"{len(scenario.obstacles)} obstacles ({scenario.source})")
     print(_table(rows))

@@ -31,6 +31,7 @@ __all__ = [
     "plot_step_times",
     "plot_forces_and_velocities",
     "save_all",
+    "animate",
 ]
 
 LABELS = {"mpc": "MPC", "backstepping": "backstepping"}
@@ -161,15 +162,21 @@ def _legend(ax: "Axes", where: str = "right", ncols: int = 1) -> None:
                   bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small")
 
 
-def _plan_axes(result: SimResult, title: str) -> tuple["Figure", "Axes"]:
-    """Make a figure sized to the scenario's extent, with the global reference and obstacles."""
+def _plan_axes(result: SimResult, title: str, obstacles: bool = True,
+               **figure: Any) -> tuple["Figure", "Axes"]:
+    """Make a figure sized to the scenario's extent, with the global reference and obstacles.
+
+    ``obstacles=False`` leaves the obstacles out (the animation draws them per frame);
+    ``figure`` goes to the figure (e.g. ``dpi``).
+    """
     xy = np.vstack([result.references[:, :2], result.states[:, :2],
                     result.obstacle_a, result.obstacle_b])
     width, height = np.ptp(xy, axis=0) + 2 * max(result.obstacle_radius, default=0.0) + 1e-9
-    fig = _figure(figsize=(9.0, float(np.clip(6.0 * height / width + 1.3, 3.5, 7.5))))
+    fig = _figure(figsize=(9.0, float(np.clip(6.0 * height / width + 1.3, 3.5, 7.5))), **figure)
     ax = fig.add_subplot()
     ax.plot(result.references[:, 0], result.references[:, 1], **REFERENCE_STYLE)
-    _draw_obstacles(ax, result)
+    if obstacles:
+        _draw_obstacles(ax, result)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -504,3 +511,120 @@ def save_all(results: SimResult | Sequence[SimResult], directory: str | os.PathL
         build().savefig(path, dpi=120)
         paths.append(path)
     return paths
+
+
+ANIMATION_FORMATS = {".gif": "pillow", ".mp4": "ffmpeg"}
+"""Animation file types :func:`animate` writes, and the matplotlib writer each needs."""
+
+
+def animate(result: SimResult, path: str | os.PathLike, fps: float = 20.0, stride: int = 1,
+            dpi: float = 80.0) -> Path:
+    """Write a run as an animation: the vehicle, its plan and the obstacles at each time.
+
+    Each frame shows the global reference, the path so far, the vehicle (a marker
+    and a heading line), the horizon plan made at that sample, and every obstacle
+    where it was then (its inflated region; moving ones follow ``result.obstacle_track``;
+    one that does not exist yet, under ``appears_at``, is left out), with the time.
+
+    Parameters
+    ----------
+    result : SimResult
+        One run with n samples.
+    path : str or path-like
+        File to write: ``.gif`` (matplotlib's Pillow writer; Pillow comes with
+        matplotlib) or ``.mp4`` (needs ``ffmpeg`` on the PATH).
+    fps : float
+        Frames per second of the file, > 0. ``fps = 1 / (stride * result.dt)`` plays
+        in real time.
+    stride : int
+        Samples per frame, >= 1: frames at samples ``0, stride, 2 stride, ... <= n``,
+        so ``n // stride + 1`` frames.
+    dpi : float
+        Pixels per inch of the 9-inch-wide figure, > 0.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        If ``path`` has another extension, or ``fps``, ``stride`` or ``dpi`` is out of
+        range (the message names the argument).
+    RuntimeError
+        If ``path`` is an MP4 file and matplotlib finds no ffmpeg.
+    """
+    out = Path(path)
+    writer_name = ANIMATION_FORMATS.get(out.suffix.lower())
+    if writer_name is None:
+        raise ValueError(f"path: expected a file ending in {' or '.join(ANIMATION_FORMATS)}, "
+                         f"got {str(path)!r}")
+    for name, value in (("fps", fps), ("dpi", dpi)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(value) or value <= 0:
+            raise ValueError(f"{name}: expected a positive number, got {value!r}")
+    if isinstance(stride, (bool, np.bool_)) or not isinstance(stride, (int, np.integer)) \
+            or stride < 1:
+        raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
+    fig, ax = _plan_axes(result, f"{result.scenario} ({_label(result)})", obstacles=False,
+                         dpi=float(dpi))
+    from matplotlib import animation
+    from matplotlib.patches import Circle, Polygon
+
+    if not animation.writers.is_available(writer_name):
+        raise RuntimeError(f"writing {out.suffix} needs {writer_name}, which matplotlib "
+                           f"cannot find (install it, or write a .gif)")
+    track = result.obstacle_track
+    zone = dict(facecolor="tab:red", edgecolor="tab:red", alpha=0.3, linewidth=1.0, zorder=3)
+    discs: list[tuple[int, Any]] = []
+    segments: list[tuple[int, Any]] = []
+    for o, (a, b, radius) in enumerate(zip(result.obstacle_a, result.obstacle_b,
+                                           result.obstacle_radius)):
+        label = "inflated obstacle" if o == 0 else "_nolegend_"
+        if np.allclose(a, b):
+            discs.append((o, ax.add_patch(Circle(track[0, o], radius, label=label, **zone))))
+        else:  # segments do not move
+            segments.append((o, ax.add_patch(Polygon(_capsule(a, b, radius), closed=True,
+                                                     label=label, **zone))))
+    # fixed limits: the frames must not rescale, and the moving discs must stay in view
+    reach = max(result.obstacle_radius, default=0.0)
+    xy = np.vstack([result.references[:, :2], result.states[:, :2], result.obstacle_a,
+                    result.obstacle_b, track.reshape(-1, 2)])
+    low, high = xy.min(axis=0) - reach - 0.5, xy.max(axis=0) + reach + 0.5
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
+    color = _color(result, 0)
+    (trail,) = ax.plot([], [], color=color, linewidth=0.9, zorder=4, label="vehicle path")
+    (plan,) = ax.plot([], [], color="tab:purple", marker=".", markersize=4, linewidth=1.0,
+                      zorder=5, label="horizon plan")
+    (vehicle,) = ax.plot([], [], marker="o", color=color, markeredgecolor="k",
+                         linestyle="none", zorder=6, label="vehicle")
+    (heading,) = ax.plot([], [], color="k", linewidth=1.5, zorder=6)
+    clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize="small")
+    _legend(ax)
+    arrow = 0.05 * float(np.max(high - low))
+    n = result.steps
+    # lay the figure out once: the constrained layout would be solved again at every frame
+    fig.canvas.draw()
+    fig.set_layout_engine("none")
+    writer = animation.writers[writer_name](fps=float(fps))
+    with writer.saving(fig, str(out), float(dpi)):
+        for k in range(0, n + 1, stride):
+            x, y, psi = result.states[k, :3]
+            trail.set_data(result.states[: k + 1, 0], result.states[: k + 1, 1])
+            planned = result.plans[min(k, n - 1)] if n else result.states[:1]
+            plan.set_data(planned[:, 0], planned[:, 1])
+            vehicle.set_data([x], [y])
+            heading.set_data([x, x + arrow * np.cos(psi)], [y, y + arrow * np.sin(psi)])
+            # an obstacle that does not exist yet has no clearance (inf)
+            exists = np.isfinite(result.clearance[k]) if result.clearance.size else ()
+            for o, patch in discs:
+                patch.center = tuple(track[k, o])
+                patch.set_visible(bool(exists[o]))
+            for o, patch in segments:
+                patch.set_visible(bool(exists[o]))
+            clock.set_text(f"t = {result.time[k]:.2f} s")
+            writer.grab_frame()
+    return out

@@ -390,3 +390,27 @@ def test_run_of_a_clear_start_prints_no_warning(tmp_path) -> None:
     code, _, err = _main(["run", "polyline", "--steps", "3", "--no-plots", "--controller", "mpc",
                           "--out", str(tmp_path)])
     assert code == 0 and "warning" not in err
+
+
+def test_animate_writes_the_mpc_run_as_a_gif(tmp_path) -> None:
+    from PIL import Image
+
+    gif = tmp_path / "circle.gif"
+    code, stdout, err = _main(["run", "circle", "--out", str(tmp_path / "o"), "--steps", "8",
+                               "--no-plots", "--animate", str(gif), "--animate-stride", "4"])
+    assert code == 0, err
+    with Image.open(gif) as image:
+        assert image.n_frames == 3  # samples 0, 4, 8
+    assert "wrote 6 files" in stdout  # two runs' .npz and .csv, summary.json, the GIF
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["--animate", "run.png"], "--animate"),
+    (["--animate", "run.gif", "--animate-stride", "0"], "--animate-stride"),
+])
+def test_bad_animation_options_are_refused_before_the_run(tmp_path, argv, key) -> None:
+    code, stdout, err = _main(["run", "circle", "--out", str(tmp_path / "o"), "--steps", "5",
+                               "--no-plots", *argv])
+    assert code == 2
+    assert err.startswith(f"error: {key}: ") and stdout == ""
+    assert not (tmp_path / "o").exists()

@@ -221,3 +221,80 @@ def test_package_imports_without_matplotlib() -> None:
             "assert 'matplotlib.figure' not in sys.modules or sys.modules['matplotlib.figure'] "
             "is None")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------ animation
+
+
+def _moving_result(steps: int = 12) -> rti_mpc.SimResult:
+    """The polyline with a disc crossing it (moving) and one that appears late."""
+    scenario = rti_mpc.load_scenario("polyline")
+    scenario = dataclasses.replace(
+        scenario, obstacles=(*scenario.obstacles,
+                             CircleObstacle((5.0, 4.0), 0.3, velocity=(0.0, -1.0))),
+        appears_at=(0.0,) * len(scenario.obstacles) + (0.3,))
+    return rti_mpc.simulate(scenario, "mpc", steps=steps)
+
+
+@pytest.mark.parametrize("stride", [1, 5])
+def test_animate_writes_a_gif_with_a_frame_per_stride(tmp_path, stride) -> None:
+    from PIL import Image
+
+    result = _moving_result()
+    path = plotting.animate(result, tmp_path / "run.gif", fps=10, stride=stride, dpi=40)
+    assert path == tmp_path / "run.gif"
+    with Image.open(path) as image:
+        assert image.format == "GIF"
+        # samples 0, stride, ... <= 12; Pillow merges identical consecutive frames, and
+        # every frame here differs (the clock and the vehicle move)
+        assert image.n_frames == 12 // stride + 1
+
+
+def test_animate_draws_each_obstacle_where_it_was(tmp_path, monkeypatch) -> None:
+    from matplotlib.animation import PillowWriter
+
+    result = _moving_result()
+    seen: list[list[tuple[tuple[float, float], bool]]] = []
+    original = PillowWriter.grab_frame
+
+    def grab(writer, **kwargs):  # record the discs' centres and visibility at each frame
+        ax = writer.fig.axes[0]
+        seen.append([(tuple(p.center), p.get_visible()) for p in ax.patches
+                     if isinstance(p, Circle)])
+        original(writer, **kwargs)
+
+    monkeypatch.setattr(PillowWriter, "grab_frame", grab)
+    plotting.animate(result, tmp_path / "run.gif", stride=3, dpi=40)
+    frames = list(range(0, result.steps + 1, 3))
+    assert len(seen) == len(frames)
+    moving = result.obstacle_radius.size - 1  # the last obstacle: the moving disc
+    for frame, k in zip(seen, frames):
+        circles = [i for i in range(result.obstacle_radius.size)
+                   if np.allclose(result.obstacle_a[i], result.obstacle_b[i])]
+        centre, visible = frame[circles.index(moving)]
+        np.testing.assert_allclose(centre, result.obstacle_track[k, moving], rtol=0, atol=1e-12)
+        assert visible == (result.time[k] >= 0.3)  # not there before it appears
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(path="run.png"), "path"),
+    (dict(path="run"), "path"),
+    (dict(path="run.gif", fps=0), "fps"),
+    (dict(path="run.gif", fps=float("nan")), "fps"),
+    (dict(path="run.gif", stride=0), "stride"),
+    (dict(path="run.gif", stride=1.5), "stride"),
+    (dict(path="run.gif", dpi=-1), "dpi"),
+])
+def test_animate_refuses_bad_arguments_naming_them(results, tmp_path, kwargs, name) -> None:
+    kwargs = dict(kwargs, path=tmp_path / kwargs["path"])
+    with pytest.raises(ValueError, match=rf"^{name}: "):
+        plotting.animate(results[0], **kwargs)
+    assert not list(tmp_path.iterdir())
+
+
+def test_animate_mp4_without_ffmpeg_says_so(results, tmp_path, monkeypatch) -> None:
+    from matplotlib import animation
+
+    monkeypatch.setattr(animation.writers, "is_available", lambda name: name != "ffmpeg")
+    with pytest.raises(RuntimeError, match="ffmpeg"):
+        plotting.animate(results[0], tmp_path / "run.mp4")
