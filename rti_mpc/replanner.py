@@ -28,6 +28,11 @@ __all__ = ["Replanner", "ReplanningCost"]
 
 _FREE = object()  # the id of an unused obstacle slot (None may be a user's id)
 
+HEAD_ON_ANGLE = math.radians(22.5)
+"""A moving obstacle whose velocity lies within this angle [rad] of the reverse of our
+course meets us head-on (the encounter rule of ``ReplannerSettings.pass_side``): the
+arc of a masthead light's sector on either side of dead ahead."""
+
 
 class ReplanningCost:
     """Deviation from the global reference, input weights and the obstacle potential.
@@ -151,6 +156,14 @@ class ReplanningCost:
         self.seed_sides()
         """The side (+1 left, -1 right, 0 none) each obstacle is being passed on while it
         lies dead ahead; kept between steps so the choice does not flip."""
+        # the encounter rule of pass_side "port"/"starboard" (moving obstacles met head-on or
+        # crossing from that side); "auto" has none, and the kernels then get empty arrays
+        rule = self.hard_clearance and self.preferred_side != 0.0 and self.sin_tilt > 0.0
+        self.encounter_side = np.zeros(capacity if rule else 0)
+        """The side the encounter rule enforces per obstacle (+1 left, -1 right, 0 none),
+        latched from sample to sample until the obstacle is abeam."""
+        self._encounter_next = np.zeros_like(self.encounter_side)
+        self._cos_head_on = math.cos(HEAD_ON_ANGLE)
         self._heading = -1 if model.heading_index is None else model.heading_index
         self._px, self._py = model.position_indices
         self._speed_u, self._speed_v = model.speed_indices
@@ -246,6 +259,8 @@ class ReplanningCost:
                 slot_of[ob.id] = s
                 if memory.shape[0]:
                     memory[s] = self.preferred_side  # a new track: no side chosen yet
+                if self.encounter_side.shape[0]:
+                    self.encounter_side[s] = 0.0  # nor an encounter
             # byte copy of the packed row: a tenth of a numpy row assignment's time
             rows[40 * s : 40 * s + 40] = ob._bytes  # type: ignore[attr-defined]
         active = self._active_flags
@@ -294,10 +309,18 @@ class ReplanningCost:
         """Fill the core's Gauss-Newton stage terms and clearance rows; return the cost."""
         s, obs = self.settings, self.obstacles
         if self.hard_clearance:
+            if self.encounter_side.shape[0]:
+                K.encounter_sides(
+                    core.x_lin, self.reference, self._px, self._py, self.stage_a, self.stage_b,
+                    obs.radius, self.obstacle_active, s.dt, s.clearance_margin, s.obstacle_range,
+                    self.preferred_side, self._cos_head_on, self.encounter_side,
+                    self._encounter_next,
+                )
             K.clearance_halfspaces(
                 core.x_lin, self.reference, self._px, self._py, self._heading, self.stage_a,
                 self.stage_b, obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
-                self.side_memory, self.side_chosen, core.hs_normals, core.hs_rhs,
+                self.side_memory, self.side_chosen, self._encounter_next, core.hs_normals,
+                core.hs_rhs,
             )
         return K.stage_gauss_newton(
             core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
@@ -386,6 +409,8 @@ class Replanner:
         self.cost.side_memory[:] = 0.0
         self.cost.seed_sides()
         self.cost.side_chosen[:] = 0.0
+        self.cost.encounter_side[:] = 0.0
+        self.cost._encounter_next[:] = 0.0
         self._plan[:] = 0.0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
@@ -523,6 +548,7 @@ class Replanner:
         core.feedback(x, self.cost)
         self.cost.side_memory[:] = self.cost.side_chosen  # once per sample (see the kernel)
         self.cost.seed_sides()
+        self.cost.encounter_side[:] = self.cost._encounter_next  # latched, as the memory
         self._plan[:] = core.x_solution
         if self.model.heading_index is not None:
             self._plan[:, self.model.heading_index] += core.heading_offset

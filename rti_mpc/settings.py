@@ -376,9 +376,24 @@ class ReplannerSettings(_LayerSettings):
         The side to pass an obstacle that lies dead ahead on: ``"auto"`` (default) the
         side the plan leans to; ``"starboard"`` alters course to starboard (the vehicle
         passes to the right of it, the obstacle on its port side, as seafarers' rules
-        ask in head-on encounters); ``"port"`` the other way. It decides the side where
-        the head-on tilt acts, which two vehicles running this controller toward each
-        other do not always keep through the encounter. Needs ``side_hysteresis``.
+        ask in head-on encounters); ``"port"`` the other way. Needs ``side_hysteresis``.
+        With ``"starboard"`` a moving point or circle obstacle also falls under an
+        encounter rule, after the collision regulations' rules 14 and 15: when it is
+        ahead, a risk (kept on our reference course from where we are, it would come
+        within its inflated radius + ``clearance_margin`` + ``min(obstacle_range``, its
+        inflated radius``)`` within the horizon) and either meets us head-on (its velocity
+        within 22.5 degrees of the reverse of our course) or crosses from our starboard
+        side toward port, the side is fixed to pass it on our port side (behind a
+        crossing one) and latched until it is abeam: every stage that has it ahead on
+        the wrong side or inside the tilt cone is tilted to that side, so the plan is led
+        around to it rather than kept on the side the other vessel's predicted sway put
+        it on. Overtaking, being overtaken, crossing from port (we stand on) and static
+        obstacles keep the dead-ahead tilt alone. ``"port"`` is the mirror image. Two
+        vehicles running the same settings toward each other then pass port to port
+        (tested: exactly head-on, offsets to either side, unequal speeds, horizons 9 to
+        60). Two such vehicles, each predicting the other from its current velocity, can
+        drive each other into period-2 chatter of the speeds close up; ``damping`` on
+        every input (e.g. ``(10, 10, 10)``) stops it. Needs ``symmetry_angle > 0``.
     side_hysteresis : bool
         Keep the side chosen for a dead-ahead obstacle from step to step while the
         tilt acts on it (default); ``False`` chooses afresh at every stage and step

@@ -606,7 +606,7 @@ def test_clearance_normals_follow_the_documented_tilt_rule(cases, margin, sin_ti
     rhs = np.full((stages, n_obs), np.nan)
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs_a, x_lin), staged(obs_b, x_lin),
                            radius, active, margin, sin_tilt,
-                           np.zeros(len(radius)), np.zeros(len(radius)), normals, rhs)
+                           np.zeros(len(radius)), np.zeros(len(radius)), np.zeros(0), normals, rhs)
     for k in range(1, stages + 1):
         travel = ref[k, :2] - ref[k - 1, :2]
         for o in range(n_obs):
@@ -635,7 +635,7 @@ def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([[3.0, 0.0]], x_lin),
                            staged([[3.0, 0.0]], x_lin),
                            np.array([0.5]), np.array([True]), 0.1, 0.5, np.zeros(1), np.zeros(1),
-                           normals, rhs)
+                           np.zeros(0), normals, rhs)
     np.testing.assert_allclose(normals[0, 0], [-math.sqrt(3) / 2, 0.5], atol=1e-15)
     np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
 
@@ -652,7 +652,8 @@ def _dead_ahead(memory, ref_moves=True, chosen=None):
     chosen = np.zeros_like(memory) if chosen is None else chosen
     tilted = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs, x_lin), staged(obs, x_lin),
                                     np.array([0.3]),
-                                    np.array([True]), 0.1, 0.5, memory, chosen, normals, rhs)
+                                    np.array([True]), 0.1, 0.5, memory, chosen, np.zeros(0),
+                                    normals, rhs)
     return normals[0, 0], tilted
 
 
@@ -674,7 +675,8 @@ def test_the_side_is_forgotten_once_nothing_is_tilted():
     obs = np.array([[1.0, 0.0]])
     K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged(obs, x_lin), staged(obs, x_lin),
                            np.array([0.3]), np.array([True]),
-                           0.1, 0.5, memory, chosen, np.zeros((1, 1, 2)), np.zeros((1, 1)))
+                           0.1, 0.5, memory, chosen, np.zeros(0), np.zeros((1, 1, 2)),
+                           np.zeros((1, 1)))
     assert chosen[0] == 0.0
 
 

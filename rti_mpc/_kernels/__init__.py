@@ -3,9 +3,9 @@
 Kernels take arrays and scalars only (never settings objects) and write into
 preallocated buffers, so the hot path allocates nothing. All are compiled with
 ``cache=True`` so a second process starts warm. ``geometry`` holds angles,
-references and obstacles; ``costs`` the Gauss-Newton stage terms; ``dynamics``
-the model over the horizon and the iterate's shift; ``sparse`` and ``condense``
-write the stage QP into each backend's form.
+references and obstacles; ``costs`` the Gauss-Newton stage terms; ``encounters``
+the passing-side rule; ``dynamics`` the model over the horizon and the iterate's
+shift; ``sparse`` and ``condense`` write the stage QP into each backend's form.
 """
 
 from .condense import condense, condensed_feedback, expand_condensed, guess_active_set
@@ -19,6 +19,7 @@ from .dynamics import (
     shift_and_linearise,
     shift_duals,
 )
+from .encounters import encounter_sides
 from .geometry import (
     INF,
     min_active_clearance,
@@ -35,7 +36,7 @@ from .sparse import fill_sparse, scale_bounds, scale_data
 
 __all__ = [
     "INF", "adapt_damping", "all_finite", "clearance_halfspaces", "clip_inputs", "condense",
-    "condensed_feedback",
+    "condensed_feedback", "encounter_sides",
     "expand_condensed", "fill_sparse", "scale_bounds", "scale_data", "gauss_newton_value",
     "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",

@@ -121,7 +121,7 @@ def stage_gauss_newton(
 @njit(cache=True)
 def clearance_halfspaces(
     x_lin, ref, position_x, position_y, heading_index, obs_a, obs_b, obs_radius, obs_active,
-    margin, sin_tilt, side_memory, side_chosen, normals, rhs,
+    margin, sin_tilt, side_memory, side_chosen, side_rule, normals, rhs,
 ):
     """Linearised clearance constraints ``n . p_k + slack >= rhs`` per stage and obstacle.
 
@@ -144,7 +144,12 @@ def clearance_halfspaces(
     flip). ``side_chosen`` (same shape) receives the side of the first stage that tilts
     per obstacle (0 where none does): the caller commits it to ``side_memory`` once per
     sample, so repeated linearisations within a sample see the same memory. An empty
-    ``side_memory`` (shape (0,)) gives the memoryless rule of the first release. Writes
+    ``side_memory`` (shape (0,)) gives the memoryless rule of the first release.
+    ``side_rule`` (n_obs,) is the side an encounter rule enforces per obstacle (see
+    ``encounters.encounter_sides``; 0 none, shape (0,) for no rule): such an obstacle's
+    normal is tilted to that side wherever the obstacle is ahead and the normal lies
+    inside the cone or on the other side, so a plan that has drifted to the wrong side
+    is led back around rather than kept there by the plain tangent row. Writes
     ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns how many
     (stage, obstacle) pairs were tilted.
     """
@@ -190,9 +195,12 @@ def clearance_halfspaces(
             if sin_tilt > 0.0 and at_end and reference_moves:
                 along = nx * tx + ny * ty
                 lateral = nx * lx + ny * ly
-                if along < 0.0 and abs(lateral) < sin_tilt:
+                rule = side_rule[o] if side_rule.shape[0] else 0.0
+                if along < 0.0 and (abs(lateral) < sin_tilt or lateral * rule < 0.0):
                     remembered = side_memory[o] if side_memory.shape[0] else 0.0
-                    if remembered != 0.0:
+                    if rule != 0.0:
+                        side = rule
+                    elif remembered != 0.0:
                         side = remembered
                     else:
                         side = 1.0 if lateral >= 0.0 else -1.0
