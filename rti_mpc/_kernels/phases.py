@@ -69,17 +69,21 @@ def accept_solution(
 @njit(cache=True)
 def publish_plan(
     x_solution, heading, offset, measured, plan, side_memory, side_chosen, preferred_side,
-    position_x, position_y, obs_a, obs_b, obs_radius, obs_active,
+    encounter_side, encounter_next, position_x, position_y, obs_a, obs_b, obs_radius,
+    obs_active,
 ):
     """The re-planner's output: ``plan`` (N+1, nx) and the clearance [m] of the measurement.
 
     ``plan`` is the prediction with its headings on the caller's branch (plus
     ``offset``) and row 0 the measurement itself. The sides chosen this sample become
-    the remembered ones, obstacles with none taking ``preferred_side`` (0: none).
+    the remembered ones, obstacles with none taking ``preferred_side`` (0: none), and
+    the encounter sides decided this sample (``encounter_next``) the latched ones.
     """
     for o in range(side_memory.shape[0]):
         side = side_chosen[o]
         side_memory[o] = preferred_side if side == 0.0 else side
+    for o in range(encounter_side.shape[0]):
+        encounter_side[o] = encounter_next[o]
     for k in range(plan.shape[0]):
         for i in range(plan.shape[1]):
             plan[k, i] = x_solution[k, i]
