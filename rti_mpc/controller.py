@@ -318,9 +318,10 @@ class Controller:
         """The preparation phase for the sample at time ``t`` [s]: no measurement needed.
 
         Shifts the re-planner's previous solution, fills its reference for ``t`` and
-        linearises it where the previous plan put the vehicle now; call it while
-        waiting for the measurement, then :meth:`feedback`. The tracker's preparation
-        needs the new plan, so it runs inside :meth:`feedback`.
+        linearises it where the previous plan put the vehicle now, and prepares the
+        tracker the same way (its QP's matrices do not depend on the plan it follows:
+        the new plan enters in :meth:`feedback` through its linear term alone); call it
+        while waiting for the measurement, then :meth:`feedback`.
 
         Parameters
         ----------
@@ -336,12 +337,15 @@ class Controller:
         t = read_time(t, self._last_t)
         if self._phase > 0:
             self._prepare_between_plans(t)
-        elif self._same_models:
-            self.replanner._prepare_checked(t, self._nu)
         else:
-            # the planner's last input is the velocity last measured
-            np.take(self._x, self._plan_input_cols, out=self._plan_u)
-            self.replanner._prepare_checked(t, self._plan_u)
+            if self._same_models:
+                self.replanner._prepare_checked(t, self._nu)
+            else:
+                # the planner's last input is the velocity last measured
+                np.take(self._x, self._plan_input_cols, out=self._plan_u)
+                self.replanner._prepare_checked(t, self._plan_u)
+            # with the last plan: the new one changes only the gradient (feedback)
+            self.tracker._prepare_checked(self._nu)
         self._t = t
         self._last_t = t
         self._prepared = True
@@ -387,7 +391,7 @@ class Controller:
                 plan = self.replanner._feedback_checked(self._plan_x)
             # the plan's states into their columns of the tracker's reference (the rest unweighted)
             K.place_rows(plan, self._plan_rows, self._plan_state_cols, self.tracker.cost.reference)
-            self.tracker._prepare_checked(self._nu)
+            self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
             info.replanned = True
         nu = self.tracker._feedback_checked(self._x)
@@ -423,7 +427,7 @@ class Controller:
                 np.take(self._x, self._plan_state_cols, out=self._plan_x)
                 plan = self.replanner._feedback_checked(self._plan_x)
             sampler.fill(plan, 0, self.tracker.cost.reference)
-            self.tracker._prepare_checked(self._nu)
+            self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
         else:
             info.clearance = sampler.clearance(self._x)

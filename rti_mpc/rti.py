@@ -370,6 +370,29 @@ class RtiCore:
         self.info.preparation_time = (time.perf_counter_ns() - t_start) * 1e-9
         self.info.feedback_time = 0.0
 
+    def refresh_gradient(self, cost: Cost) -> None:
+        """Take in cost data that arrived after :meth:`prepare` and change only its gradient.
+
+        For a cost whose Hessian does not depend on the new data (the tracker's: its
+        reference enters the residuals linearly, see
+        :class:`~rti_mpc.tracker.TrackingCost`), so the backend keeps its
+        factorisation and only its linear term is rewritten: the QP is the one a
+        preparation with these data would have made, to the last bit. Call it between
+        :meth:`prepare` and :meth:`feedback`; it does nothing before the first step
+        (or after a cold restart), whose feedback linearises with the data it finds.
+
+        Parameters
+        ----------
+        cost : Cost
+            The layer's cost, its new data set.
+        """
+        if self._cold or not self._prepared:
+            return
+        t_start = time.perf_counter_ns()
+        self.qp.stage_cost = cost.linearise(self)
+        self.backend.refresh_gradient()
+        self.info.preparation_time += (time.perf_counter_ns() - t_start) * 1e-9
+
     def feedback(self, x0: np.ndarray, cost: Cost) -> StepInfo:
         """The feedback phase: pin the measured state, solve, fall back if the solve fails.
 

@@ -34,7 +34,10 @@ class TrackingCost:
     """Weighted tracking error to a given trajectory, plus input weights.
 
     Stage k = 1..N-1 weighs the pose error with Q, the last stage with Q0 (eq. 7);
-    heading errors are wrapped to (-pi, pi].
+    heading errors are wrapped to (-pi, pi]. The residuals are linear in the
+    reference (the wrap has slope 1), so its Gauss-Newton Hessian does not depend on
+    the reference: a new reference changes only the gradient
+    (:meth:`~rti_mpc.RtiCore.refresh_gradient`).
 
     Parameters
     ----------
@@ -173,18 +176,34 @@ class Tracker:
             If ``eta_plan`` has the wrong shape or a non-finite entry, or ``nu_prev``
             the wrong size or a non-finite entry.
         """
-        if np.shape(eta_plan) != self.cost.reference.shape:
-            raise ValueError(
-                f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
-            )
-        self.cost.reference[:] = eta_plan
-        if not K.all_finite(self.cost.reference.reshape(-1)):
-            raise ValueError("eta_plan: expected finite numbers")
+        self._read_plan(eta_plan)
         if nu_prev is None:
             self._u_prev[:] = self._output
         else:
             read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
         self._prepare_checked(self._u_prev)
+
+    def update_plan(self, eta_plan: np.ndarray) -> None:
+        """Replace the trajectory to follow between :meth:`prepare` and :meth:`feedback`.
+
+        The trajectory enters the tracker's QP through its linear term alone (the
+        tracking residuals are linear in it), so a plan that arrives after the
+        preparation costs a gradient refresh, not a second preparation; the QP is the
+        one :meth:`prepare` with this plan would have made, to the last bit. Prepare
+        with the last plan while waiting, then call this and :meth:`feedback`.
+
+        Parameters
+        ----------
+        eta_plan : ndarray, shape (N+1, nx)
+            Trajectory to follow (see :meth:`step`).
+
+        Raises
+        ------
+        ValueError
+            If ``eta_plan`` has the wrong shape or a non-finite entry.
+        """
+        self._read_plan(eta_plan)
+        self._refresh_plan()
 
     def feedback(self, eta: np.ndarray) -> np.ndarray:
         """The feedback phase: solve from the measured state.
@@ -208,6 +227,20 @@ class Tracker:
         """
         read_state(eta, self._x)
         return self._feedback_checked(self._x)
+
+    def _read_plan(self, eta_plan: np.ndarray) -> None:
+        """Check ``eta_plan`` into ``cost.reference`` (left unchanged if it is refused)."""
+        if np.shape(eta_plan) != self.cost.reference.shape:
+            raise ValueError(
+                f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
+            )
+        if not K.all_finite(np.asarray(eta_plan, dtype=float).reshape(-1)):
+            raise ValueError("eta_plan: expected finite numbers")
+        self.cost.reference[:] = eta_plan
+
+    def _refresh_plan(self) -> None:
+        """Take ``cost.reference``, changed since the preparation, into the prepared QP."""
+        self.core.refresh_gradient(self.cost)
 
     def _prepare_checked(self, u_prev: np.ndarray) -> None:
         """:meth:`prepare` with ``cost.reference`` filled and ``u_prev`` checked."""

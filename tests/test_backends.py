@@ -292,6 +292,50 @@ def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
         x = rti_mpc.model.euler_step(x, nu, scenario.dt)
 
 
+def _moving_plan(k, horizon=9, dt=0.05):
+    """A plan that changes from sample to sample: a weaving line at a varying speed."""
+    s = (k + np.arange(horizon + 1)) * dt
+    plan = np.zeros((horizon + 1, 3))
+    plan[:, 0] = s * (1.0 + 0.3 * math.sin(0.2 * k))
+    plan[:, 1] = 0.4 * np.sin(2.0 * s)
+    plan[:, 2] = np.arctan2(0.8 * np.cos(2.0 * s), 1.0)
+    return plan
+
+
+@pytest.mark.parametrize("backend, unit_scaling", [(b, False) for b in BACKENDS] + [("osqp", True)])
+def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling):
+    """Preparing with the last plan and taking the new one in through the gradient
+    (``update_plan``) gives the very numbers a preparation with the new plan gives."""
+    settings = TrackerSettings(solver=SolverSettings(backend=backend, unit_scaling=unit_scaling))
+    direct, late = Tracker(settings), Tracker(settings)
+    x = np.array([0.0, 0.1, 0.0])
+    previous = _moving_plan(0)
+    for k in range(60):
+        plan = _moving_plan(k)
+        direct.prepare(plan)
+        late.prepare(previous)
+        late.update_plan(plan)
+        nu = direct.feedback(x).copy()
+        np.testing.assert_array_equal(late.feedback(x), nu)
+        np.testing.assert_array_equal(late.prediction, direct.prediction)
+        assert late.info.objective == direct.info.objective
+        previous = plan
+        x = rti_mpc.model.euler_step(x, nu, settings.dt)
+
+
+def test_a_refused_late_plan_keeps_the_prepared_one():
+    tracker = Tracker(TrackerSettings())
+    plan = _moving_plan(0)
+    tracker.prepare(plan)
+    bad = plan.copy()
+    bad[3, 1] = math.nan
+    with pytest.raises(ValueError, match="eta_plan"):
+        tracker.update_plan(bad)
+    with pytest.raises(ValueError, match="eta_plan"):
+        tracker.update_plan(plan[:5])
+    np.testing.assert_array_equal(tracker.cost.reference, plan)
+
+
 @pytest.mark.parametrize("kind", ["tracker", "replanner"])
 def test_osqp_in_unit_free_variables_solves_the_same_qp(kind):
     """With ``unit_scaling`` OSQP solves for scaled variables; unscaled, its solution is the

@@ -175,3 +175,11 @@ def test_runner_writes_table_and_json(tmp_path: Path, capsys: pytest.CaptureFixt
     assert data["quick"] is True and row["steps"] == max(60, int(run.QUICK_FRACTION * 320))
     assert all(math.isfinite(row["rt"][k]) for k in ("rms_m", "min_clearance_m", "step_median_us"))
     assert text in capsys.readouterr().out
+
+
+def test_runner_help_prints_and_exits_cleanly(capsys: pytest.CaptureFixture) -> None:
+    # argparse formats help strings with %: a bare percent sign made --help a traceback
+    with pytest.raises(SystemExit) as stop:
+        run.main(["--help"])
+    assert stop.value.code == 0
+    assert "% of each scene's steps" in capsys.readouterr().out

@@ -381,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", action="append", choices=BACKENDS)
     parser.add_argument("--plant", action="append", choices=tuple(PLANTS))
     parser.add_argument("--quick", action="store_true",
-                        help=f"run {QUICK_FRACTION:.0%} of each scene's steps (at least 60)")
+                        help=f"run {100 * QUICK_FRACTION:g}%% of each scene's steps (at least 60)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="folder for stress.md/.json")
     parser.add_argument("--label", default="", help="what was measured (e.g. a commit), for the header")
     args = parser.parse_args(argv)

@@ -17,6 +17,12 @@ from .dynamics import linear_rollout
 from .geometry import INF
 
 
+@njit(cache=True, inline="always")
+def active(k, nu, n_free):
+    """Columns of the free inputs that x_k depends on: those applied before stage k."""
+    return nu * min(k, n_free)
+
+
 @njit(cache=True)
 def condense(
     x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
@@ -45,7 +51,6 @@ def condense(
     n_rows = rhs.shape[1]
     n_var = H.shape[0]
     H[:, :] = 0.0
-    f0[:] = 0.0
     F[:, :] = 0.0
     A[:, :] = 0.0
     # state sensitivities: M_{k+1} = A_k M_k, G_{k+1} = A_k G_k + B_k S_k, e_{k+1} = A_k e_k + c_k
@@ -66,21 +71,25 @@ def condense(
                 for j in range(nx):
                     value += dyn_A[k, i, j] * M[k, j, m]
                 M[k + 1, i, m] = value
-            for m in range(n_w):
+            # x_k depends on the inputs applied before stage k only: columns from
+            # active(k) on are zero (so are their products, which are not formed)
+            for m in range(active(k, nu, n_free)):
                 value = 0.0
                 for j in range(nx):
                     value += dyn_A[k, i, j] * G[k, j, m]
                 G[k + 1, i, m] = value
+            for m in range(active(k, nu, n_free), n_w):
+                G[k + 1, i, m] = 0.0
             for j in range(nu):
                 G[k + 1, i, col + j] += dyn_B[k, i, j]
     # stage costs over z_k = [x_k, u_{k-1}] = Zx x0 + Zw w + ze, in absolute variables
     for k in range(1, n_stages + 1):
         Hk = stage_hessian[k - 1]
-        gk = stage_gradient[k - 1]
         col = nu * min(k - 1, last)
         # T = Hk Zw (nz, n_w): Zw = [G_k; selection of w_{k-1}], and HM = Hk Zx (nz, nx):
         # Zx = [M_k; 0]; the tracker's Hk is diagonal, so its zeros are skipped (adding
         # their products would add exact zeros: the sums are the same numbers)
+        n_act = active(k, nu, n_free)
         T[:, :] = 0.0
         HM[:, :] = 0.0
         for a in range(nz):
@@ -88,37 +97,34 @@ def condense(
                 h = Hk[a, b]
                 if h == 0.0:
                     continue
-                for m in range(n_w):
+                for m in range(n_act):
                     T[a, m] += h * G[k, b, m]
                 for p in range(nx):
                     HM[a, p] += h * M[k, b, p]
             for j in range(nu):
                 T[a, col + j] += Hk[a, nx + j]
-        # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0]
-        for a in range(nz):
-            value = gk[a]
-            for b in range(nx):
-                value += Hk[a, b] * (e[k, b] - x_lin[k, b])
-            for j in range(nu):
-                value -= Hk[a, nx + j] * w_lin[min(k - 1, last), j]
-            lin[a] = value
-        # H += Zw' T, f0 += Zw' lin, F += Zw' HM: the state rows of Zw are G_k ...
+        # H += Zw' T, F += Zw' HM: the state rows of Zw are G_k (rows of an unweighted
+        # state, zero in T and HM, are skipped) ...
         for b in range(nx):
-            for m in range(n_w):
+            weighted = False
+            for a in range(nz):
+                if Hk[b, a] != 0.0:
+                    weighted = True
+            if not weighted:
+                continue
+            for m in range(n_act):
                 gbm = G[k, b, m]
                 if gbm == 0.0:
                     continue
-                for m2 in range(n_w):
+                for m2 in range(n_act):
                     H[m, m2] += gbm * T[b, m2]
-                f0[m] += gbm * lin[b]
                 for p in range(nx):
                     F[m, p] += gbm * HM[b, p]
         # ... and its input rows select w_{k-1}
         for j in range(nu):
             m = col + j
-            for m2 in range(n_w):
+            for m2 in range(n_act):
                 H[m, m2] += T[nx + j, m2]
-            f0[m] += lin[nx + j]
             for p in range(nx):
                 F[m, p] += HM[nx + j, p]
     # increment weights (first increment from the last applied input) and LM damping
@@ -126,17 +132,15 @@ def condense(
         for i in range(nu):
             m = nu * j + i
             H[m, m] += 2.0 * r_delta[i] + 2.0 * lm_weight[i]
-            f0[m] -= 2.0 * lm_weight[i] * w_lin[j, i]
             if j >= 1:
                 H[m - nu, m - nu] += 2.0 * r_delta[i]
                 H[m - nu, m] -= 2.0 * r_delta[i]
                 H[m, m - nu] -= 2.0 * r_delta[i]
-    for i in range(nu):
-        f0[i] -= 2.0 * r_delta[i] * u_prev[i]
     # slacks
     for m in range(n_w, n_var):
         H[m, m] += 2.0 * slack_quadratic
-        f0[m] += slack_linear
+    condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight, u_prev,
+                       slack_linear, G, e, lin, f0)
     # simple bounds
     for j in range(n_free):
         for i in range(nu):
@@ -175,6 +179,54 @@ def condense(
             else:
                 lower0[n_var + r] = rhs[k, o] - nx_ * e[k + 1, position_x] - ny_ * e[k + 1, position_y]
             upper0[n_var + r] = INF
+
+
+@njit(cache=True)
+def condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight, u_prev,
+                       slack_linear, G, e, lin, f0):
+    """The condensed linear term ``f0`` from the stage terms and the sensitivities of :func:`condense`.
+
+    Apart from :func:`condense` (which calls it) so that a cost whose gradient changed
+    after the preparation, and not its Hessian (a tracker's new reference), refreshes
+    ``f0`` (n,) alone: ``G`` and ``e`` are still those :func:`condense` wrote.
+    ``lin`` (nz,) is scratch.
+    """
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    n_free, nu = w_lin.shape
+    nz = nx + nu
+    last = n_free - 1
+    f0[:] = 0.0
+    for k in range(1, n_stages + 1):
+        Hk = stage_hessian[k - 1]
+        gk = stage_gradient[k - 1]
+        col = nu * min(k - 1, last)
+        # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0] ...
+        for a in range(nz):
+            value = gk[a]
+            for b in range(nx):
+                value += Hk[a, b] * (e[k, b] - x_lin[k, b])
+            for j in range(nu):
+                value -= Hk[a, nx + j] * w_lin[min(k - 1, last), j]
+            lin[a] = value
+        # ... through Zw: its state rows are G_k, its input rows select w_{k-1}
+        for b in range(nx):
+            if lin[b] == 0.0:  # an unweighted state
+                continue
+            for m in range(active(k, nu, n_free)):
+                gbm = G[k, b, m]
+                if gbm != 0.0:
+                    f0[m] += gbm * lin[b]
+        for j in range(nu):
+            f0[col + j] += lin[nx + j]
+    # Levenberg-Marquardt damping, the first increment from the last applied input, slacks
+    for j in range(n_free):
+        for i in range(nu):
+            f0[nu * j + i] -= 2.0 * lm_weight[i] * w_lin[j, i]
+    for i in range(nu):
+        f0[i] -= 2.0 * r_delta[i] * u_prev[i]
+    for m in range(n_free * nu, f0.shape[0]):
+        f0[m] += slack_linear
 
 
 @njit(cache=True)

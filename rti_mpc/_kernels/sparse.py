@@ -30,42 +30,22 @@ def fill_sparse(
     nu = w_lin.shape[1]
     nz = nx + nu
     n_free = w_lin.shape[0]
-    last = n_free - 1
     p_data[:] = p_const
-    q[:] = q_const
-    constant = stage_cost
     # stage Gauss-Newton blocks over [x_k, u_{k-1}]
     for k in range(1, n_stages + 1):
         H = stage_hessian[k - 1]
-        g = stage_gradient[k - 1]
-        j = min(k - 1, last)
-        xk = nx * k
-        wj = w_offset + nu * j
         entry = 0
         for a in range(nz):
             for b in range(a, nz):
                 p_data[p_stage_map[k - 1, entry]] += H[a, b]
                 entry += 1
-        for a in range(nz):
-            hz = 0.0
-            for b in range(nz):
-                zb = x_lin[k, b] if b < nx else w_lin[j, b - nx]
-                hz += H[a, b] * zb
-            za = x_lin[k, a] if a < nx else w_lin[j, a - nx]
-            index = xk + a if a < nx else wj + a - nx
-            q[index] += g[a] - hz
-            constant += -g[a] * za + 0.5 * hz * za
-    # increment weights: the first increment is from the last applied input
-    for i in range(nu):
-        q[w_offset + i] -= 2.0 * r_delta[i] * u_prev[i]
-        constant += r_delta[i] * u_prev[i] * u_prev[i]
     # Levenberg-Marquardt damping of the free inputs around the linearisation point
     for i in range(nu):
         if lm_weight[i] > 0.0:
             for j in range(n_free):
                 p_data[w_diag_map[nu * j + i]] += 2.0 * lm_weight[i]
-                q[w_offset + nu * j + i] -= 2.0 * lm_weight[i] * w_lin[j, i]
-                constant += lm_weight[i] * w_lin[j, i] * w_lin[j, i]
+    constant = sparse_gradient(x_lin, w_lin, stage_hessian, stage_gradient, stage_cost, q_const,
+                               r_delta, lm_weight, u_prev, w_offset, q)
     # linearised dynamics: x_{k+1} - A_k x_k - B_k u_k = c_k
     n_a = a_rows.shape[0]
     n_b = b_rows.shape[0]
@@ -99,6 +79,49 @@ def fill_sparse(
             row = hs_row + k * n_rows + o
             lower[row] = rhs[k, o]
             upper[row] = INF
+    return constant
+
+
+@njit(cache=True)
+def sparse_gradient(x_lin, w_lin, stage_hessian, stage_gradient, stage_cost, q_const, r_delta,
+                    lm_weight, u_prev, w_offset, q):
+    """Write the sparse form's ``q`` from the stage terms; return the objective's constant.
+
+    Apart from :func:`fill_sparse` (which calls it) so that a cost whose gradient
+    changed after the preparation, and not its Hessian (a tracker's new reference),
+    refreshes ``q`` alone.
+    """
+    n_stages = x_lin.shape[0] - 1
+    nx = x_lin.shape[1]
+    n_free, nu = w_lin.shape
+    nz = nx + nu
+    last = n_free - 1
+    q[:] = q_const
+    constant = stage_cost
+    for k in range(1, n_stages + 1):
+        H = stage_hessian[k - 1]
+        g = stage_gradient[k - 1]
+        j = min(k - 1, last)
+        xk = nx * k
+        wj = w_offset + nu * j
+        for a in range(nz):
+            hz = 0.0
+            for b in range(nz):
+                zb = x_lin[k, b] if b < nx else w_lin[j, b - nx]
+                hz += H[a, b] * zb
+            za = x_lin[k, a] if a < nx else w_lin[j, a - nx]
+            index = xk + a if a < nx else wj + a - nx
+            q[index] += g[a] - hz
+            constant += -g[a] * za + 0.5 * hz * za
+    # increment weights: the first increment is from the last applied input
+    for i in range(nu):
+        q[w_offset + i] -= 2.0 * r_delta[i] * u_prev[i]
+        constant += r_delta[i] * u_prev[i] * u_prev[i]
+    for i in range(nu):
+        if lm_weight[i] > 0.0:
+            for j in range(n_free):
+                q[w_offset + nu * j + i] -= 2.0 * lm_weight[i] * w_lin[j, i]
+                constant += lm_weight[i] * w_lin[j, i] * w_lin[j, i]
     return constant
 
 

@@ -48,6 +48,13 @@ class Backend(Protocol):
     def prepare(self) -> None:
         """Read the stage QP (its linearisation is complete; ``qp.x0`` is not yet set)."""
 
+    def refresh_gradient(self) -> None:
+        """The stage gradients changed since :meth:`prepare`, the Hessians not: take them in.
+
+        Cheap (no factorisation): for a cost whose data arrive with the measurement
+        and enter only its gradient (the tracker's reference).
+        """
+
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Solve with ``qp.x0`` pinned; on success write ``qp.z`` (and the duals)."""
 

@@ -13,7 +13,12 @@ import time
 import daqp
 import numpy as np
 
-from .._kernels.condense import condense, condensed_measurement, expand_finite
+from .._kernels.condense import (
+    condense,
+    condensed_gradient,
+    condensed_measurement,
+    expand_finite,
+)
 from .._kernels.geometry import INF
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
@@ -118,6 +123,12 @@ class DaqpBackend:
             self._model.update(H=self.H, A=self.A)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
             self._model.update(H=self.H)
+
+    def refresh_gradient(self) -> None:
+        """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
+        qp = self.qp
+        condensed_gradient(qp.x, qp.w, qp.cost_H, qp.cost_g, qp.r_delta, qp.lm_weight, qp.u_prev,
+                           qp.slack_linear, self._G, self._e, self._lin, self.f0)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""

@@ -57,6 +57,7 @@ class OsqpBackend:
         self._zeros_m = np.zeros(self.form.layout.n_con)
         self.iterations = 0
         self.solve_time = 0.0
+        self._q_pending = False
         self._setup()
 
     def _scales(self) -> None:
@@ -134,6 +135,7 @@ class OsqpBackend:
 
     def prepare(self) -> None:
         """Write the sparse QP and hand P, A and q to OSQP, which refactorises now."""
+        self._q_pending = False
         self.form.fill()
         p_data, a_data, q = self._data()
         if self._ext is not None:
@@ -142,18 +144,27 @@ class OsqpBackend:
         else:  # pragma: no cover - only if osqp's wrapper changes shape
             self._solver.update(Px=p_data, Ax=a_data, q=q)
 
+    def refresh_gradient(self) -> None:
+        """Rewrite ``q`` (the stage gradients changed, the Hessians not); OSQP gets it with the bounds."""
+        self.form.refresh_gradient()
+        self._q_pending = True
+
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Pin x0, warm-start from ``qp.z`` and the shifted duals, solve."""
         form, qp = self.form, self.qp
         form.pin_initial_state()
         lower, upper = self._bounds()
+        q = None
+        if self._q_pending:
+            self._q_pending = False
+            q = np.multiply(form.q, self._d, out=self._qs) if self._unit else form.q
         z, y = qp.z, self.y
         if self._unit:
             z, y = np.divide(qp.z, self._d, out=self._zs), np.multiply(self.y, self._e, out=self._ys)
         t0 = time.perf_counter_ns()
         if self._ext is not None:
             ext = self._ext
-            ext.update_data_vec(q=None, l=lower, u=upper)
+            ext.update_data_vec(q=q, l=lower, u=upper)
             if warm_start:
                 ext.warm_start(z, y)
             else:
@@ -162,7 +173,7 @@ class OsqpBackend:
             result = ext.info
             solution = ext.solution
         else:  # pragma: no cover
-            self._solver.update(l=lower, u=upper)
+            self._solver.update(l=lower, u=upper, **({} if q is None else {"q": q}))
             self._solver.warm_start(x=z if warm_start else self._zeros_n,
                                     y=y if warm_start else self._zeros_m)
             out = self._solver.solve(raise_error=False)

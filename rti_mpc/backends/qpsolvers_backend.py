@@ -58,6 +58,10 @@ class QpsolversBackend:
         """Write the sparse QP."""
         self.form.fill()
 
+    def refresh_gradient(self) -> None:
+        """Rewrite ``q`` (the stage gradients changed, the Hessians not)."""
+        self.form.refresh_gradient()
+
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Build the problem with x0 pinned and solve it with the named solver."""
         qp = self.qp

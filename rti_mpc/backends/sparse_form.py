@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._kernels import fill_sparse
 from .._kernels.geometry import INF
+from .._kernels.sparse import fill_sparse, sparse_gradient
 from ..stage_qp import StageQp
 from .sparse_layout import SparseLayout, build_sparse_layout
 
@@ -48,6 +48,12 @@ class SparseForm:
             qp.row_normals, qp.row_rhs, lay.hs_map, lay.hs_row, qp.w_offset,
             self.a_data, self.p_data, self.q, self.lower, self.upper,
         )
+
+    def refresh_gradient(self) -> None:
+        """Rewrite ``q`` alone: the stage gradients changed since :meth:`fill`, the Hessians not."""
+        qp, lay = self.qp, self.layout
+        sparse_gradient(qp.x, qp.w, qp.cost_H, qp.cost_g, qp.stage_cost, lay.q_const, qp.r_delta,
+                        qp.lm_weight, qp.u_prev, qp.w_offset, self.q)
 
     def pin_initial_state(self) -> None:
         """Write ``qp.x0`` into the initial-state rows."""
