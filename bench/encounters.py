@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{platform.python_version()}{source}. "
         f"Kinematic Euler plant, dt {E.DT} s, horizons {E.HORIZON} / {E.CONTROL_HORIZON}, "
         f"limits {E.LIMITS.upper.tolist()}, hull {E.HULL} m, `pass_side = \"starboard\"`, "
-        "damping on every input (see `tests/encounter_scenes.py`).",
+        "otherwise the library's defaults (see `tests/encounter_scenes.py`).",
         "",
         "Clearance: the smallest distance [m] between a vehicle and an obstacle's inflated "
         "disc over the run (negative: a collision). Side: where the nearest obstacle was at "

@@ -50,12 +50,10 @@ HORIZON = 20
 CONTROL_HORIZON = 3
 HULL = 0.3
 LIMITS = Limits(2.0, 2.0, 1.0)
-# damping on every input: two vehicles predicting each other from their current
-# velocity otherwise drive each other into period-2 chatter close up (it vanishes at a
-# converged plan, so the NLP below is the same with or without it)
+# the library's default damping (the Levenberg-Marquardt terms vanish at a converged
+# plan, so the NLP below is the same with any damping)
 REPLANNER = ReplannerSettings(horizon=HORIZON, control_horizon=CONTROL_HORIZON, dt=DT,
-                              obstacle_range=1.0, limits=LIMITS, pass_side="starboard",
-                              damping=(10.0, 10.0, 10.0))
+                              obstacle_range=1.0, limits=LIMITS, pass_side="starboard")
 TRACKER = TrackerSettings(horizon=HORIZON, control_horizon=CONTROL_HORIZON, dt=DT,
                           limits=LIMITS)
 HEAD_ON = math.radians(22.5)  # the documented rule's head-on sector
