@@ -73,8 +73,8 @@ class ControllerInfo:
 
     @property
     def fallback(self) -> bool:
-        """Whether either layer fell back in the last step."""
-        return self.replanner.fallback or self.tracker.fallback
+        """Whether either layer fell back in the last step (the re-planner only if it ran)."""
+        return (self.replanner.fallback and self.replanned) or self.tracker.fallback
 
 
 STALL_WINDOW = 2.0
@@ -102,8 +102,9 @@ class Controller:
         the last plan in between, sampled at its own times (linear interpolation, the
         heading on the shortest arc). A re-planner k times slower looks k times further
         ahead with the same stages, at a k-th of the average cost; on a sample without a
-        re-plan, :meth:`prepare` also does the tracker's preparation, so
-        :meth:`feedback` is the tracker's feedback alone.
+        re-plan, :meth:`feedback` is the tracker's feedback alone, and ``info.replanner``
+        still describes the last re-plan (``info.replanned`` says whether this sample
+        made one).
     vehicle_radius : float
         Hull radius [m] that inflates every obstacle.
     max_obstacles : int, optional
@@ -291,8 +292,9 @@ class Controller:
             any branch.
         t : float
             Time since the scenario's start [s]; never decreasing between calls.
-            Call once per sample ``dt``: each call shifts the warm start by one
-            sample whatever ``t`` says (after a pause, :meth:`reset` first).
+            Call once per sample ``dt``: each call advances the layers by one sample
+            (the tracker's warm start by one sample, the re-planner's by one of its own
+            at each re-plan) whatever ``t`` says (after a pause, :meth:`reset` first).
 
         Returns
         -------
@@ -321,7 +323,9 @@ class Controller:
         linearises it where the previous plan put the vehicle now, and prepares the
         tracker the same way (its QP's matrices do not depend on the plan it follows:
         the new plan enters in :meth:`feedback` through its linear term alone); call it
-        while waiting for the measurement, then :meth:`feedback`.
+        while waiting for the measurement, then :meth:`feedback`. At a sample without a
+        re-plan (``replan_every`` > 1) only the tracker is prepared, on the last plan
+        sampled at this sample's stages.
 
         Parameters
         ----------

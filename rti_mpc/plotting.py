@@ -522,7 +522,7 @@ def animate(result: SimResult, path: str | os.PathLike, fps: float = 20.0, strid
     """Write a run as an animation: the vehicle, its plan and the obstacles at each time.
 
     Each frame shows the global reference, the path so far, the vehicle (a marker
-    and a heading line), the horizon plan made at that sample, and every obstacle
+    and a heading line), the last plan made at or before that sample, and every obstacle
     where it was then (its inflated region; moving ones follow ``result.obstacle_track``;
     one that does not exist yet, under ``appears_at``, is left out), with the time.
 

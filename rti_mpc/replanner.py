@@ -257,10 +257,15 @@ class ReplanningCost:
                     del slot_of[ids[s]]
                 ids[s] = ob.id
                 slot_of[ob.id] = s
+                # a new track: no side chosen yet, nor an encounter (the sides decided for
+                # the slot's old track in a preparation under way are cleared too, or the
+                # feedback would latch them onto the new one)
                 if memory.shape[0]:
-                    memory[s] = self.preferred_side  # a new track: no side chosen yet
+                    memory[s] = self.preferred_side
+                    self.side_chosen[s] = 0.0
                 if self.encounter_side.shape[0]:
-                    self.encounter_side[s] = 0.0  # nor an encounter
+                    self.encounter_side[s] = 0.0
+                    self._encounter_next[s] = 0.0
             # byte copy of the packed row: a tenth of a numpy row assignment's time
             rows[40 * s : 40 * s + 40] = ob._bytes  # type: ignore[attr-defined]
         active = self._active_flags

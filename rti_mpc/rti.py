@@ -373,13 +373,14 @@ class RtiCore:
     def refresh_gradient(self, cost: Cost) -> None:
         """Take in cost data that arrived after :meth:`prepare` and change only its gradient.
 
-        For a cost whose Hessian does not depend on the new data (the tracker's: its
-        reference enters the residuals linearly, see
-        :class:`~rti_mpc.tracker.TrackingCost`), so the backend keeps its
-        factorisation and only its linear term is rewritten: the QP is the one a
-        preparation with these data would have made, to the last bit. Call it between
-        :meth:`prepare` and :meth:`feedback`; it does nothing before the first step
-        (or after a cold restart), whose feedback linearises with the data it finds.
+        For a cost whose Hessian and clearance rows do not depend on the new data (the
+        tracker's: its reference enters the residuals linearly, see
+        :class:`~rti_mpc.tracker.TrackingCost`, and it has no clearance rows), so the
+        backend keeps its factorisation and only its linear term is rewritten: the QP is
+        the one a preparation with these data would have made, to the last bit. Call it
+        between :meth:`prepare` and :meth:`feedback`; it does nothing before the first
+        step (or after a cold restart), whose feedback linearises with the data it
+        finds. Its time counts in ``info.preparation_time``.
 
         Parameters
         ----------

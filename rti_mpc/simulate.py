@@ -109,7 +109,8 @@ class SimResult:
         Seconds per step, whole and per layer (tracker time 0 for backstepping;
         re-planner time 0 at a sample without a re-plan).
     replanner_status, tracker_status : ndarray of int, shape (n,)
-        :class:`~rti_mpc.SolverStatus` codes (tracker 0 for backstepping).
+        :class:`~rti_mpc.SolverStatus` codes (tracker 0 for backstepping; re-planner 0,
+        ``NOT_RUN``, at a sample without a re-plan).
     iterations : ndarray of int, shape (n, 2)
         OSQP iterations of the re-planner and the tracker.
     fallback : ndarray of bool, shape (n,)
@@ -388,11 +389,13 @@ def simulate(
         rp = ctrl.replanner.info
         if layered:
             tk = ctrl.info.tracker
-            timing[k] = (ctrl.info.total_time, rp.total_time if ctrl.info.replanned else 0.0,
-                         tk.total_time)
-            status[k] = (int(rp.status), int(tk.status))
-            iterations[k] = (rp.iterations, tk.iterations)
-            fallback[k] = rp.fallback or tk.fallback
+            # between re-plans (replan_every > 1) the re-planner did not run: its info is
+            # the last re-plan's, recorded as not run (status 0, no time, no iterations)
+            ran = ctrl.info.replanned
+            timing[k] = (ctrl.info.total_time, rp.total_time if ran else 0.0, tk.total_time)
+            status[k] = (int(rp.status) if ran else 0, int(tk.status))
+            iterations[k] = (rp.iterations if ran else 0, tk.iterations)
+            fallback[k] = ctrl.info.fallback
         else:
             timing[k] = (rp.total_time, rp.total_time, 0.0)
             status[k] = (int(rp.status), 0)

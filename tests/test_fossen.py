@@ -560,6 +560,7 @@ def test_a_full_parameter_set_without_a_preset(heavy_scenario):
     assert "[vehicle.parameters]" in text and "preset =" not in text
     again = scenario_from_dict(tomllib.loads(text), "listed.toml")
     assert again.vehicle_model is full.vehicle_model and again.vehicle_preset is None
+    assert dataclasses.replace(again, source=full.source) == full  # the same but for its file
     # name and added_mass_yaw_coriolis may be left out: the scenario's name, the Munk moment
     values = as_toml_values(HEAVY)
     del values["name"], values["added_mass_yaw_coriolis"]
@@ -615,3 +616,13 @@ def test_parameters_on_the_kinematic_model_are_refused():
     with pytest.raises(ScenarioError) as info:
         scenario_from_dict(data, "kin.toml")
     assert info.value.key == "vehicle.parameters" and "kinematic model has no" in str(info.value)
+
+
+def test_parameters_compare_by_content():
+    otter = preset("otter")
+    params, _ = fossen_parameters(otter)
+    same = dataclasses.replace(params)  # a new object with equal numbers
+    assert same is not params and same == params and hash(same) == hash(params)
+    heavier = dataclasses.replace(params, mass_rigid=params.mass_rigid * 1.01)
+    assert heavier != params
+    assert dataclasses.replace(params, name="other") != params

@@ -477,3 +477,18 @@ def test_a_preferred_side_needs_the_side_memory():
         ReplannerSettings(pass_side="starboard", side_hysteresis=False)
     with pytest.raises(ValueError, match=r"ReplannerSettings\.pass_side"):
         ReplannerSettings(pass_side="left")
+
+
+def test_a_new_track_between_prepare_and_feedback_starts_with_no_side():
+    """A slot given to a new id while a preparation is under way: the sides that preparation
+    chose for the slot's old track must not be remembered for the new one."""
+    controller = _controller()
+    cost = controller.replanner.cost
+    far = (5.0, 5.0)  # nowhere near the path: no side is chosen for it by the kernel
+    controller.update_obstacles([TrackedObstacle("a", far, 0.3)])
+    controller.step([0.0, 0.0, 0.0], 0.0)  # warm from now on: feedback does not re-linearise
+    controller.prepare(0.05)
+    cost.side_chosen[0] = 1.0  # as if the preparation had chosen a side for "a"
+    controller.update_obstacles([TrackedObstacle("z", far, 0.3)])  # "a" gone, "z" new
+    controller.feedback([0.05, 0.0, 0.0])
+    assert cost.side_memory[0] == 0.0

@@ -274,3 +274,21 @@ def test_a_re_planner_dt_in_a_file_loads_and_lists_back():
     assert scenario_from_dict(tomllib.loads(text), "slow.toml") == scenario
     # without the key: a comment says what that means
     assert "# dt not set: the sample time" in scenario_listing(load_scenario("circle"))
+
+
+def test_between_re_plans_the_re_planner_is_reported_as_not_run():
+    """``info.replanner`` keeps the last re-plan's numbers; a failure there must not be
+    reported again at the samples that do not re-plan (k = 3)."""
+    scenario = slower(load_scenario("circle"), 3)
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    eta = np.array(scenario.initial_state, float)
+    controller.step(eta, 0.0)
+    controller.info.replanner.fallback = True  # as if the re-plan had fallen back
+    assert controller.info.fallback
+    controller.step(eta, scenario.dt)
+    assert not controller.info.replanned and not controller.info.fallback
+    result = rti_mpc.simulate(scenario, steps=9)
+    between = np.arange(9) % 3 != 0
+    assert (result.replanner_status[between] == 0).all()
+    assert (result.iterations[between, 0] == 0).all()
+    assert (result.replanner_status[~between] == int(rti_mpc.SolverStatus.SOLVED)).all()

@@ -405,6 +405,24 @@ class FossenParameters:
         """Number of inputs."""
         return self.actuation.shape[1]
 
+    def _key(self) -> tuple:
+        """Every field's value, arrays as bytes: what equality and the hash compare."""
+        values = []
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            values.append((value.shape, value.tobytes()) if isinstance(value, np.ndarray) else value)
+        return tuple(values)
+
+    def __eq__(self, other: object) -> bool:
+        # by content (the arrays make the generated __eq__ ambiguous): two loads of the
+        # same [vehicle.parameters] are the same vehicle, so their scenarios compare equal
+        if not isinstance(other, FossenParameters):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
 
 def pack_parameters(params: FossenParameters, lags: Any = None) -> np.ndarray:
     """The flat parameter array the numba helpers read.
