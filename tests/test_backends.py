@@ -323,6 +323,36 @@ def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling
         x = rti_mpc.model.euler_step(x, nu, settings.dt)
 
 
+@pytest.mark.parametrize("rescue", ["daqp", None])
+def test_a_late_plan_through_failed_qps_rescues_fallbacks_and_cold_restarts(rescue):
+    """OSQP capped at 4 iterations (it checks termination every 5th) fails every QP: with a
+    rescue backend DAQP (capped at 4 too, enough for it here) solves them, without one the
+    core falls back and restarts cold every 3rd failure; a plan given after the preparation
+    takes each of these paths exactly as a preparation with it."""
+    settings = TrackerSettings(solver=SolverSettings(max_iter=4, rescue=rescue,
+                                                     max_consecutive_failures=3))
+    direct, late = Tracker(settings), Tracker(settings)
+    x = np.array([0.0, 0.1, 0.0])
+    previous = _moving_plan(0)
+    paths = {"rescued": 0, "fallback": 0}
+    with pytest.warns(rti_mpc.RtiMpcWarning):
+        for k in range(40):
+            plan = _moving_plan(k)
+            direct.prepare(plan)
+            late.prepare(previous)
+            late.update_plan(plan)
+            nu = direct.feedback(x).copy()
+            np.testing.assert_array_equal(late.feedback(x), nu)
+            assert (late.info.rescued, late.info.fallback) == (direct.info.rescued,
+                                                               direct.info.fallback)
+            paths["rescued"] += direct.info.rescued
+            paths["fallback"] += direct.info.fallback
+            previous = plan
+            x = rti_mpc.model.euler_step(x, nu, settings.dt)
+    # the paths were taken (else this test would check nothing new)
+    assert paths["rescued" if rescue else "fallback"] >= 5
+
+
 def test_a_refused_late_plan_keeps_the_prepared_one():
     tracker = Tracker(TrackerSettings())
     plan = _moving_plan(0)
