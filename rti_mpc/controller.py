@@ -51,6 +51,8 @@ class ControllerInfo:
         Whether the vehicle has made almost no progress over the last
         ``STALL_WINDOW`` seconds while its reference moved on (see
         :class:`Controller`); one :class:`~rti_mpc.RtiMpcWarning` per stall says why.
+        Judged at each re-plan (every sample with ``replan_every`` = 1), where the
+        global reference is evaluated; it stands in between.
     replanned : bool
         Whether the last sample re-planned: always with ``Controller.replan_every``
         = 1, every k-th sample otherwise (``replanner`` then holds the last re-plan's
@@ -183,8 +185,10 @@ class Controller:
         self._t_prepare = 0
         self.info = ControllerInfo(self.replanner.info, self.tracker.info)
         # the stall detector's ring of (vehicle x, y, reference x, y), one row per sample
-        self._window = max(2, int(round(STALL_WINDOW / self.dt)) + 1)
+        # (written at every re-plan: the global reference is evaluated only then)
+        self._window = max(2, int(round(STALL_WINDOW / (self.dt * every))) + 1)
         self._history = np.zeros((self._window, 4))
+        self._recorded = 0
         self._px, self._py = plan_model.position_indices
         self._phase = 0  # samples since the last re-plan (always 0 with replan_every = 1)
         self._sampler: PlanSampler | None = None
@@ -237,6 +241,7 @@ class Controller:
         self._phase = 0
         self.info.stalled = False
         self.info.steps = 0
+        self._recorded = 0
 
     def set_obstacle_active(self, index: int, active: bool) -> None:
         """Switch an obstacle on or off, e.g. when it comes into sensor view.
@@ -440,11 +445,15 @@ class Controller:
 
     def _watch_progress(self, info: ControllerInfo) -> None:
         """Flag a stall: the vehicle stays put while the reference moves away from it."""
+        if not info.replanned:
+            return  # the flag stands until the next re-plan's reference (replan_every > 1)
+        recorded = self._recorded
+        self._recorded += 1
         moved, reference_moved, lag = K.record_progress(
-            self._history, info.steps % self._window, info.steps > self._window, self._x,
+            self._history, recorded % self._window, recorded > self._window, self._x,
             self._px, self._py, self.replanner.cost.reference[0],
         )
-        if info.steps <= self._window:
+        if recorded <= self._window:
             return
         stalled = (reference_moved >= _STALL_MIN_REFERENCE and lag >= _STALL_MIN_LAG
                    and moved < _STALL_RATIO * reference_moved)

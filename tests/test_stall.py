@@ -25,14 +25,16 @@ def _run(controller, start, dt, steps):
     return np.array(flags), stall_warnings, x
 
 
-def test_a_wall_square_across_the_path_is_reported_as_a_stall_once():
-    # the documented trap: a segment square across the path is a local minimum
+@pytest.mark.parametrize("every", [1, 3])
+def test_a_wall_square_across_the_path_is_reported_as_a_stall_once(every):
+    # the documented trap: a segment square across the path is a local minimum; with the
+    # re-planner at every 3rd sample the detector compares at the re-plans
     reference = rti_mpc.WaypointReference(((0.0, 0.0), (20.0, 0.0)), (0.0, 20.0))
     limits = Limits(2.0, 2.0, 1.0)
     controller = Controller(
         reference, [SegmentObstacle((5.0, -3.0), (5.0, 3.0))],
-        replanner=ReplannerSettings(limits=limits), tracker=TrackerSettings(limits=limits),
-        vehicle_radius=0.2,
+        replanner=ReplannerSettings(limits=limits, dt=0.05 * every),
+        tracker=TrackerSettings(limits=limits), vehicle_radius=0.2,
     )
     flags, caught, x = _run(controller, [0.0, 0.0, 0.0], 0.05, 300)
     assert x[0] < 5.0  # held in front of the wall
