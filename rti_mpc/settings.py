@@ -143,7 +143,11 @@ class SolverSettings:
         lawnmower and long_horizon end 0.00-0.16 % of the scene off, against 1-4 % in
         SI units). Off by default (SI units, the first release): with very small speed
         bounds the length scale makes OSQP's tolerance on positions very tight and its
-        solves slow (the property tests with 0.1 m/s bounds took minutes).
+        solves slow (the property tests with 0.1 m/s bounds took minutes), and where the
+        positions are many length scales away (a reference far from the vehicle) they
+        dominate OSQP's relative tolerance: measured on the tracker with 0.1 m/s bounds and
+        ``scaling = 0``, "solved" inputs 23 % outside their box and increments 46 % outside
+        their rate band (the layer clips its command, so the vehicle never sees them).
     rescue : str or None
         Backend that solves the same QP when ``backend`` fails (iteration cap, time
         limit, inaccurate or non-finite result) before the core falls back: default
