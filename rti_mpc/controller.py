@@ -393,11 +393,7 @@ class Controller:
         if self._sampler is not None:
             self._feedback_multirate(info)
         else:
-            if self._same_models:
-                plan = self.replanner._feedback_checked(self._x)
-            else:
-                np.take(self._x, self._plan_state_cols, out=self._plan_x)
-                plan = self.replanner._feedback_checked(self._plan_x)
+            plan = self._replan()
             # the plan's states into their columns of the tracker's reference (the rest unweighted)
             K.place_rows(plan, self._plan_rows, self._plan_state_cols, self.tracker.cost.reference)
             self.tracker._refresh_plan()
@@ -410,6 +406,13 @@ class Controller:
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
         return self._nu_view
+
+    def _replan(self) -> np.ndarray:
+        """The re-planner's feedback on the measurement (its states, for mixed layers)."""
+        if self._same_models:
+            return self.replanner._feedback_checked(self._x)
+        np.take(self._x, self._plan_state_cols, out=self._plan_x)
+        return self.replanner._feedback_checked(self._plan_x)
 
     def _prepare_between_plans(self, t: float) -> None:
         """:meth:`prepare` at a sample without a re-plan (``replan_every`` > 1).
@@ -430,12 +433,7 @@ class Controller:
         sampler = self._sampler
         assert sampler is not None
         if self._phase == 0:
-            if self._same_models:
-                plan = self.replanner._feedback_checked(self._x)
-            else:
-                np.take(self._x, self._plan_state_cols, out=self._plan_x)
-                plan = self.replanner._feedback_checked(self._plan_x)
-            sampler.fill(plan, 0, self.tracker.cost.reference)
+            sampler.fill(self._replan(), 0, self.tracker.cost.reference)
             self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
         else:
