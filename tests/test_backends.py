@@ -302,25 +302,33 @@ def _moving_plan(k, horizon=9, dt=0.05):
     return plan
 
 
-@pytest.mark.parametrize("backend, unit_scaling", [(b, False) for b in BACKENDS] + [("osqp", True)])
-def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling):
-    """Preparing with the last plan and taking the new one in through the gradient
-    (``update_plan``) gives the very numbers a preparation with the new plan gives."""
-    settings = TrackerSettings(solver=SolverSettings(backend=backend, unit_scaling=unit_scaling))
+def _direct_and_late(settings, steps):
+    """Two trackers on the same moving plans: one prepared with each sample's plan, one
+    prepared with the last plan and given the new one after (``update_plan``). Checks each
+    sample's input is the same to the bit; yields both after every sample."""
     direct, late = Tracker(settings), Tracker(settings)
     x = np.array([0.0, 0.1, 0.0])
     previous = _moving_plan(0)
-    for k in range(60):
+    for k in range(steps):
         plan = _moving_plan(k)
         direct.prepare(plan)
         late.prepare(previous)
         late.update_plan(plan)
         nu = direct.feedback(x).copy()
         np.testing.assert_array_equal(late.feedback(x), nu)
-        np.testing.assert_array_equal(late.prediction, direct.prediction)
-        assert late.info.objective == direct.info.objective
+        yield direct, late
         previous = plan
         x = rti_mpc.model.euler_step(x, nu, settings.dt)
+
+
+@pytest.mark.parametrize("backend, unit_scaling", [(b, False) for b in BACKENDS] + [("osqp", True)])
+def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling):
+    """Preparing with the last plan and taking the new one in through the gradient
+    (``update_plan``) gives the very numbers a preparation with the new plan gives."""
+    settings = TrackerSettings(solver=SolverSettings(backend=backend, unit_scaling=unit_scaling))
+    for direct, late in _direct_and_late(settings, 60):
+        np.testing.assert_array_equal(late.prediction, direct.prediction)
+        assert late.info.objective == direct.info.objective
 
 
 @pytest.mark.parametrize("rescue", ["daqp", None])
@@ -331,24 +339,13 @@ def test_a_late_plan_through_failed_qps_rescues_fallbacks_and_cold_restarts(resc
     takes each of these paths exactly as a preparation with it."""
     settings = TrackerSettings(solver=SolverSettings(max_iter=4, rescue=rescue,
                                                      max_consecutive_failures=3))
-    direct, late = Tracker(settings), Tracker(settings)
-    x = np.array([0.0, 0.1, 0.0])
-    previous = _moving_plan(0)
     paths = {"rescued": 0, "fallback": 0}
     with pytest.warns(rti_mpc.RtiMpcWarning):
-        for k in range(40):
-            plan = _moving_plan(k)
-            direct.prepare(plan)
-            late.prepare(previous)
-            late.update_plan(plan)
-            nu = direct.feedback(x).copy()
-            np.testing.assert_array_equal(late.feedback(x), nu)
+        for direct, late in _direct_and_late(settings, 40):
             assert (late.info.rescued, late.info.fallback) == (direct.info.rescued,
                                                                direct.info.fallback)
             paths["rescued"] += direct.info.rescued
             paths["fallback"] += direct.info.fallback
-            previous = plan
-            x = rti_mpc.model.euler_step(x, nu, settings.dt)
     # the paths were taken (else this test would check nothing new)
     assert paths["rescued" if rescue else "fallback"] >= 5
 
