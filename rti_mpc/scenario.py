@@ -36,7 +36,7 @@ from rti_mpc.geometry import (
 )
 from rti_mpc.models import PRESETS, FossenParameters, Model, fossen3dof_model, kinematic_model
 from rti_mpc.models import preset as _preset_model
-from rti_mpc.models.fossen import fossen_parameters, mass_matrix_problem, pack_parameters
+from rti_mpc.models.fossen import fossen_parameters, mass_matrix_problem
 from rti_mpc.multirate import replan_every
 from rti_mpc.settings import (
     BacksteppingSettings,
@@ -414,12 +414,11 @@ def _vehicle_model(name: str) -> Model:
 def _parameters_model(params: FossenParameters) -> Model:
     """The Model of a file's ``[vehicle.parameters]``, one per parameter set and process.
 
-    Keyed by the content (the packed equations, the names, units and bounds): numba
-    cannot cache these closures, so each new set costs about 3 s of JIT; two files with
-    the same numbers share one model, and so load as equal scenarios.
+    Keyed by the parameters (they compare and hash by content): numba cannot cache
+    these closures, so each new set costs about 3 s of JIT; two files with the same
+    numbers share one model, and so load as equal scenarios.
     """
-    key = ("fossen3dof", params.name, pack_parameters(params).tobytes(), params.input_names,
-           params.input_units, params.input_lower, params.input_upper)
+    key = ("fossen3dof", params)
     if key not in _VEHICLE_MODELS:
         _VEHICLE_MODELS[key] = fossen3dof_model(params)
     return _VEHICLE_MODELS[key]

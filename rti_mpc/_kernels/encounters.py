@@ -9,7 +9,7 @@ that predict each other at constant velocity each see the other's sway as a drif
 across its own path, so each leaves the cone on whichever side that noise says and
 the plain tangent rows then keep it there (measured: two such vehicles head-on passed
 starboard to starboard at some horizons, offsets and speeds; see
-``tests/test_encounters.py``). This kernel classifies each encounter once, latches the
+``tests/test_encounter_rule.py``). This kernel classifies each encounter once, latches the
 side, and the clearance kernel then tilts every stage that has the obstacle ahead on
 the wrong side, not only those inside the cone.
 """

@@ -15,6 +15,7 @@ import math
 from numba import njit
 
 from .costs import adapt_damping, gauss_newton_value
+from .dynamics import clip_inputs
 from .geometry import min_active_clearance
 
 _TWO_PI = 2.0 * math.pi
@@ -99,8 +100,8 @@ def publish_plan(
 def first_input(w, lower, upper, u_prev, rate_step, out):
     """The first free input (w[0]) clipped into the rate band from ``u_prev`` and the box, into ``out``."""
     for i in range(out.shape[0]):
-        value = min(max(w[0, i], u_prev[i] - rate_step[i]), u_prev[i] + rate_step[i])
-        out[i] = min(max(value, lower[i]), upper[i])
+        out[i] = w[0, i]
+    clip_inputs(out.reshape((1, out.shape[0])), lower, upper, u_prev, rate_step)
 
 
 @njit(cache=True)
