@@ -308,7 +308,7 @@ FORMAT_VERSION = 2
 """The scenario format version this loader reads (``format = 2`` at the top of a file)."""
 
 _SOLVER = ("backend", "sqp_iterations", "first_step_iterations", "max_iter", "eps_abs", "eps_rel",
-           "time_limit", "polishing", "warm_start", "rescue", "scaling")
+           "time_limit", "polishing", "warm_start", "rescue", "scaling", "unit_scaling")
 
 # Where each optional key's default lives: the Python field it fills. A file that omits
 # the key gets that field's default, read from the dataclass itself, so file and Python

@@ -148,12 +148,17 @@ class SolverSettings:
         dominate OSQP's relative tolerance: measured on the tracker with 0.1 m/s bounds and
         ``scaling = 0``, "solved" inputs 23 % outside their box and increments 46 % outside
         their rate band (the layer clips its command, so the vehicle never sees them).
+        DAQP (whose condensed QP has no positions) then solves for the inputs in their
+        bounds: its tolerances are absolute too, and forces in newtons made it cycle
+        (the supply vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of
+        400 samples; scaled, a median of 1 iteration and none capped).
     rescue : str or None
         Backend that solves the same QP when ``backend`` fails (iteration cap, time
         limit, inaccurate or non-finite result) before the core falls back: default
-        ``"daqp"``, exact and independent of the units, so an ADMM failure never
-        becomes the vehicle's behaviour while the QP is solvable. ``None``, or the
-        same name as ``backend``, falls back at once (the first release's behaviour).
+        ``"daqp"``, exact (for inputs far from unit size, with ``unit_scaling``), so an
+        ADMM failure never becomes the vehicle's behaviour while the QP is solvable.
+        ``None``, or the same name as ``backend``, falls back at once (the first
+        release's behaviour).
     """
 
     sqp_iterations: int = 1

@@ -133,6 +133,16 @@ class StageQp:
         self.row_rhs = np.full((N, nh), -INF)
         self._x_next = np.zeros(nx)
 
+    def input_scales(self) -> np.ndarray:
+        """Each input's unit for a backend that solves in scaled variables, shape (nu,).
+
+        The larger magnitude of its two bounds, or 1 for an input without a finite,
+        non-zero bound: a scaled input then lies in [-1, 1].
+        """
+        bound = np.maximum(np.abs(self.u_lower), np.abs(self.u_upper))
+        # a bound clipped to INF is no bound
+        return np.where(np.isfinite(bound) & (bound > 0) & (bound < 1e29), bound, 1.0)
+
     def linearise_dynamics(self) -> None:
         """Write ``dyn_A``, ``dyn_B``, ``dyn_c`` around the current iterate ``z``."""
         dynamics, jacobians = self.model.kernel_functions

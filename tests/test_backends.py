@@ -321,7 +321,8 @@ def _direct_and_late(settings, steps):
         x = rti_mpc.model.euler_step(x, nu, settings.dt)
 
 
-@pytest.mark.parametrize("backend, unit_scaling", [(b, False) for b in BACKENDS] + [("osqp", True)])
+@pytest.mark.parametrize("backend, unit_scaling",
+                         [(b, False) for b in BACKENDS] + [("osqp", True), ("daqp", True)])
 def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling):
     """Preparing with the last plan and taking the new one in through the gradient
     (``update_plan``) gives the very numbers a preparation with the new plan gives."""
@@ -363,11 +364,13 @@ def test_a_refused_late_plan_keeps_the_prepared_one():
     np.testing.assert_array_equal(tracker.cost.reference, plan)
 
 
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
 @pytest.mark.parametrize("kind", ["tracker", "replanner"])
-def test_osqp_in_unit_free_variables_solves_the_same_qp(kind):
-    """With ``unit_scaling`` OSQP solves for scaled variables; unscaled, its solution is the
-    dense reference's (the scaling is undone exactly, duals included)."""
-    settings, layer, obstacles = _layer(kind, "osqp", unit_scaling=True)
+def test_a_backend_in_unit_free_variables_solves_the_same_qp(kind, backend):
+    """With ``unit_scaling`` OSQP and DAQP solve for scaled variables; unscaled, their
+    solution is the dense reference's (the scaling is undone exactly, OSQP's duals included;
+    the re-planner's rate and soft clearance rows keep their units in DAQP's)."""
+    settings, layer, obstacles = _layer(kind, backend, unit_scaling=True)
     for seed in range(3):
         point = _random_point(settings, layer, seed)
         _, expected = _dense_reference(kind, settings, obstacles, *point)

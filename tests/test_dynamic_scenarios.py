@@ -24,6 +24,7 @@ import rti_mpc
 import rti_mpc.metrics
 from rti_mpc.errors import ScenarioError
 from rti_mpc.models import preset
+from rti_mpc.plant import DynamicPlant
 from rti_mpc.scenario import load_scenario, scenario_from_dict
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -33,7 +34,7 @@ CURRENT = (0.2, 0.0)  # [m/s] along +x: a head current on parts of every run
 # measured RMS [m] of the dynamic MPC at CURRENT -> the bound the test holds it to
 RMS_BOUND = {"otter-circle": 0.30,        # measured 0.190
              "remus100-polyline": 0.80,   # measured 0.584 (re-planner at 0.3 s, 9 s ahead)
-             "supply-circle": 1.50}       # measured 1.101
+             "supply-circle": 1.20}       # measured 0.814 (DAQP with unit_scaling)
 # the goal: the polyline's last waypoint passed within this [m] (an AUV without astern
 # thrust cannot hold station: it passes its goal, measured 0.08 m), a circle's end of the
 # reference within this at the last sample (measured 0.09 and 0.07 m)
@@ -89,7 +90,8 @@ def test_dynamic_mpc_beats_the_kinematic_mpc_through_a_velocity_loop(name):
     min clearance [m]): otter-circle 0.190 vs 7.73 (the baseline stalls in front of the
     obstacle), 0 vs 0, 0.08 vs 0.29; remus100-polyline 0.584 vs 1.46, 0 vs 0, 0.79 vs
     0.58 (both with the file's re-planner at 0.3 s; at 0.1 s and 40 stages the baseline
-    collided, 1.67 m, clearance -0.13 m); supply-circle 1.10 vs 2.48, 0 vs 0, 0.95 vs 1.77.
+    collided, 1.67 m, clearance -0.13 m); supply-circle 0.814 vs 2.48, 0 vs 0, 0.89 vs 1.77
+    (1.10 m with the tracker's DAQP in newtons: ``unit_scaling`` in the file).
     """
     mpc, baseline = _run(name, "mpc"), _run(name, "baseline")
     assert mpc["collisions"] == 0
@@ -97,13 +99,7 @@ def test_dynamic_mpc_beats_the_kinematic_mpc_through_a_velocity_loop(name):
     assert baseline["inside_bounds"]  # the loop's allocation clips: a fair baseline
 
 
-_SUPPLY_NORTH = pytest.mark.xfail(strict=True, reason=(
-    "measured: supply-circle with the current towards +y, RMS 5.35 m (baseline 1.84 m): past "
-    "the obstacle the hull drifts 10 m outside the circle for a minute, as with a weak heading "
-    "weight (tracker Q psi 1 drifted 20 m); 0 collisions, inputs inside"))
-_DIRECTIONS = [pytest.param(name, current, id=f"{name}-{where}",
-                            marks=[_SUPPLY_NORTH] if (name, where) == ("supply-circle", "north")
-                            else [])
+_DIRECTIONS = [pytest.param(name, current, id=f"{name}-{where}")
                for name in DYNAMIC
                for current, where in (((0.0, 0.2), "north"), ((-0.2, 0.0), "west"),
                                       ((0.0, -0.2), "south"))]
@@ -114,14 +110,46 @@ def test_other_current_directions_stay_clear_and_inside_the_bounds(name, current
     """The same 0.2 m/s from the other three directions: no collision, inputs inside, RMS bounded.
 
     The halving is claimed at CURRENT only. Measured (dynamic MPC vs baseline RMS [m],
-    north / west / south): remus100-polyline 0.88 / 0.56 / 0.60 vs 0.98 / 1.01 / 1.08
-    (better, not half); otter-circle 0.18 / 0.18 /
-    0.17 vs 0.91 / 0.47 / 1.03; supply-circle 5.35 / 1.44 / 1.14 vs 1.84 / 1.57 / 2.02.
+    north / west / south): remus100-polyline 0.88 / 0.56 / 0.60 vs 1.00 / 0.97 / 1.14
+    (better, not half); otter-circle 0.18 / 0.18 / 0.17 vs 0.91 / 0.47 / 1.03;
+    supply-circle 0.93 / 1.01 / 0.88 vs 1.84 / 1.57 / 2.02. The supply vessel's north run
+    was 5.35 m with the tracker's DAQP in newtons: capped QPs (fallbacks) past the
+    obstacle left its heading 0.6 rad behind and the hull 10 m outside the circle for a
+    minute (the file's ``unit_scaling`` since; a tracker predicting with the true current
+    drifted too, 16 m, so the current's prediction error was not the cause).
     """
     r = _run(name, "mpc", current)
     assert r["collisions"] == 0
     assert r["inside_bounds"]
     assert r["rms"] <= 2.0 * RMS_BOUND[name], r["rms"]
+
+
+@pytest.mark.parametrize("unit_scaling", [True, False])
+def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling):
+    """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
+
+    The whole run at the current towards +y, the tracker's QPs (measured: scaled, none
+    capped and a median of 1 iteration; in SI units 8 capped at 1000 iterations, each a
+    fallback to the previous solution).
+    """
+    scenario = load_scenario(FIXTURES / "supply-circle.toml")
+    assert scenario.tracker.solver.unit_scaling
+    scenario = scenario.with_solver(("tracker",), unit_scaling=unit_scaling)
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    plant = DynamicPlant(scenario.vehicle_model, current=(0.2, math.pi / 2))
+    x = np.array(scenario.initial_state)
+    capped, iterations = 0, []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)
+        for k in range(scenario.steps):
+            nu = controller.step(x, k * scenario.dt)
+            capped += controller.tracker.info.status is rti_mpc.SolverStatus.MAX_ITER_REACHED
+            iterations.append(controller.tracker.info.iterations)
+            x = plant.step(x, nu, scenario.dt)
+    if unit_scaling:
+        assert capped == 0 and np.median(iterations) <= 3
+    else:
+        assert capped >= 5
 
 
 def test_simulate_drives_the_dynamic_plant_as_an_independent_loop_does():

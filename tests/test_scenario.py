@@ -344,6 +344,8 @@ REFUSALS = [
     case("solver.time_limit", ("solver", {"time_limit": 0.0}), id="zero-time-limit"),
     case("solver.time_limit", ("solver", {"time_limit": INF}), id="inf-time-limit"),
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
+    case("tracker.solver.unit_scaling", ("tracker.solver", {"unit_scaling": "yes"}),
+         id="type-unit-scaling"),
     # version 2 vehicle keys in the wrong places (dynamic vehicles: tests/test_fossen.py,
     # tests/test_dynamic_scenarios.py)
     case("vehicle.preset", ("vehicle.model", "fossen3dof"), id="fossen3dof-without-preset"),
@@ -772,3 +774,9 @@ def test_solver_scaling_key(tmp_path, value):
 
 def test_solver_scaling_refuses_a_negative_count(tmp_path):
     assert_refused(write(tmp_path, mutate(VALID, [("solver", {"scaling": -1})])), "solver.scaling")
+
+
+def test_solver_unit_scaling_key_per_layer(tmp_path):
+    data = mutate(VALID, [("tracker.solver", {"unit_scaling": True})])
+    scenario = load_scenario(write(tmp_path, data, "unit.toml"))
+    assert scenario.tracker.solver.unit_scaling and not scenario.replanner.solver.unit_scaling

@@ -2,8 +2,12 @@
 
 The states are eliminated (:mod:`rti_mpc._kernels.condense`), leaving a dense QP
 in Nc nu + N nh variables that DAQP's dual active-set method solves to machine
-precision in a few iterations: no iteration cap is reached on the small QPs of
-this library, and the answer does not depend on the units.
+precision in a few iterations. DAQP's tolerances are absolute, though, so inputs
+far from unit size make it cycle: the supply vessel's tracker (forces of 1e5-1e7 N,
+weights 1e-11-1e-15, condensed Hessian entries of 1e-13-1e-9) reached the cap of 1000
+iterations at 7 to 96 of the 400 samples of supply-circle (measured at a 0.2 m/s
+current), and each capped QP is a fallback. ``SolverSettings.unit_scaling`` hands it
+the inputs in their bounds instead: a median of 1 iteration, none capped.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from .._kernels.condense import (
     expand_finite,
 )
 from .._kernels.geometry import INF
+from .._kernels.sparse import scale_bounds
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
 from .base import SolverStatus
@@ -53,6 +58,9 @@ class DaqpBackend:
     settings : SolverSettings
         ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
         DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
+        With ``unit_scaling`` DAQP solves for each free input divided by its larger bound
+        magnitude (``StageQp.input_scales``); the slacks and every general row keep their
+        units, and the solution is scaled back before anything else sees it.
     """
 
     name = "daqp"
@@ -87,7 +95,25 @@ class DaqpBackend:
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
         self.solve_time = 0.0
+        self._unit = settings.unit_scaling
+        if self._unit:
+            self._scales()
         self._setup()
+
+    def _scales(self) -> None:
+        """Variable scales d (DAQP solves for ``v / d``) and the scaled copies DAQP is given."""
+        d = np.ones(self.n_var)
+        d[: self.n_w] = np.tile(self.qp.input_scales(), self.qp.n_free)
+        self._d = d
+        # bounds on v are divided by d; the general rows' (rates, clearance) keep their units
+        self._bound_scale = np.concatenate([d, np.ones(self.A.shape[0])])
+        self._dd = np.outer(d, d)
+        self._Hs = np.zeros_like(self.H)
+        self._As = np.zeros_like(self.A)
+        self._fs = np.zeros_like(self.f)
+        self._ls = np.zeros_like(self.lower)
+        self._us = np.zeros_like(self.upper0)
+        self._v = np.zeros(self.n_var)
 
     def _setup(self) -> None:
         qp, settings = self.qp, self.settings
@@ -119,10 +145,15 @@ class DaqpBackend:
             qp.u_upper, self._M, self._G, self._e, self._T, self._HM, self._lin,
             self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx,
         )
-        if self.A.shape[0]:
-            self._model.update(H=self.H, A=self.A)
+        H, A = self.H, self.A
+        if self._unit:
+            # D H D and A D: the QP in v / d (A's columns are v's)
+            H = np.multiply(self.H, self._dd, out=self._Hs)
+            A = np.multiply(self.A, self._d, out=self._As)
+        if A.shape[0]:
+            self._model.update(H=H, A=A)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
-            self._model.update(H=self.H)
+            self._model.update(H=H)
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
@@ -138,13 +169,21 @@ class DaqpBackend:
                               qp.slack, self.A, self.upper0, self.first_soft, _SOFT, self.sense)
         t0 = time.perf_counter_ns()
         model = self._model
-        model.update(f=self.f, bupper=self.upper0, blower=self.lower, sense=self.sense)
+        f, lower, upper = self.f, self.lower, self.upper0
+        if self._unit:
+            # the active-set guess above is made in the inputs' own units: the same set
+            f = np.multiply(self.f, self._d, out=self._fs)
+            scale_bounds(self.lower, self.upper0, self._bound_scale, self._ls, self._us)
+            lower, upper = self._ls, self._us
+        model.update(f=f, bupper=upper, blower=lower, sense=self.sense)
         x, fval, exitflag, info = model.solve()
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
         self.iterations = info["iterations"]
         status = _STATUS.get(exitflag, SolverStatus.UNSOLVED)
         if status is not SolverStatus.SOLVED:
             return status
+        if self._unit:
+            x = np.multiply(x, self._d, out=self._v)
         if not expand_finite(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower,
                              self.first_position_row, qp.w, qp.slack, qp.x):
             return SolverStatus.NON_FINITE_SOLUTION

@@ -71,8 +71,7 @@ class OsqpBackend:
         nx, N, Nc, nh = qp.nx, qp.n_stages, qp.n_free, qp.n_rows
         state = np.ones(nx)
         state[list(qp.position_indices)] = qp.length_scale
-        bound = np.maximum(np.abs(qp.u_lower), np.abs(qp.u_upper))
-        inputs = np.where(np.isfinite(bound) & (bound > 0) & (bound < 1e29), bound, 1.0)
+        inputs = qp.input_scales()
         slack = qp.length_scale
         d = np.concatenate([np.tile(state, N + 1), np.tile(inputs, Nc), np.full(N * nh, slack)])
         rows = [np.tile(state, N + 1), np.tile(inputs, Nc)]  # x0 + dynamics rows, input box
