@@ -273,8 +273,11 @@ class _LayerSettings:
                 object.__setattr__(self, name, (value[0],) * n_inputs)
             object.__setattr__(self, name, vector(f"{owner}.{name}", getattr(self, name), n_inputs))
         damping = self.damping
-        if n_inputs != 3 and damping == type(self).damping:
-            damping = (0.0,) * n_inputs  # which input is a turn rate is the model's business
+        if self.model is not None and damping == type(self).damping:
+            # which input is a turn rate, and in what unit, is the model's business: the
+            # default's 10 on a yaw rate [rad/s] would be 10 per (N m)^2 on a yaw moment,
+            # a million times the supply vessel's tracking cost, freezing the moment
+            damping = (0.0,) * n_inputs
         object.__setattr__(self, "damping", vector(f"{owner}.damping", damping, n_inputs))
         flag(f"{owner}.adaptive_damping", self.adaptive_damping)
 
@@ -317,7 +320,9 @@ class TrackerSettings(_LayerSettings):
         scenes, Euler plant: yaw sign flips 35 -> 0 behind a reference faster than the
         bounds, 9 -> 0 on a hairpin at the same RMS; circle RMS 0.6024 -> 0.6032 m,
         clearance 0.486 -> 0.485 m; polyline unchanged). A given ``model`` gets no
-        damping by default.
+        damping by default, whatever its input count: the default triple is then read
+        as unset (a 3-input model that wants exactly ``(0, 0, 10)`` cannot ask for it;
+        ``(0, 0, 10.000001)`` can).
     adaptive_damping : bool
         Apply ``damping`` only to an input whose planned first value alternates: in full
         once its change from the last sample reverses the previous one with a product

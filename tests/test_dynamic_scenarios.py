@@ -11,6 +11,7 @@ values measured on this branch with a margin (measured -> bound), stated per sce
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import tomllib
 import warnings
@@ -34,7 +35,7 @@ CURRENT = (0.2, 0.0)  # [m/s] along +x: a head current on parts of every run
 # measured RMS [m] of the dynamic MPC at CURRENT -> the bound the test holds it to
 RMS_BOUND = {"otter-circle": 0.30,        # measured 0.190
              "remus100-polyline": 0.80,   # measured 0.584 (re-planner at 0.3 s, 9 s ahead)
-             "supply-circle": 1.20}       # measured 0.814 (DAQP with unit_scaling)
+             "supply-circle": 1.20}       # measured 0.840 (DAQP with unit_scaling)
 # the goal: the polyline's last waypoint passed within this [m] (an AUV without astern
 # thrust cannot hold station: it passes its goal, measured 0.08 m), a circle's end of the
 # reference within this at the last sample (measured 0.09 and 0.07 m)
@@ -90,7 +91,7 @@ def test_dynamic_mpc_beats_the_kinematic_mpc_through_a_velocity_loop(name):
     min clearance [m]): otter-circle 0.190 vs 7.73 (the baseline stalls in front of the
     obstacle), 0 vs 0, 0.08 vs 0.29; remus100-polyline 0.584 vs 1.46, 0 vs 0, 0.79 vs
     0.58 (both with the file's re-planner at 0.3 s; at 0.1 s and 40 stages the baseline
-    collided, 1.67 m, clearance -0.13 m); supply-circle 0.814 vs 2.48, 0 vs 0, 0.89 vs 1.77
+    collided, 1.67 m, clearance -0.13 m); supply-circle 0.840 vs 2.48, 0 vs 0, 1.06 vs 1.77
     (1.10 m with the tracker's DAQP in newtons: ``unit_scaling`` in the file).
     """
     mpc, baseline = _run(name, "mpc"), _run(name, "baseline")
@@ -112,7 +113,7 @@ def test_other_current_directions_stay_clear_and_inside_the_bounds(name, current
     The halving is claimed at CURRENT only. Measured (dynamic MPC vs baseline RMS [m],
     north / west / south): remus100-polyline 0.88 / 0.56 / 0.60 vs 1.00 / 0.97 / 1.14
     (better, not half); otter-circle 0.18 / 0.18 / 0.17 vs 0.91 / 0.47 / 1.03;
-    supply-circle 0.93 / 1.01 / 0.88 vs 1.84 / 1.57 / 2.02. The supply vessel's north run
+    supply-circle 0.90 / 0.93 / 0.85 vs 1.84 / 1.57 / 2.02. The supply vessel's north run
     was 5.35 m with the tracker's DAQP in newtons: capped QPs (fallbacks) past the
     obstacle left its heading 0.6 rad behind and the hull 10 m outside the circle for a
     minute (the file's ``unit_scaling`` since; a tracker predicting with the true current
@@ -124,13 +125,31 @@ def test_other_current_directions_stay_clear_and_inside_the_bounds(name, current
     assert r["rms"] <= 2.0 * RMS_BOUND[name], r["rms"]
 
 
+def test_a_given_model_gets_no_damping_by_default():
+    """The kinematic default's 10 on the yaw rate [rad/s] is not put on a yaw moment [N m].
+
+    With 3 inputs the supply vessel used to keep it: 10 per (N m)^2 where its tracking
+    cost is 1e-15 per (N m)^2 froze the moment at its linearisation point whenever it
+    acted (measured in newtons at the current towards +y: -0.12 of its bound held from
+    156 s to 190 s while the plan turned the other way, the heading 0.64 rad behind).
+    """
+    supply = preset("supply")
+    assert rti_mpc.TrackerSettings(model=supply).damping == (0.0, 0.0, 0.0)
+    # also through a replace of settings made for the kinematic model, as from_scenario does
+    kinematic = rti_mpc.TrackerSettings()
+    assert kinematic.damping == (0.0, 0.0, 10.0)
+    assert dataclasses.replace(kinematic, model=supply).damping == (0.0, 0.0, 0.0)
+    assert load_scenario(FIXTURES / "supply-circle.toml").tracker.damping == (0.0, 0.0, 0.0)
+    assert rti_mpc.TrackerSettings(model=supply, damping=(0.0, 0.0, 1e-12)).damping[2] == 1e-12
+
+
 @pytest.mark.parametrize("unit_scaling", [True, False])
 def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
     The whole run at the current towards +y, the tracker's QPs (measured: scaled, none
-    capped and a median of 1 iteration; in SI units 8 capped at 1000 iterations, each a
-    fallback to the previous solution).
+    capped and a median of 1 iteration; in SI units 92 capped at 1000 iterations, each a
+    fallback to the previous solution, and a median of 273).
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
@@ -149,7 +168,7 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     if unit_scaling:
         assert capped == 0 and np.median(iterations) <= 3
     else:
-        assert capped >= 5
+        assert capped >= 20
 
 
 def test_simulate_drives_the_dynamic_plant_as_an_independent_loop_does():
