@@ -143,6 +143,12 @@ class RtiCore:
     length_scale : float, optional
         A length [m] typical of the problem, e.g. the way covered over the horizon at
         the speed bound: the OSQP backend measures positions in it (unit-free solving).
+    disturbance : bool, optional
+        Predict with ``f(x, u) + d``: the constant :attr:`disturbance` d, which the layer
+        writes (an estimate of what its model leaves out), enters every stage's
+        linearised offset ``c_k``, the shift's extrapolated last state and the
+        fallback's rollout, from the next preparation on. Off (default), nothing is added
+        anywhere: the numbers are those of the model alone.
     """
 
     def __init__(
@@ -158,6 +164,7 @@ class RtiCore:
         damping: np.ndarray | tuple[float, ...] | None = None,
         adaptive_damping: bool = False,
         length_scale: float = 1.0,
+        disturbance: bool = False,
     ) -> None:
         if not isinstance(model, Model):
             raise ValueError(f"model: expected a Model, got {type(model).__name__}")
@@ -207,6 +214,11 @@ class RtiCore:
         self.heading_offset = 0.0
         """Multiple of 2 pi [rad] subtracted from the caller's heading: ``x_solution``
         headings plus this are on the caller's branch."""
+        self._disturbed = bool(disturbance)
+        self.disturbance = np.zeros(model.nx)
+        """d, shape (nx,) [state units per sample]: added to every predicted state update
+        when the core was built with ``disturbance``; read at each linearisation (write it
+        before :meth:`prepare`)."""
         self.info = StepInfo()
         self._nominal()
         self.backend = make_backend(qp, solver)
@@ -312,6 +324,8 @@ class RtiCore:
         qp.u_prev[:] = u_prev
         qp.stage_cost = cost.linearise(self)
         qp.linearise_dynamics()
+        if self._disturbed:
+            K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, False)
         form = getattr(self.backend, "form", None) or SparseForm(qp)
         constant = form.fill()
         form.pin_initial_state()
@@ -360,6 +374,8 @@ class RtiCore:
                 self._x_next, self._z_lin,
             )
             self.heading_offset += turns * _TWO_PI
+            if self._disturbed:
+                K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, True)
             self.backend.shift_duals()
             qp.stage_cost = cost.linearise(self)
             self.backend.prepare()
@@ -500,6 +516,8 @@ class RtiCore:
         qp = self.qp
         qp.stage_cost = cost.linearise(self)
         qp.linearise_dynamics()
+        if self._disturbed:
+            K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, False)
         self._z_lin[:] = qp.z
         self.backend.prepare()
 
@@ -540,7 +558,10 @@ class RtiCore:
                 "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=3,
             )
         K.clip_inputs(qp.w, qp.u_lower, qp.u_upper, qp.u_prev, qp.rate_step)
-        K.rollout(self._dynamics, qp.x0, qp.w, self.dt, qp.x)
+        if self._disturbed:
+            K.disturbed_rollout(self._dynamics, qp.x0, qp.w, self.dt, self.disturbance, qp.x)
+        else:
+            K.rollout(self._dynamics, qp.x0, qp.w, self.dt, qp.x)
         info.objective = math.nan
         if info.consecutive_failures % self.solver_settings.max_consecutive_failures == 0:
             self._cold = True

@@ -321,6 +321,7 @@ _OPTIONAL: dict[str, tuple[type, str]] = {
     **{f"replanner.{k}": (ReplannerSettings, k) for k in (
         "zeta", "obstacle_range", "reference", "hard_clearance", "clearance_margin", "R_delta")},
     "tracker.R_delta": (TrackerSettings, "R_delta"),
+    "tracker.disturbance_time_constant": (TrackerSettings, "disturbance_time_constant"),
     **{f"solver.{k}": (SolverSettings, k) for k in _SOLVER},
     **{f"backstepping.{k}": (BacksteppingSettings, k) for k in ("k1", "k2")},
 }
@@ -542,7 +543,7 @@ _MODELS = ("kinematic", "fossen3dof")
 _LAYER = ("horizon", "control_horizon", "Q", "R", "R_delta", "solver")
 _REPLANNER = _LAYER + ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                        "clearance_margin", "dt")
-_TRACKER = _LAYER + ("Q_terminal",)
+_TRACKER = _LAYER + ("Q_terminal", "disturbance_time_constant")
 
 
 def _typed(src: str, prefix: str, raw: object, kinds: Mapping[str, Sequence[str]],
@@ -832,7 +833,12 @@ def scenario_from_dict(data: Mapping[str, Any], source: str) -> Scenario:
     extra = {} if vehicle_model is None else {"model": vehicle_model}
     tracker = _construct(trk, TrackerSettings, dt=dt, limits=limits,
                          **_layer(trk, defaults, shared, vehicle_model),
-                         Q_terminal=trk.vector("Q_terminal", 3, low=0), **extra)
+                         Q_terminal=trk.vector("Q_terminal", 3, low=0),
+                         disturbance_time_constant=trk.number(
+                             "disturbance_time_constant",
+                             default=defaults["tracker.disturbance_time_constant"], low=0,
+                             strict=True),
+                         **extra)
 
     bs = top.table("backstepping", ("k1", "k2"), default=None)
     backstepping = BacksteppingSettings(defaults["backstepping.k1"], defaults["backstepping.k2"]) \
@@ -952,10 +958,11 @@ def scenario_listing(scenario: Scenario) -> str:
     for header, layer, extra in (
         ("replanner", rep, ("S_obs", "zeta", "obstacle_range", "reference", "hard_clearance",
                             "clearance_margin")),
-        ("tracker", trk, ("Q_terminal",)),
+        ("tracker", trk, ("Q_terminal", "disturbance_time_constant")),
     ):
         keys = ("horizon", "control_horizon", "Q", "R", "R_delta") + extra
-        lines += ["", f"[{header}]", *_lines({k: getattr(layer, k) for k in keys})]
+        lines += ["", f"[{header}]", *_lines({k: getattr(layer, k) for k in keys},
+                                             {"disturbance_time_constant": "no estimate"})]
         if header == "replanner":
             # an extension of the format: written only where it differs from the sample time
             lines += _lines({"dt": None if layer.dt == scenario.dt else layer.dt},

@@ -328,10 +328,28 @@ class TrackerSettings(_LayerSettings):
         once its change from the last sample reverses the previous one with a product
         of the two of a hundredth of its range squared (in proportion below), decaying
         by half each calm sample (default); ``False`` keeps it always on.
+    disturbance_time_constant : float or None
+        Offset-free tracking: the time constant tau [s] of a first-order filter of the
+        tracker's one-step prediction error, ``x_k - f(x_{k-1}, u_{k-1})`` on every
+        state (the heading's wrapped), updated at each measurement (gain
+        ``1 - exp(-dt / tau)`` per sample). The estimate d is taken as constant over the
+        horizon: the tracker predicts with ``f(x, u) + d`` from the next sample on, so an
+        unmodelled steady force (a water current, a wrong damping) leaves no steady
+        tracking error. ``None`` (default) estimates nothing and predicts with the model
+        alone. A tau of a few samples follows a disturbance that changes with the
+        heading; below one sample the estimate passes measurement noise on (it is then
+        mostly the last error). Off by default, from the built-in dynamic scenarios at a
+        0.2 m/s current from four directions (tau 2, 10, 30 s): the Otter's RMS 0.17-0.19 ->
+        0.15-0.18 m, the supply vessel's 0.84-0.93 -> 0.85-0.89 m (its error at the end
+        0.06 -> 0.01 m), but the REMUS, whose model reads the current's cross-flow as its
+        own sway and answers with large lift forces, gets an error that changes with every
+        turn, which a constant d mispredicts: with the current from the north 0.88 ->
+        13.4 / 10.2 / 1.40 m. A model that takes the current itself would suit it.
     """
 
     Q: Triple = (10.0, 10.0, 1.0)
     Q_terminal: Triple = (10.0, 10.0, 1.0)
+    disturbance_time_constant: float | None = None
 
     def __post_init__(self) -> None:
         self._validate_common("TrackerSettings")
@@ -339,6 +357,15 @@ class TrackerSettings(_LayerSettings):
         object.__setattr__(
             self, "Q_terminal", vector("TrackerSettings.Q_terminal", self.Q_terminal, 3)
         )
+        if self.disturbance_time_constant is not None:
+            object.__setattr__(self, "disturbance_time_constant", positive(
+                "TrackerSettings.disturbance_time_constant", self.disturbance_time_constant))
+
+    @property
+    def disturbance_gain(self) -> float:
+        """The estimate's filter gain per sample, ``1 - exp(-dt / tau)`` (0 without an estimate)."""
+        tau = self.disturbance_time_constant
+        return 0.0 if tau is None else -math.expm1(-self.dt / tau)
 
 
 @dataclass(frozen=True)

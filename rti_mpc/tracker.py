@@ -94,11 +94,22 @@ class Tracker:
         model = settings.prediction_model
         self.model = model
         self.cost = TrackingCost(settings, model)
+        self._gain = settings.disturbance_gain
         self.core = RtiCore(
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, 0, settings.rate_limits, settings.damping, settings.adaptive_damping,
-            settings.length_scale,
+            settings.length_scale, disturbance=self._gain > 0.0,
         )
+        # the disturbance estimate (TrackerSettings.disturbance_time_constant): updated at
+        # each measurement, handed to the core at the next preparation, so a sample's QP,
+        # its fallback and its cold start all predict with the same d
+        self._estimate = np.zeros(model.nx)
+        self._estimate_view = self._estimate.view()
+        self._estimate_view.flags.writeable = False
+        self._x_last = np.zeros(model.nx)
+        self._has_last = False
+        self._predicted = np.zeros(model.nx)
+        self._heading = -1 if model.heading_index is None else model.heading_index
         self._x = np.zeros(model.nx)
         self._u_prev = np.zeros(model.nu)
         self._output = np.zeros(model.nu)
@@ -119,10 +130,23 @@ class Tracker:
         """
         return self.core.x_solution
 
+    @property
+    def disturbance(self) -> np.ndarray:
+        """The disturbance estimate d, shape (nx,) [state units per sample], read-only.
+
+        The filtered one-step prediction error ``x_k - f(x_{k-1}, u_{k-1})`` (see
+        ``TrackerSettings.disturbance_time_constant``) after the last :meth:`feedback`;
+        the next preparation predicts with ``f(x, u) + d``. Zeros without an estimate.
+        """
+        return self._estimate_view
+
     def reset(self) -> None:
-        """Forget the previous solution and the last input."""
+        """Forget the previous solution, the last input and the disturbance estimate."""
         self.core.reset()
         self._output[:] = 0.0
+        self._estimate[:] = 0.0
+        self.core.disturbance[:] = 0.0
+        self._has_last = False
 
     def step(
         self, eta: np.ndarray, eta_plan: np.ndarray, nu_prev: np.ndarray | None = None
@@ -246,11 +270,21 @@ class Tracker:
         """:meth:`prepare` with ``cost.reference`` filled and ``u_prev`` checked."""
         if u_prev is not self._u_prev:
             self._u_prev[:] = u_prev
+        if self._gain > 0.0:
+            self.core.disturbance[:] = self._estimate
         self.core.prepare(self.cost, self._u_prev)
 
     def _feedback_checked(self, x: np.ndarray) -> np.ndarray:
         """:meth:`feedback` on a checked state."""
         core = self.core
+        if self._gain > 0.0:
+            # the input prepared with is the one applied since the last measurement
+            if self._has_last:
+                K.estimate_disturbance(self.model.kernel_functions[0], self._x_last,
+                                       self._u_prev, core.dt, x, self._heading, self._gain,
+                                       self._estimate, self._predicted)
+            self._x_last[:] = x
+            self._has_last = True
         core.feedback(x, self.cost)
         # iterative solvers meet bounds only to their tolerance: clip into the rate band and the box
         K.first_input(core.w_solution, core.input_lower, core.input_upper, self._u_prev,

@@ -18,7 +18,7 @@ from rti_mpc.geometry import pack_obstacles
 from rti_mpc.model import euler_step
 from rti_mpc.rti import SolverStatus
 
-__all__ = ["run", "simulate", "clear_cache"]
+__all__ = ["run", "simulate", "clear_cache", "phased_loop"]
 
 _CACHE: dict[Any, dict[str, np.ndarray]] = {}
 
@@ -126,3 +126,25 @@ def clear_cache() -> None:
 
 
 SOLVED = int(SolverStatus.SOLVED)
+
+
+def phased_loop(scenario: rti_mpc.Scenario, split: bool, current: Any = None) -> tuple[Any, Any]:
+    """The Euler closed loop through ``prepare``/``feedback`` (``split``) or ``step``.
+
+    ``current`` (2,) [m/s], optional, drifts the plant's position by ``dt * current`` each
+    sample. Returns the states (steps+1, 3) and the controller (its state at the end).
+    """
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    x = np.array(scenario.initial_state, dtype=float)
+    states = [x]
+    for n in range(scenario.steps):
+        if split:
+            controller.prepare(n * scenario.dt)
+            nu = controller.feedback(x)
+        else:
+            nu = controller.step(x, n * scenario.dt)
+        x = euler_step(x, nu, scenario.dt)
+        if current is not None:
+            x[:2] += scenario.dt * np.asarray(current)
+        states.append(x)
+    return np.array(states), controller

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import qpsolvers
 import scipy.sparse as sp
-from closed_loop import simulate
+from closed_loop import phased_loop, simulate
 
 import rti_mpc
 from rti_mpc import (
@@ -152,27 +152,12 @@ def test_backend_soft_rows_become_active_when_the_start_is_inside_an_obstacle():
         assert np.max(np.abs(got - expected)) <= TOLERANCE[backend] * scale
 
 
-def _closed_loop(scenario, split: bool):
-    controller = rti_mpc.Controller.from_scenario(scenario)
-    x = np.array(scenario.initial_state, dtype=float)
-    states = [x]
-    for n in range(scenario.steps):
-        if split:
-            controller.prepare(n * scenario.dt)
-            nu = controller.feedback(x)
-        else:
-            nu = controller.step(x, n * scenario.dt)
-        x = rti_mpc.model.euler_step(x, nu, scenario.dt)
-        states.append(x)
-    return np.array(states)
-
-
 @pytest.mark.parametrize("name", ["circle", "polyline"])
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
 def test_prepare_then_feedback_is_step(backend, name):
     scenario = rti_mpc.load_scenario(name).with_solver(backend=backend)
     scenario = dataclasses.replace(scenario, steps=150)
-    np.testing.assert_array_equal(_closed_loop(scenario, True), _closed_loop(scenario, False))
+    np.testing.assert_array_equal(phased_loop(scenario, True)[0], phased_loop(scenario, False)[0])
 
 
 def test_feedback_without_prepare_is_refused():

@@ -346,6 +346,8 @@ REFUSALS = [
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
     case("tracker.solver.unit_scaling", ("tracker.solver", {"unit_scaling": "yes"}),
          id="type-unit-scaling"),
+    *[case("tracker.disturbance_time_constant", ("tracker.disturbance_time_constant", v),
+           id=f"disturbance-time-constant-{v!r}") for v in (0.0, -2.0, "10")],
     # version 2 vehicle keys in the wrong places (dynamic vehicles: tests/test_fossen.py,
     # tests/test_dynamic_scenarios.py)
     case("vehicle.preset", ("vehicle.model", "fossen3dof"), id="fossen3dof-without-preset"),
@@ -780,3 +782,13 @@ def test_solver_unit_scaling_key_per_layer(tmp_path):
     data = mutate(VALID, [("tracker.solver", {"unit_scaling": True})])
     scenario = load_scenario(write(tmp_path, data, "unit.toml"))
     assert scenario.tracker.solver.unit_scaling and not scenario.replanner.solver.unit_scaling
+
+
+def test_tracker_disturbance_time_constant_key(tmp_path):
+    data = mutate(VALID, [("tracker.disturbance_time_constant", 4.0)])
+    scenario = load_scenario(write(tmp_path, data, "offset.toml"))
+    assert scenario.tracker.disturbance_time_constant == 4.0
+    assert load_scenario(write(tmp_path, VALID, "plain.toml")).tracker.disturbance_time_constant is None
+    listing = scenario_listing(scenario)
+    assert "disturbance_time_constant = 4.0" in listing
+    assert "# disturbance_time_constant not set" in scenario_listing(load_scenario("circle"))

@@ -11,8 +11,11 @@ shift; ``sparse`` and ``condense`` write the stage QP into each backend's form.
 from .condense import condense, condensed_feedback, expand_condensed, guess_active_set
 from .costs import adapt_damping, clearance_halfspaces, gauss_newton_value, stage_gauss_newton
 from .dynamics import (
+    add_disturbance,
     all_finite,
     clip_inputs,
+    disturbed_rollout,
+    estimate_disturbance,
     linear_rollout,
     linearise_dynamics,
     rollout,
@@ -44,8 +47,9 @@ from .phases import (
 from .sparse import fill_sparse, scale_bounds, scale_data
 
 __all__ = [
-    "INF", "accept_solution", "adapt_damping", "all_finite", "clearance_halfspaces",
-    "clip_inputs", "condense", "condensed_feedback", "encounter_sides",
+    "INF", "accept_solution", "adapt_damping", "add_disturbance", "all_finite",
+    "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
+    "disturbed_rollout", "encounter_sides", "estimate_disturbance",
     "expand_condensed", "fill_sparse", "scale_bounds", "scale_data", "gauss_newton_value",
     "guess_active_set", "linear_rollout",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",

@@ -12,6 +12,8 @@ import math
 
 from numba import njit
 
+from .geometry import wrap_angle
+
 _TWO_PI = 2.0 * math.pi
 
 
@@ -150,3 +152,56 @@ def all_finite(values):
         if not math.isfinite(v):
             return False
     return True
+
+
+# --------------------------------------------------------------------- an additive disturbance
+# The prediction model x_{k+1} = f(x_k, u_k) + d with a constant d (nx,) estimated by a layer
+# from its one-step prediction errors (offset-free tracking); these run only where d is on,
+# so a layer without it computes exactly what it did before.
+
+
+@njit(cache=True)
+def estimate_disturbance(dynamics, x_last, u, h, x, heading, gain, d, predicted):
+    """First-order filter of the one-step prediction error into ``d`` (nx,), in place.
+
+    The error is ``x - f(x_last, u)`` (the heading's wrapped into (-pi, pi], ``heading``
+    -1 for none): the measured state against the model's prediction from the last
+    measurement under the input applied since. ``d += gain (error - d)``; ``predicted``
+    (nx,) receives ``f(x_last, u)``.
+    """
+    dynamics[0](x_last, u, h, predicted)
+    for i in range(x.shape[0]):
+        error = x[i] - predicted[i]
+        if i == heading:
+            error = wrap_angle(error)
+        d[i] += gain * (error - d[i])
+
+
+@njit(cache=True)
+def add_disturbance(d, c, x, x_saved, shifted):
+    """Add ``d`` to every stage's offset ``c`` (N, nx), and to the shifted last state.
+
+    With ``shifted`` the last state of the iterate ``x`` (N+1, nx) and of its saved copy
+    ``x_saved`` was just extrapolated by the model alone (:func:`_shift`): it gets ``d``
+    too, as the disturbed model would have predicted it.
+    """
+    for k in range(c.shape[0]):
+        for i in range(c.shape[1]):
+            c[k, i] += d[i]
+    if shifted:
+        last = x.shape[0] - 1
+        for i in range(x.shape[1]):
+            x[last, i] += d[i]
+            x_saved[last, i] += d[i]
+
+
+@njit(cache=True)
+def disturbed_rollout(dynamics, x0, w, h, d, out):
+    """:func:`rollout` of the disturbed model ``f(x, u) + d``, into ``out`` (N+1, nx)."""
+    f = dynamics[0]
+    last = w.shape[0] - 1
+    out[0, :] = x0
+    for k in range(out.shape[0] - 1):
+        f(out[k], w[min(k, last)], h, out[k + 1])
+        for i in range(out.shape[1]):
+            out[k + 1, i] += d[i]
