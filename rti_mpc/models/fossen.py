@@ -28,6 +28,10 @@ step by the chain rule through its four stages, from the analytic continuous-tim
 Jacobians. All equations are written once, in numba helpers taking a flat parameter
 array ``p``; each preset has two small cached wrappers that pass its module-level
 constant array (numba freezes a global array into the compiled code, so they cache).
+The step and its Jacobians are inlined into those wrappers, so their parameters are
+constants of the compiled code: the sizes (``nf``, the lag flag) fix every loop's trip
+count, and the terms of zero coefficients drop out at compile time (the helpers test
+each coefficient against zero for that; a dropped term only ever added an exact zero).
 User parameters (:func:`fossen3dof_model`) get wrappers from a closure factory:
 not cached, about 3 s of JIT per process and model (measured: 3.4 s for the lagged Otter).
 """
@@ -66,9 +70,12 @@ def _forces(p, nu0, nu1, nu2, x, f):  # pragma: no cover - compiled
         t = 0.0
         for j in range(3):
             nj = nu[j]
-            t -= p[_DL + 3 * i + j] * nj + p[_DQ + 3 * i + j] * abs(nj) * nj
+            # zero coefficients are tested so that a preset's code drops their terms
+            if p[_DL + 3 * i + j] != 0.0 or p[_DQ + 3 * i + j] != 0.0:
+                t -= p[_DL + 3 * i + j] * nj + p[_DQ + 3 * i + j] * abs(nj) * nj
             for k in range(3):
-                t += p[_Q + 9 * i + 3 * j + k] * nj * nu[k]
+                if p[_Q + 9 * i + 3 * j + k] != 0.0:
+                    t += p[_Q + 9 * i + 3 * j + k] * nj * nu[k]
         for j in range(nf):
             # the force input j delivers: its actuator state with a lag, else the command
             # (inline: a helper call here costs ten times the arithmetic)
@@ -106,63 +113,179 @@ def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
         out[3 + i] = p[_MINV + 3 * i] * t0 + p[_MINV + 3 * i + 1] * t1 + p[_MINV + 3 * i + 2] * t2
 
 
-@njit(cache=True)
-def _rhs_jac(p, x, f, out, Jx, Ju, work):  # pragma: no cover - compiled
-    """The derivative x' (no current) into ``out``, d x'/d x into Jx (n, n), d x'/d f into Ju (n, nf).
+# the chain rule's scratch: blocks of one (8, n - 3, max(n, 3 + nf)) array, indexed in place
+# (views reshaped out of a flat buffer cost a library call each)
+_V, _U, _DX, _DF, _PX, _PF, _VEC, _WORK = range(8)
 
-    ``work`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d f_effective.
+
+@njit(cache=True, inline="always")
+def _velocity_jacobian(p, y, f, S):  # pragma: no cover - compiled
+    """The derivative of x' (no current) in its velocity and actuator rows, at ``y``.
+
+    Writes d x'[3:] / d x[3:] into ``S[_V]`` (n - 3, n - 3) and d x'[3:] / d f into
+    ``S[_U]`` (n - 3, nf). These rows do not depend on the pose (the hydrodynamics act
+    on the body velocities, and the prediction model has no current), so the rest of
+    their row is zero; the pose rows are the rotation, which :func:`_rk4_jacobians`
+    writes out. ``S[_WORK]`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d
+    f_effective.
     """
     nf = int(p[0])
     lag = p[1] > 0.5
-    _rhs(p, x, f, 0.0, 0.0, out)
-    n = x.shape[0]
-    for i in range(n):  # loops, not slice assignments: those cost more at these sizes
-        for j in range(n):
-            Jx[i, j] = 0.0
+    nd = 3 + (nf if lag else 0)
+    for i in range(nd):  # loops, not slice assignments: those cost more at these sizes
+        for j in range(nd):
+            S[_V, i, j] = 0.0
         for j in range(nf):
-            Ju[i, j] = 0.0
-    c, s = math.cos(x[2]), math.sin(x[2])
-    u, v = x[3], x[4]
-    Jx[0, 2] = -s * u - c * v
-    Jx[0, 3] = c
-    Jx[0, 4] = -s
-    Jx[1, 2] = c * u - s * v
-    Jx[1, 3] = s
-    Jx[1, 4] = c
-    Jx[2, 5] = 1.0
-    nu = (x[3], x[4], x[5])
+            S[_U, i, j] = 0.0
+    nu = (y[3], y[4], y[5])
     for i in range(3):
         for m in range(3):
             d = -p[_DL + 3 * i + m] - 2.0 * p[_DQ + 3 * i + m] * abs(nu[m])
             for k in range(3):
-                d += (p[_Q + 9 * i + 3 * m + k] + p[_Q + 9 * i + 3 * k + m]) * nu[k]
-            work[i, m] = d
+                if p[_Q + 9 * i + 3 * m + k] + p[_Q + 9 * i + 3 * k + m] != 0.0:
+                    d += (p[_Q + 9 * i + 3 * m + k] + p[_Q + 9 * i + 3 * k + m]) * nu[k]
+            S[_WORK, i, m] = d
         for j in range(nf):
             buu = p[_B + 3 * nf + nf * i + j]
-            fj = x[6 + j] if lag else f[j]  # a model's lags are all positive
-            work[i, 0] += 2.0 * nu[0] * buu * fj
-            work[i, 3 + j] = p[_B + nf * i + j] + nu[0] * nu[0] * buu
+            fj = y[6 + j] if lag else f[j]  # a model's lags are all positive
+            S[_WORK, i, 0] += 2.0 * nu[0] * buu * fj
+            S[_WORK, i, 3 + j] = p[_B + nf * i + j] + nu[0] * nu[0] * buu
     for i in range(3):
         for m in range(3 + nf):
-            g = p[_MINV + 3 * i] * work[0, m] + p[_MINV + 3 * i + 1] * work[1, m] \
-                + p[_MINV + 3 * i + 2] * work[2, m]
-            if m < 3:
-                Jx[3 + i, 3 + m] = g
-            elif lag:
-                Jx[3 + i, 3 + m] = g  # the actuator state 6 + j
+            g = p[_MINV + 3 * i] * S[_WORK, 0, m] + p[_MINV + 3 * i + 1] * S[_WORK, 1, m] \
+                + p[_MINV + 3 * i + 2] * S[_WORK, 2, m]
+            if m < 3 or lag:
+                S[_V, i, m] = g  # a velocity, or the actuator state 6 + j
             else:
-                Ju[3 + i, m - 3] = g
+                S[_U, i, m - 3] = g
     if lag:
         for j in range(nf):
             t = p[_B + 6 * nf + j]
-            Jx[6 + j, 6 + j] = -1.0 / t
-            Ju[6 + j, j] = 1.0 / t
+            S[_V, 3 + j, 3 + j] = -1.0 / t
+            S[_U, 3 + j, j] = 1.0 / t
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _pose_sums(j02, j12, c, s, old2, old3, old4):  # pragma: no cover - compiled
+    """Rows x and y of J_i times a column of dk_{i-1} (its entries psi, u, v given).
+
+    The sums in the dense product's order, J_i's zeros left out: the same numbers.
+    """
+    return j02 * old2 + c * old3 + (-s) * old4, j12 * old2 + s * old3 + c * old4
+
+
+@njit(cache=True, inline="always")
+def _velocity_column(S, block, col, jblock, a, nd):  # pragma: no cover - compiled
+    """Column ``col`` of ``S[block]`` (dk's velocity rows) becomes ``J + a V S[block][:, col]``.
+
+    ``J`` is column ``col`` of ``S[jblock]``, ``V`` is ``S[_V]``, ``nd`` their rows. In
+    place, through row 2 of ``S[_VEC]``: the product reads the whole old column.
+    """
+    for i in range(nd):
+        acc = 0.0
+        for m in range(nd):
+            acc += S[_V, i, m] * S[block, m, col]
+        S[_VEC, 2, i] = S[jblock, i, col] + a * acc
+    for i in range(nd):
+        S[block, i, col] = S[_VEC, 2, i]
+
+
+@njit(cache=True, inline="always")
+def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
+    """Exact Jacobians of :func:`_rk4` (no current): the chain rule through the four stages.
+
+    With stage points y_1 = x, y_2 = x + h/2 k_1, y_3 = x + h/2 k_2, y_4 = x + h k_3 and
+    k_i = F(y_i, f): dk_i/dx = J_i (I + a_i dk_{i-1}/dx), dk_i/df = Jf_i + a_i J_i dk_{i-1}/df.
+
+    J_i has two parts: the pose rows, the rotation (five entries and psi' = r), and
+    the rows of the velocities and actuator states, which depend on those alone
+    (:func:`_velocity_jacobian`). So dk_i/dx is zero in the columns of x and y, and in
+    the heading's column below the pose rows; the products below form only the other
+    blocks (81 of the dense chain rule's 144 products per stage at n = 6, nf = 2). Each
+    entry is the same sum in the same order as the dense product's, less its exactly
+    zero terms: the same numbers. The products are plain loops (a BLAS call costs more
+    than the arithmetic at these sizes, n <= 6 + nf); one allocation holds every
+    scratch array. The sizes come from ``p`` (x has n = 6 + nf entries with lags, else
+    6), which makes them constants of a preset's compiled code.
+    """
+    nf = int(p[0])
+    n = 6 + (nf if p[1] > 0.5 else 0)
+    nd = n - 3
+    # S[_DX] (nd, nd), S[_DF] (nd, nf): dk_i/dx and dk_i/df in the velocity rows (and the
+    # velocity columns); S[_PX] (3, n - 2), S[_PF] (3, nf): the pose rows (columns 2.. of x)
+    S = np.empty((8, nd, max(n, 3 + nf)))
+    k = S[_VEC, 0, :n]
+    y = S[_VEC, 1, :n]
+    for i in range(n):  # loops, not slice assignments: those cost more at these sizes
+        y[i] = x[i]
+        for j in range(n):
+            A[i, j] = 1.0 if i == j else 0.0
+        for j in range(nf):
+            B[i, j] = 0.0
+    for stage in range(4):
+        a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
+        w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
+        _rhs(p, y, f, 0.0, 0.0, k)
+        _velocity_jacobian(p, y, f, S)
+        c, s = math.cos(y[2]), math.sin(y[2])
+        u, v = y[3], y[4]
+        j02 = -s * u - c * v  # d x'/d psi and d y'/d psi
+        j12 = c * u - s * v
+        if stage == 0:  # dk_1/dx = J_1, dk_1/df = Jf_1
+            for r in range(3):
+                for q in range(n - 2):
+                    S[_PX, r, q] = 0.0
+                for j in range(nf):
+                    S[_PF, r, j] = 0.0
+            S[_PX, 0, 0], S[_PX, 0, 1], S[_PX, 0, 2] = j02, c, -s
+            S[_PX, 1, 0], S[_PX, 1, 1], S[_PX, 1, 2] = j12, s, c
+            S[_PX, 2, 3] = 1.0
+            for i in range(nd):
+                for j in range(nd):
+                    S[_DX, i, j] = S[_V, i, j]
+                for j in range(nf):
+                    S[_DF, i, j] = S[_U, i, j]
+        else:
+            # one column at a time, the pose rows first (they read the column's old values)
+            for j in range(2, n):
+                q = j - 2
+                old3 = S[_DX, 0, j - 3] if j >= 3 else 0.0
+                old4 = S[_DX, 1, j - 3] if j >= 3 else 0.0
+                old5 = S[_DX, 2, j - 3] if j >= 3 else 0.0
+                sum0, sum1 = _pose_sums(j02, j12, c, s, S[_PX, 2, q], old3, old4)
+                S[_PX, 0, q] = (j02 if j == 2 else (c if j == 3 else (-s if j == 4 else 0.0))) \
+                    + a * sum0
+                S[_PX, 1, q] = (j12 if j == 2 else (s if j == 3 else (c if j == 4 else 0.0))) \
+                    + a * sum1
+                S[_PX, 2, q] = (1.0 if j == 5 else 0.0) + a * old5
+                if j >= 3:
+                    _velocity_column(S, _DX, j - 3, _V, a, nd)
+            for j in range(nf):
+                sum0, sum1 = _pose_sums(j02, j12, c, s, S[_PF, 2, j], S[_DF, 0, j], S[_DF, 1, j])
+                S[_PF, 0, j] = a * sum0
+                S[_PF, 1, j] = a * sum1
+                S[_PF, 2, j] = a * S[_DF, 2, j]
+                _velocity_column(S, _DF, j, _U, a, nd)
+        for r in range(3):
+            for q in range(n - 2):
+                A[r, q + 2] += w * S[_PX, r, q]
+            for j in range(nf):
+                B[r, j] += w * S[_PF, r, j]
+        for i in range(nd):
+            for j in range(nd):
+                A[3 + i, 3 + j] += w * S[_DX, i, j]
+            for j in range(nf):
+                B[3 + i, j] += w * S[_DF, i, j]
+        if stage < 3:
+            a_next = h if stage == 2 else 0.5 * h
+            for i in range(n):
+                y[i] = x[i] + a_next * k[i]
+
+
+@njit(cache=True, inline="always")
 def _rk4(p, x, f, h, cx, cy, out):  # pragma: no cover - compiled
     """One RK4 step of length h [s] (with a constant current) into ``out``."""
-    n = x.shape[0]
+    n = 6 + (int(p[0]) if p[1] > 0.5 else 0)  # x.shape[0], a constant of a preset's code
     k = np.empty((5, n))  # k1..k4 and the stage point: one allocation
     y = k[4]
     _rhs(p, x, f, cx, cy, k[0])
@@ -173,66 +296,6 @@ def _rk4(p, x, f, h, cx, cy, out):  # pragma: no cover - compiled
         _rhs(p, y, f, cx, cy, k[stage])
     for i in range(n):
         out[i] = x[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-
-
-@njit(cache=True)
-def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
-    """Exact Jacobians of :func:`_rk4` (no current): the chain rule through the four stages.
-
-    With stage points y_1 = x, y_2 = x + h/2 k_1, y_3 = x + h/2 k_2, y_4 = x + h k_3 and
-    k_i = F(y_i, f): dk_i/dx = J_i (I + a_i dk_{i-1}/dx), dk_i/df = Jf_i + a_i J_i dk_{i-1}/df.
-    The products are plain loops: a BLAS call costs more than the arithmetic at these
-    sizes (n <= 6 + nf). One allocation holds every scratch array.
-    """
-    n = x.shape[0]
-    nf = f.shape[0]
-    nn, nm = n * n, n * nf
-    buffer = np.zeros(2 * n + 3 * nn + 3 * nm + 3 * (3 + nf))
-    k = buffer[0:n]
-    y = buffer[n:2 * n]
-    o = 2 * n
-    Jx = buffer[o:o + nn].reshape((n, n))
-    kx = buffer[o + nn:o + 2 * nn].reshape((n, n))        # d k_{i-1} / d x
-    kx_new = buffer[o + 2 * nn:o + 3 * nn].reshape((n, n))
-    o += 3 * nn
-    Ju = buffer[o:o + nm].reshape((n, nf))
-    kf = buffer[o + nm:o + 2 * nm].reshape((n, nf))       # d k_{i-1} / d f
-    kf_new = buffer[o + 2 * nm:o + 3 * nm].reshape((n, nf))
-    work = buffer[o + 3 * nm:].reshape((3, 3 + nf))
-    for i in range(n):  # loops, not slice assignments: those cost more at these sizes
-        y[i] = x[i]
-        for j in range(n):
-            A[i, j] = 1.0 if i == j else 0.0
-        for j in range(nf):
-            B[i, j] = 0.0
-    for stage in range(4):
-        a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
-        w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
-        _rhs_jac(p, y, f, k, Jx, Ju, work)
-        # nothing depends on the position: columns 0 and 1 of every J_i and dk_i/dx are
-        # zero, so the products skip them (half the work at n = 6)
-        for i in range(n):
-            for j in range(2, n):
-                acc = 0.0
-                for m in range(2, n):
-                    acc += Jx[i, m] * kx[m, j]
-                kx_new[i, j] = Jx[i, j] + a * acc
-            for j in range(nf):
-                acc = 0.0
-                for m in range(2, n):
-                    acc += Jx[i, m] * kf[m, j]
-                kf_new[i, j] = Ju[i, j] + a * acc
-        kx, kx_new = kx_new, kx  # swap the buffers instead of copying
-        kf, kf_new = kf_new, kf
-        for i in range(n):
-            for j in range(2, n):
-                A[i, j] += w * kx[i, j]
-            for j in range(nf):
-                B[i, j] += w * kf[i, j]
-        if stage < 3:
-            a_next = h if stage == 2 else 0.5 * h
-            for i in range(n):
-                y[i] = x[i] + a_next * k[i]
 
 
 @njit(cache=True)
