@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
 from .dynamics import linear_rollout
@@ -21,6 +22,30 @@ from .geometry import INF
 def active(k, nu, n_free):
     """Columns of the free inputs that x_k depends on: those applied before stage k."""
     return nu * min(k, n_free)
+
+
+@njit(cache=True, inline="always")
+def _three(rows, count, t):
+    """Entries t, t + 1, t + 2 of ``rows[:count]`` and whether the last two exist.
+
+    A missing entry repeats entry t (its term then gets a zero coefficient).
+    """
+    r0 = rows[t]
+    r1 = rows[t + 1] if t + 1 < count else r0
+    r2 = rows[t + 2] if t + 2 < count else r0
+    return r0, r1, r2, t + 1 < count, t + 2 < count
+
+
+@njit(cache=True, inline="always")
+def _add_three_rows(out, row, width, src, c0, r0, c1, r1, c2, r2):
+    """``out[row, :width] += c0 src[r0] + c1 src[r1] + c2 src[r2]``, the terms added one by one.
+
+    Three row updates in one pass over ``out``, in a loop the compiler vectorises:
+    each entry gets the same three additions in the same order as in three passes,
+    so the same number. A padding term ``0 * src`` adds an exact zero.
+    """
+    for m in range(width):
+        out[row, m] = out[row, m] + c0 * src[r0, m] + c1 * src[r1, m] + c2 * src[r2, m]
 
 
 @njit(cache=True)
@@ -59,29 +84,39 @@ def condense(
     e[0, :] = 0.0
     for i in range(nx):
         M[0, i, i] = 1.0
+    rows = np.empty(nx, dtype=np.int64)  # non-zero columns of a row of A_k, weighted states
     for k in range(n_stages):
         col = nu * min(k, last)
+        # x_k depends on the inputs applied before stage k only: columns from
+        # active(k) on are zero (so are their products, which are not formed)
+        n_act = active(k, nu, n_free)
+        M_k, G_k, M_next, G_next = M[k], G[k], M[k + 1], G[k + 1]
         for i in range(nx):
             value = dyn_c[k, i]
             for j in range(nx):
                 value += dyn_A[k, i, j] * e[k, j]
             e[k + 1, i] = value
+            # rows i of A_k M_k and A_k G_k: the rows of M_k and G_k times the non-zeros of
+            # row i of A_k, three at a time, in order (each entry is the dot product's
+            # sum less its exact zeros: the same number, with vectorised loops)
+            count = 0
+            for j in range(nx):
+                if dyn_A[k, i, j] != 0.0:
+                    rows[count] = j
+                    count += 1
             for m in range(nx):
-                value = 0.0
-                for j in range(nx):
-                    value += dyn_A[k, i, j] * M[k, j, m]
-                M[k + 1, i, m] = value
-            # x_k depends on the inputs applied before stage k only: columns from
-            # active(k) on are zero (so are their products, which are not formed)
-            for m in range(active(k, nu, n_free)):
-                value = 0.0
-                for j in range(nx):
-                    value += dyn_A[k, i, j] * G[k, j, m]
-                G[k + 1, i, m] = value
-            for m in range(active(k, nu, n_free), n_w):
-                G[k + 1, i, m] = 0.0
+                M_next[i, m] = 0.0
+            for m in range(n_w):
+                G_next[i, m] = 0.0
+            for t in range(0, count, 3):
+                r0, r1, r2, has1, has2 = _three(rows, count, t)
+                c0 = dyn_A[k, i, r0]
+                c1 = dyn_A[k, i, r1] if has1 else 0.0
+                c2 = dyn_A[k, i, r2] if has2 else 0.0
+                _add_three_rows(M_next, i, nx, M_k, c0, r0, c1, r1, c2, r2)
+                _add_three_rows(G_next, i, n_act, G_k, c0, r0, c1, r1, c2, r2)
             for j in range(nu):
-                G[k + 1, i, col + j] += dyn_B[k, i, j]
+                G_next[i, col + j] += dyn_B[k, i, j]
     # stage costs over z_k = [x_k, u_{k-1}] = Zx x0 + Zw w + ze, in absolute variables
     for k in range(1, n_stages + 1):
         Hk = stage_hessian[k - 1]
@@ -90,8 +125,11 @@ def condense(
         # Zx = [M_k; 0]; the tracker's Hk is diagonal, so its zeros are skipped (adding
         # their products would add exact zeros: the sums are the same numbers)
         n_act = active(k, nu, n_free)
-        T[:, :] = 0.0
-        HM[:, :] = 0.0
+        for a in range(nz):  # the columns from n_act on are not read
+            for m in range(n_act):
+                T[a, m] = 0.0
+            for p in range(nx):
+                HM[a, p] = 0.0
         for a in range(nz):
             for b in range(nx):
                 h = Hk[a, b]
@@ -104,22 +142,23 @@ def condense(
             for j in range(nu):
                 T[a, col + j] += Hk[a, nx + j]
         # H += Zw' T, F += Zw' HM: the state rows of Zw are G_k (rows of an unweighted
-        # state, zero in T and HM, are skipped) ...
+        # state, zero in T and HM, are skipped; the weighted ones are taken three at a
+        # time, in order: the same sums as one at a time) ...
+        count = 0
         for b in range(nx):
-            weighted = False
             for a in range(nz):
                 if Hk[b, a] != 0.0:
-                    weighted = True
-            if not weighted:
-                continue
+                    rows[count] = b
+                    count += 1
+                    break
+        for t in range(0, count, 3):
+            r0, r1, r2, has1, has2 = _three(rows, count, t)
             for m in range(n_act):
-                gbm = G[k, b, m]
-                if gbm == 0.0:
-                    continue
-                for m2 in range(n_act):
-                    H[m, m2] += gbm * T[b, m2]
-                for p in range(nx):
-                    F[m, p] += gbm * HM[b, p]
+                c0 = G[k, r0, m]
+                c1 = G[k, r1, m] if has1 else 0.0
+                c2 = G[k, r2, m] if has2 else 0.0
+                _add_three_rows(H, m, n_act, T, c0, r0, c1, r1, c2, r2)
+                _add_three_rows(F, m, nx, HM, c0, r0, c1, r1, c2, r2)
         # ... and its input rows select w_{k-1}
         for j in range(nu):
             m = col + j
@@ -201,22 +240,27 @@ def condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_
         Hk = stage_hessian[k - 1]
         gk = stage_gradient[k - 1]
         col = nu * min(k - 1, last)
-        # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0] ...
+        # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0] (Hk's zeros,
+        # which add exact zeros, left out) ...
         for a in range(nz):
             value = gk[a]
             for b in range(nx):
-                value += Hk[a, b] * (e[k, b] - x_lin[k, b])
+                h = Hk[a, b]
+                if h != 0.0:
+                    value += h * (e[k, b] - x_lin[k, b])
             for j in range(nu):
-                value -= Hk[a, nx + j] * w_lin[min(k - 1, last), j]
+                h = Hk[a, nx + j]
+                if h != 0.0:
+                    value -= h * w_lin[min(k - 1, last), j]
             lin[a] = value
-        # ... through Zw: its state rows are G_k, its input rows select w_{k-1}
+        # ... through Zw: its state rows are G_k, its input rows select w_{k-1} (no test
+        # on G's zeros: they add exact zeros, and the loop vectorises without the test)
         for b in range(nx):
-            if lin[b] == 0.0:  # an unweighted state
+            lb = lin[b]
+            if lb == 0.0:  # an unweighted state
                 continue
             for m in range(active(k, nu, n_free)):
-                gbm = G[k, b, m]
-                if gbm != 0.0:
-                    f0[m] += gbm * lin[b]
+                f0[m] += G[k, b, m] * lb
         for j in range(nu):
             f0[col + j] += lin[nx + j]
     # Levenberg-Marquardt damping, the first increment from the last applied input, slacks
