@@ -353,8 +353,9 @@ class Controller:
                 # the planner's last input is the velocity last measured
                 np.take(self._x, self._plan_input_cols, out=self._plan_u)
                 self.replanner._prepare_checked(t, self._plan_u)
-            # with the last plan: the new one changes only the gradient (feedback)
-            self.tracker._prepare_checked(self._nu)
+            # with the last plan: the new one changes only the gradient, which the
+            # feedback's refresh computes (so the preparation leaves it out)
+            self.tracker._prepare_checked(self._nu, plan_follows=True)
         self._t = t
         self._last_t = t
         self._prepared = True

@@ -217,6 +217,7 @@ class RtiCore:
                                                                  rescue=None)))
         self._cold = True
         self._prepared = False
+        self._gradient_pending = False
         self._rescued_last = False
 
     # ------------------------------------------------------------ the stage QP
@@ -324,6 +325,7 @@ class RtiCore:
         """Forget the previous solution; the next step starts cold, as after construction."""
         self._cold = True
         self._prepared = False
+        self._gradient_pending = False
         self._rescued_last = False
         self.heading_offset = 0.0
         self._nominal()
@@ -337,7 +339,7 @@ class RtiCore:
         self.info.steps = 0
         self.info.status = SolverStatus.NOT_RUN
 
-    def prepare(self, cost: Cost, u_prev: np.ndarray) -> None:
+    def prepare(self, cost: Cost, u_prev: np.ndarray, refresh_follows: bool = False) -> None:
         """The preparation phase: everything that needs no measurement.
 
         Parameters
@@ -346,6 +348,11 @@ class RtiCore:
             The layer's cost (its data for this step already set).
         u_prev : ndarray, shape (nu,)
             Input applied in the previous sample (increments and rate rows start from it).
+        refresh_follows : bool, optional
+            :meth:`refresh_gradient` will be called before :meth:`feedback` (new cost
+            data on the way): the backend then leaves the QP's linear term to it, which
+            would otherwise be computed twice. :meth:`feedback` refuses to run until it
+            has been called.
         """
         t_start = time.perf_counter_ns()
         qp = self.qp
@@ -362,10 +369,13 @@ class RtiCore:
             self.heading_offset += turns * _TWO_PI
             self.backend.shift_duals()
             qp.stage_cost = cost.linearise(self)
-            self.backend.prepare()
+            self.backend.prepare(gradient=not refresh_follows)
+            self._gradient_pending = refresh_follows
         elif not self._cold:
-            # a second prepare before the feedback re-linearises (new data) without a second shift
+            # a second prepare before the feedback re-linearises (new data) without a second
+            # shift, the linear term included
             self._linearise(cost)
+            self._gradient_pending = False
         self._prepared = True
         self.info.preparation_time = (time.perf_counter_ns() - t_start) * 1e-9
         self.info.feedback_time = 0.0
@@ -392,6 +402,7 @@ class RtiCore:
         t_start = time.perf_counter_ns()
         self.qp.stage_cost = cost.linearise(self)
         self.backend.refresh_gradient()
+        self._gradient_pending = False
         self.info.preparation_time += (time.perf_counter_ns() - t_start) * 1e-9
 
     def feedback(self, x0: np.ndarray, cost: Cost) -> StepInfo:
@@ -417,6 +428,9 @@ class RtiCore:
         t_start = time.perf_counter_ns()
         if not self._prepared:
             raise RuntimeError("RtiCore.feedback: call prepare() first (once per sample)")
+        if self._gradient_pending:
+            raise RuntimeError("RtiCore.feedback: prepare(refresh_follows=True) needs "
+                               "refresh_gradient() before the feedback")
         self._prepared = False
         info = self.info
         qp = self.qp

@@ -158,7 +158,8 @@ class Tracker:
         self.prepare(eta_plan, nu_prev)
         return self._feedback_checked(self._x)
 
-    def prepare(self, eta_plan: np.ndarray, nu_prev: np.ndarray | None = None) -> None:
+    def prepare(self, eta_plan: np.ndarray, nu_prev: np.ndarray | None = None,
+                plan_follows: bool = False) -> None:
         """The preparation phase: set the trajectory and linearise (no measurement needed).
 
         Assumes the vehicle is near the state the previous step predicted for now.
@@ -169,6 +170,11 @@ class Tracker:
             Trajectory to follow (see :meth:`step`).
         nu_prev : ndarray, shape (nu,), optional
             Input applied in the previous sample; defaults to this tracker's last output.
+        plan_follows : bool, optional
+            :meth:`update_plan` will be called before :meth:`feedback`: the QP's linear
+            term, which the new plan rewrites, is then left to it rather than computed
+            twice (the QP is the same to the bit). :meth:`feedback` raises
+            ``RuntimeError`` until it has been called.
 
         Raises
         ------
@@ -181,7 +187,7 @@ class Tracker:
             self._u_prev[:] = self._output
         else:
             read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
-        self._prepare_checked(self._u_prev)
+        self._prepare_checked(self._u_prev, plan_follows)
 
     def update_plan(self, eta_plan: np.ndarray) -> None:
         """Replace the trajectory to follow between :meth:`prepare` and :meth:`feedback`.
@@ -223,7 +229,8 @@ class Tracker:
         ValueError
             If ``eta`` has the wrong size or a non-finite entry.
         RuntimeError
-            If :meth:`prepare` was not called since the last feedback.
+            If :meth:`prepare` was not called since the last feedback, or was called
+            with ``plan_follows`` and :meth:`update_plan` was not.
         """
         read_state(eta, self._x)
         return self._feedback_checked(self._x)
@@ -242,11 +249,11 @@ class Tracker:
         """Take ``cost.reference``, changed since the preparation, into the prepared QP."""
         self.core.refresh_gradient(self.cost)
 
-    def _prepare_checked(self, u_prev: np.ndarray) -> None:
+    def _prepare_checked(self, u_prev: np.ndarray, plan_follows: bool = False) -> None:
         """:meth:`prepare` with ``cost.reference`` filled and ``u_prev`` checked."""
         if u_prev is not self._u_prev:
             self._u_prev[:] = u_prev
-        self.core.prepare(self.cost, self._u_prev)
+        self.core.prepare(self.cost, self._u_prev, plan_follows)
 
     def _feedback_checked(self, x: np.ndarray) -> np.ndarray:
         """:meth:`feedback` on a checked state."""

@@ -302,17 +302,18 @@ def _moving_plan(k, horizon=9, dt=0.05):
     return plan
 
 
-def _direct_and_late(settings, steps):
+def _direct_and_late(settings, steps, plan_follows=False):
     """Two trackers on the same moving plans: one prepared with each sample's plan, one
-    prepared with the last plan and given the new one after (``update_plan``). Checks each
-    sample's input is the same to the bit; yields both after every sample."""
+    prepared with the last plan and given the new one after (``update_plan``; with
+    ``plan_follows`` the preparation leaves the linear term to it). Checks each sample's
+    input is the same to the bit; yields both after every sample."""
     direct, late = Tracker(settings), Tracker(settings)
     x = np.array([0.0, 0.1, 0.0])
     previous = _moving_plan(0)
     for k in range(steps):
         plan = _moving_plan(k)
         direct.prepare(plan)
-        late.prepare(previous)
+        late.prepare(previous, plan_follows=plan_follows)
         late.update_plan(plan)
         nu = direct.feedback(x).copy()
         np.testing.assert_array_equal(late.feedback(x), nu)
@@ -321,14 +322,29 @@ def _direct_and_late(settings, steps):
         x = rti_mpc.model.euler_step(x, nu, settings.dt)
 
 
+@pytest.mark.parametrize("plan_follows", [False, True])
 @pytest.mark.parametrize("backend, unit_scaling", [(b, False) for b in BACKENDS] + [("osqp", True)])
-def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling):
+def test_a_plan_given_after_the_preparation_is_the_same_qp(backend, unit_scaling, plan_follows):
     """Preparing with the last plan and taking the new one in through the gradient
-    (``update_plan``) gives the very numbers a preparation with the new plan gives."""
+    (``update_plan``) gives the very numbers a preparation with the new plan gives, also
+    when the preparation leaves the linear term to the update (``plan_follows``)."""
     settings = TrackerSettings(solver=SolverSettings(backend=backend, unit_scaling=unit_scaling))
-    for direct, late in _direct_and_late(settings, 60):
+    for direct, late in _direct_and_late(settings, 60, plan_follows):
         np.testing.assert_array_equal(late.prediction, direct.prediction)
         assert late.info.objective == direct.info.objective
+
+
+def test_a_preparation_that_waits_for_the_plan_refuses_the_feedback_without_it():
+    """``plan_follows`` leaves the linear term unwritten: a feedback without
+    ``update_plan`` would solve a stale QP, so it raises; with the update it runs."""
+    tracker = Tracker(TrackerSettings(solver=SolverSettings(backend="daqp")))
+    x = np.array([0.0, 0.1, 0.0])
+    tracker.step(x, _moving_plan(0))
+    tracker.prepare(_moving_plan(0), plan_follows=True)
+    with pytest.raises(RuntimeError, match="refresh_gradient"):
+        tracker.feedback(x)
+    tracker.update_plan(_moving_plan(1))
+    assert np.all(np.isfinite(tracker.feedback(x)))
 
 
 @pytest.mark.parametrize("rescue", ["daqp", None])

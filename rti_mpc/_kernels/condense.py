@@ -53,7 +53,7 @@ def condense(
     x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
     r_delta, lm_weight, u_prev, slack_quadratic, slack_linear, normals, rhs,
     position_x, position_y, has_rates, rate_step, u_lower, u_upper,
-    M, G, e, T, HM, lin, H, f0, F, A, lower0, upper0, Bx,
+    M, G, e, T, HM, lin, H, f0, F, A, lower0, upper0, Bx, gradient=True,
 ):
     """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
 
@@ -64,7 +64,9 @@ def condense(
     (rate rows, then soft position rows); the position rows' lower bound still lacks
     ``- Bx x0`` (Bx (N nh, nx)). ``M`` (N+1, nx, nx), ``G`` (N+1, nx, n_w), ``e``
     (N+1, nx), ``T`` (nz, n_w), ``HM`` (nz, nx) and ``lin`` (nz,) are scratch. See
-    :mod:`rti_mpc.stage_qp` for the QP.
+    :mod:`rti_mpc.stage_qp` for the QP. ``gradient`` false leaves ``f0`` unwritten, for
+    a caller that writes it with :func:`condensed_gradient` once the stage gradients
+    are final.
     """
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
@@ -178,8 +180,9 @@ def condense(
     # slacks
     for m in range(n_w, n_var):
         H[m, m] += 2.0 * slack_quadratic
-    condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight, u_prev,
-                       slack_linear, G, e, lin, f0)
+    if gradient:
+        condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight,
+                           u_prev, slack_linear, G, e, lin, f0)
     # simple bounds
     for j in range(n_free):
         for i in range(nu):

@@ -45,8 +45,12 @@ class Backend(Protocol):
     solve_time: float
     """Seconds inside the solver in the last :meth:`feedback`."""
 
-    def prepare(self) -> None:
-        """Read the stage QP (its linearisation is complete; ``qp.x0`` is not yet set)."""
+    def prepare(self, gradient: bool = True) -> None:
+        """Read the stage QP (its linearisation is complete; ``qp.x0`` is not yet set).
+
+        With ``gradient`` false the caller calls :meth:`refresh_gradient` before the
+        feedback, so the linear term may be left to it (it would be computed twice).
+        """
 
     def refresh_gradient(self) -> None:
         """The stage gradients changed since :meth:`prepare`, the Hessians not: take them in.

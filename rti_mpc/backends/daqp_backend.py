@@ -108,8 +108,11 @@ class DaqpBackend:
             model.soft_weights(rho_l=rho, w_l=linear)
         self._model = model
 
-    def prepare(self) -> None:
-        """Condense the stage QP and hand H and A to DAQP (everything but the measurement's terms)."""
+    def prepare(self, gradient: bool = True) -> None:
+        """Condense the stage QP and hand H and A to DAQP (everything but the measurement's terms).
+
+        ``gradient`` false leaves the condensed linear term to :meth:`refresh_gradient`.
+        """
         qp = self.qp
         px, py = qp.position_indices
         condense(
@@ -117,7 +120,7 @@ class DaqpBackend:
             qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
             qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step, qp.u_lower,
             qp.u_upper, self._M, self._G, self._e, self._T, self._HM, self._lin,
-            self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx,
+            self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx, gradient,
         )
         if self.A.shape[0]:
             self._model.update(H=self.H, A=self.A)

@@ -133,8 +133,11 @@ class OsqpBackend:
         # and clips them on every call, which costs more than the QP data itself
         self._ext = getattr(solver, "_solver", None)
 
-    def prepare(self) -> None:
-        """Write the sparse QP and hand P, A and q to OSQP, which refactorises now."""
+    def prepare(self, gradient: bool = True) -> None:
+        """Write the sparse QP and hand P, A and q to OSQP, which refactorises now.
+
+        ``gradient`` is not used: the sparse form writes q with P, in one pass.
+        """
         self._q_pending = False
         self.form.fill()
         p_data, a_data, q = self._data()

@@ -54,8 +54,8 @@ class QpsolversBackend:
         self.iterations = 0
         self.solve_time = 0.0
 
-    def prepare(self) -> None:
-        """Write the sparse QP."""
+    def prepare(self, gradient: bool = True) -> None:
+        """Write the sparse QP (``gradient`` is not used: q is written with P, in one pass)."""
         self.form.fill()
 
     def refresh_gradient(self) -> None:
