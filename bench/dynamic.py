@@ -8,7 +8,7 @@ latency, over every sample and over the samples that re-plan and those that do
 not. The first step (JIT or cache load, and the cold start's extra QPs) is
 reported on its own, never in the medians. Ratios are meaningful within one run.
 
-    python bench/dynamic.py [--repeats N] [--out bench/results]
+    python bench/dynamic.py [--repeats N] [--out bench/results] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -61,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2, help="closed-loop runs per case")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--note", default="", help="the machine, date and conditions, for the "
+                        "header (the platform string alone does not say what the numbers mean)")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)
     rows = []
@@ -91,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
 
     lines = [
         "# Dynamic vehicles: step time (issue 11)", "",
-        f"`python bench/dynamic.py --repeats {args.repeats}`; {machine}. Closed loop on the "
+        f"`python bench/dynamic.py --repeats {args.repeats}`; {machine}"
+        f"{'; ' + args.note if args.note else ''}. Closed loop on the "
         "nonlinear plant (RK4, actuator lags, 0.2 m/s current along +x); medians over every "
         "sample but each run's first; 'between' = samples without a re-plan (re-planner at its "
         "own, slower rate). First step = construction + the first step (JIT or cache load, "
@@ -111,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "dynamic.md").write_text(text)
-    (args.out / "dynamic.json").write_text(json.dumps(dict(machine=machine, rows=rows), indent=1))
+    (args.out / "dynamic.json").write_text(json.dumps(dict(machine=machine, note=args.note, rows=rows),
+                                                      indent=1))
     return 0
 
 
