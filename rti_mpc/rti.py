@@ -59,7 +59,8 @@ class StepInfo:
     iterations : int
         Backend iterations summed over the step's QPs.
     qp_count : int
-        QPs solved in the step (1 for a real-time iteration).
+        QPs solved in the step: ``sqp_iterations`` (1 for a real-time iteration), plus
+        any extra iterations (``SolverSettings.extra_iterations``).
     objective : float
         Gauss-Newton model of the layer's cost at the step's solution.
     preparation_time : float
@@ -209,6 +210,14 @@ class RtiCore:
         span = qp.u_upper - qp.u_lower
         # an alternation counts once the input swings by a tenth of its range
         self._chatter_threshold = 0.1 * np.where(span < 1e29, span, 10.0)
+        # the length scale is the horizon's way at the speed bound: a share of one sample's
+        self._defect_limit = (solver.linearisation_tolerance * float(length_scale)
+                              / max(self.horizon, 1))
+        magnitude = np.maximum(np.abs(qp.u_lower), np.abs(qp.u_upper))
+        # a "solved" input may miss its box or rate band by this much, in its own unit:
+        # a share of its bound (of its rate band for an input with no box)
+        self._bound_slack = solver.bound_tolerance * np.where(
+            magnitude < 1e29, magnitude, np.where(np.isfinite(self.rate_step), self.rate_step, 0.0))
         self._last_first_input = np.zeros(nu)
         self._last_change = np.zeros(nu)
         self.heading_offset = 0.0
@@ -472,7 +481,9 @@ class RtiCore:
         info.fallback = False
         info.rescued = False
         warm = self.solver_settings.warm_start
-        for it in range(iterations):
+        extra = 0 if cold else self.solver_settings.extra_iterations
+        it = 0
+        while it < iterations:
             if not linearised:
                 t_prep = time.perf_counter_ns()
                 self._linearise(cost)
@@ -482,21 +493,27 @@ class RtiCore:
             info.qp_time += self.backend.solve_time
             info.qp_count += 1
             info.iterations += self.backend.iterations
+            last = it == iterations - 1
+            # one more QP where the model disagrees with the linearisation just solved
+            more = status is SolverStatus.SOLVED and last and extra > 0 and self._strays()
+            # the damping adapts once per step, to the step's last solution
+            if status is SolverStatus.SOLVED and not self._accept(self._adaptive and last
+                                                                  and not more):
+                status = SolverStatus.SOLVED_INACCURATE
+                more = False
             info.status = status
             if status is not SolverStatus.SOLVED and self.rescue is not None:
                 status = self._rescue(status)
+                if status is SolverStatus.SOLVED and not self._accept(self._adaptive and last):
+                    status = info.status = SolverStatus.SOLVED_INACCURATE
             if status is not SolverStatus.SOLVED:
                 self._fall_back()
                 break
             info.consecutive_failures = 0
-            # the damping adapts once per step, to the step's last solution
-            adapt = self._adaptive and it == iterations - 1
-            info.objective = K.accept_solution(
-                qp.x, qp.w, qp.slack, qp.x0, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
-                qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
-                qp.slack_quadratic, qp.slack_linear, adapt, self._last_first_input,
-                self._last_change, self._chatter_threshold, self._damping, self._lm_base,
-            )
+            if more:
+                extra -= 1
+                iterations += 1
+            it += 1
         self._rescued_last = info.rescued
         if self._adaptive and info.fallback:
             K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
@@ -534,6 +551,33 @@ class RtiCore:
             K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, False)
         self._z_lin[:] = qp.z
         self.backend.prepare()
+
+    def _strays(self) -> bool:
+        """Whether the solution's positions stray from the model beyond ``linearisation_tolerance``."""
+        qp = self.qp
+        px, py = qp.position_indices
+        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py, self._x_next)
+        return defect > self._defect_limit
+
+    def _accept(self, adapt: bool) -> bool:
+        """Take the solved iterate in ``qp.z`` if its inputs keep their bounds (see ``bound_tolerance``).
+
+        A refused iterate is replaced by the linearisation point (the shifted previous
+        solution), which a rescue or the fallback then starts from.
+        """
+        qp = self.qp
+        objective = K.accept_solution(
+            qp.x, qp.w, qp.slack, qp.x0, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
+            qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
+            qp.slack_quadratic, qp.slack_linear, adapt, self._last_first_input,
+            self._last_change, self._chatter_threshold, self._damping, self._lm_base,
+            qp.u_lower, qp.u_upper, qp.rate_step, self._bound_slack,
+        )
+        if math.isnan(objective):
+            qp.z[:] = self._z_lin
+            return False
+        self.info.objective = objective
+        return True
 
     def _rescue(self, failed: SolverStatus) -> SolverStatus:
         """Solve the same stage QP on the rescue backend; its status (SOLVED on success)."""

@@ -308,7 +308,8 @@ FORMAT_VERSION = 2
 """The scenario format version this loader reads (``format = 2`` at the top of a file)."""
 
 _SOLVER = ("backend", "sqp_iterations", "first_step_iterations", "max_iter", "eps_abs", "eps_rel",
-           "time_limit", "polishing", "warm_start", "rescue", "scaling", "unit_scaling")
+           "time_limit", "polishing", "warm_start", "rescue", "scaling", "unit_scaling",
+           "bound_tolerance", "extra_iterations", "linearisation_tolerance")
 
 # Where each optional key's default lives: the Python field it fills. A file that omits
 # the key gets that field's default, read from the dataclass itself, so file and Python
@@ -653,8 +654,10 @@ def _solver_keys(table: _Table | None) -> dict[str, Any]:
             values[name] = None if word == "none" else word
         elif name in ("sqp_iterations", "first_step_iterations", "max_iter"):
             values[name] = table.integer(name, 1)
-        elif name == "scaling":
+        elif name in ("scaling", "extra_iterations"):
             values[name] = table.integer(name, 0)
+        elif name in ("bound_tolerance", "linearisation_tolerance"):
+            values[name] = table.number(name, low=0, strict=True)
         elif name in ("eps_abs", "eps_rel"):
             values[name] = table.number(name, low=0)
         elif name == "time_limit":

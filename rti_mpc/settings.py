@@ -136,22 +136,42 @@ class SolverSettings:
         OSQP's Ruiz equilibration passes (0 for none); it is redone at every update
         of the matrices, which is most of OSQP's preparation time.
     unit_scaling : bool
-        Hand OSQP the QP with positions measured in the layer's length scale (the way
-        covered in one sample at the speed bound), inputs in their bounds and each row
-        in the unit of what it constrains: its absolute tolerances then mean the same
-        in any units (measured on the stress scenes: the x25 copies of hairpin,
-        lawnmower and long_horizon end 0.00-0.16 % of the scene off, against 1-4 % in
-        SI units). Off by default (SI units, the first release): with very small speed
-        bounds the length scale makes OSQP's tolerance on positions very tight and its
-        solves slow (the property tests with 0.1 m/s bounds took minutes), and where the
-        positions are many length scales away (a reference far from the vehicle) they
-        dominate OSQP's relative tolerance: measured on the tracker with 0.1 m/s bounds and
-        ``scaling = 0``, "solved" inputs 23 % outside their box and increments 46 % outside
-        their rate band (the layer clips its command, so the vehicle never sees them).
-        DAQP (whose condensed QP has no positions) then solves for the inputs in their
-        bounds: its tolerances are absolute too, and forces in newtons made it cycle
-        (the supply vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of
-        400 samples; scaled, a median of 1 iteration and none capped).
+        Solve in scaled variables instead of SI units. OSQP gets positions (and
+        clearance slacks) measured in the layer's length scale (the way covered over the
+        horizon at the speed bound), inputs in their bounds, headings in radians and each
+        row in the unit of what it constrains: the same problem in other units is then
+        the same numbers to OSQP. DAQP (whose
+        condensed QP has no positions) solves for the inputs in their bounds: its
+        tolerances are absolute, and forces in newtons made it cycle (the supply
+        vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of 400 samples;
+        scaled, a median of 1 iteration and none capped). On by default; ``False`` gives
+        the first release's SI-unit QP (on the stress scenes its x25 copies end 1-4 % of
+        the scene off, and OSQP's inputs are 3-20 times farther from the exact QP's).
+    bound_tolerance : float
+        How far a solved QP's free inputs may lie outside their box or rate band and
+        still be acted on, as a share of each input's bound (of its rate band where it
+        has no box; ``inf`` for no check). Farther out the QP counts as
+        ``SOLVED_INACCURATE``: the rescue backend solves it, or the step falls back.
+        An iterative solver's tolerances are relative to its largest rows, so a
+        measurement far from the prediction can let a "solved" input miss its bound by
+        a tenth of it (measured on OSQP at eps 1e-4: 14 % with a reference 50 m away
+        and 0.1 m/s bounds).
+    extra_iterations : int
+        QPs a sample may add after its ``sqp_iterations`` when the last solution strays
+        from the model: the layer is linearised again at that solution and the QP solved
+        once more (a second Gauss-Newton step where the first one's linear model was
+        poor, as in a turn sharper than the yaw-rate bound allows). 0 (the default)
+        solves exactly ``sqp_iterations`` QPs every sample. Measured on the stress
+        scenes (``bench/stress``) with 1: the hairpin takes the extra QP at 5 of 320
+        samples and its RMS error falls from 1.52 to 1.35 times the converged loop's;
+        but where the re-planner can never catch up (a reference faster than the
+        bounds) the extra QPs come and go with rounding, so the closed loop depends on
+        it (the x25 copy ended 2-6 % of the scene off instead of 0.2 %) and the yaw
+        rate flipped more (18 times against the converged loop's 9).
+    linearisation_tolerance : float
+        What counts as straying: the largest one-step gap between the position the model
+        predicts from a solution's state and input and the solution's own next position,
+        as a share of the way covered in one sample at the speed bound.
     rescue : str or None
         Backend that solves the same QP when ``backend`` fails (iteration cap, time
         limit, inaccurate or non-finite result) before the core falls back: default
@@ -177,7 +197,10 @@ class SolverSettings:
     backend: str = "osqp"
     rescue: str | None = "daqp"
     scaling: int = 10
-    unit_scaling: bool = False
+    unit_scaling: bool = True
+    bound_tolerance: float = 1e-3
+    extra_iterations: int = 0
+    linearisation_tolerance: float = 0.01
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
@@ -190,6 +213,9 @@ class SolverSettings:
         count(f"{owner}.sqp_iterations", self.sqp_iterations, 1)
         count(f"{owner}.first_step_iterations", self.first_step_iterations, 1)
         count(f"{owner}.max_iter", self.max_iter, 1)
+        count(f"{owner}.extra_iterations", self.extra_iterations, 0)
+        object.__setattr__(self, "linearisation_tolerance", positive(
+            f"{owner}.linearisation_tolerance", self.linearisation_tolerance))
         count(f"{owner}.max_consecutive_failures", self.max_consecutive_failures, 1)
         for name in ("eps_abs", "eps_rel"):
             object.__setattr__(self, name, non_negative(f"{owner}.{name}", getattr(self, name)))
@@ -198,6 +224,8 @@ class SolverSettings:
         if self.time_limit is not None:
             object.__setattr__(self, "time_limit", positive(f"{owner}.time_limit", self.time_limit))
         flag(f"{owner}.polishing", self.polishing)
+        object.__setattr__(self, "bound_tolerance", positive(
+            f"{owner}.bound_tolerance", self.bound_tolerance, allow_inf=True))
         object.__setattr__(self, "rho", positive(f"{owner}.rho", self.rho))
         for name in ("input_regularization", "slack_weight", "slack_weight_linear"):
             object.__setattr__(self, name, non_negative(f"{owner}.{name}", getattr(self, name)))
@@ -233,13 +261,14 @@ class _LayerSettings:
 
     @property
     def length_scale(self) -> float:
-        """The way [m] covered in one sample at the planned speed bound (``limits``).
+        """The way [m] covered over the horizon at the planned speed bound (``limits``).
 
         The OSQP backend measures positions in it, so the same problem in other units
-        is the same problem to OSQP (one sample's way, not the horizon's: OSQP's
-        tolerance on a position is then tighter than 1e-4 m at the paper's scale).
+        is the same problem to OSQP; the horizon's way rather than one sample's keeps
+        OSQP's relative tolerance on the inputs tight when the measurement jumps far
+        from the prediction.
         """
-        return max(self.limits.u, self.limits.v) * self.dt
+        return max(self.limits.u, self.limits.v) * self.dt * self.horizon
 
     @property
     def rate_limits(self) -> np.ndarray:

@@ -5,11 +5,15 @@ weights) is solved again exactly by DAQP, and the first free inputs are compared
 normalised by the input bounds. The adaptive damping is switched off, because it
 changes the Levenberg-Marquardt weights right after each solve.
 
-Measured at the default settings (OSQP, eps 1e-4, 2-core VM): median 1e-4 (re-planner)
-and 6e-3 to 1e-2 (tracker) of the bound; 98th percentile 1-5 % (re-planner) and 2-10 %
-(tracker); the largest single step 16 % (re-planner, circle, beside an obstacle). The
-bounds below hold these with a margin and fail if OSQP's accuracy degrades; DAQP is
-exact (it is the reference here) and is the backend to pick where this matters.
+Measured at the default settings (OSQP, eps 1e-4, unit scaling, 2-core VM, 2026-12-20):
+median 1e-4 to 2e-3 (re-planner) and 1e-2 to 3e-2 (tracker) of the bound; 98th
+percentile 7-10 % (re-planner) and 10-12 % (tracker); the largest single step 30 %
+(re-planner, circle, beside an obstacle). In SI units (``unit_scaling = False``, the
+first release) the same runs gave medians 1e-4 to 1e-3 and 8e-3 to 1e-2, 98th
+percentiles 1-5 % and 4-10 %: the unit-free QP is the slightly less accurate one on the
+built-ins. The bounds below hold these with a margin and fail if OSQP's accuracy
+degrades; DAQP is exact (it is the reference here) and is the backend to pick where
+this matters.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from rti_mpc.backends import SolverStatus
 from rti_mpc.model import euler_step
 
 # (median, 98th percentile) of |w - w_exact| / bound, per layer
-BOUNDS = {"replanner": (2e-3, 0.08), "tracker": (0.02, 0.15)}
+BOUNDS = {"replanner": (5e-3, 0.15), "tracker": (0.05, 0.2)}
 
 
 def _errors(name):

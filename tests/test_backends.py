@@ -185,7 +185,7 @@ def _first_release(name):
     scenario = rti_mpc.load_scenario(name)
 
     def first(settings, **changes):
-        solver = dataclasses.replace(settings.solver, unit_scaling=False)
+        solver = dataclasses.replace(settings.solver, unit_scaling=False, bound_tolerance=math.inf)
         return dataclasses.replace(settings, damping=(0.0, 0.0, 0.0), solver=solver, **changes)
     return dataclasses.replace(scenario, replanner=first(scenario.replanner, side_hysteresis=False),
                                tracker=first(scenario.tracker))

@@ -62,8 +62,12 @@ def interpolate_plan(plan: np.ndarray, every: int, phase: int, rows: int, headin
 
 @pytest.mark.parametrize("name", ["circle", "otter-circle"])
 def test_every_sample_is_the_controller_before_this_feature(name):
-    """k = 1 (the re-planner's dt is the sample time): the recorded whole run, to the bit."""
-    scenario = load_scenario(name)
+    """k = 1 (the re-planner's dt is the sample time): the recorded whole run, to the bit.
+
+    Recorded before the unit-free QP became the default: the SI-unit QP, without the
+    bound check of "solved" inputs, is put back.
+    """
+    scenario = load_scenario(name).with_solver(unit_scaling=False, bound_tolerance=math.inf)
     assert rti_mpc.Controller.from_scenario(scenario).replan_every == 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)

@@ -271,6 +271,12 @@ def _cases():
               "slack_weight_linear"):
         spec.append(("SolverSettings", f, _NON_NEGATIVE_BAD))
     spec.append(("SolverSettings", "rho", _POSITIVE_BAD + [("None", None)]))
+    spec.append(("SolverSettings", "linearisation_tolerance", _POSITIVE_BAD + [("None", None)]))
+    # inf switches the check off: valid
+    spec.append(("SolverSettings", "bound_tolerance",
+                 [c for c in _POSITIVE_BAD if c[0] != "inf"] + [("None", None)]))
+    # 0 extra QPs is valid (a fixed number of QPs per sample)
+    spec.append(("SolverSettings", "extra_iterations", [c for c in _COUNT_BAD if c[0] != "zero"]))
     spec.append(("SolverSettings", "time_limit", _POSITIVE_BAD))  # None: no limit, valid
     for f in ("polishing", "warm_start"):
         spec.append(("SolverSettings", f, _BOOL_BAD))
@@ -338,7 +344,8 @@ def test_solver_backend_defaults_to_osqp():
 def test_settings_accept_the_edge_values():
     Limits(1e-9, 1e-9, 1e-9, du=1e-9)
     SolverSettings(eps_abs=0.0, eps_rel=1e-6, slack_weight=0.0, time_limit=1e-9,
-                   input_regularization=0.0, max_iter=1)
+                   input_regularization=0.0, max_iter=1, bound_tolerance=math.inf,
+                   extra_iterations=0, linearisation_tolerance=1e-12)
     ReplannerSettings(S_obs=0.0, obstacle_range=math.inf, symmetry_angle=0.0,
                       clearance_margin=0.0, horizon=1, control_horizon=1)
     TrackerSettings(Q=(0.0, 0.0, 0.0), R=(0.0, 0.0, 0.0), horizon=1, control_horizon=1)

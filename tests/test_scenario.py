@@ -346,6 +346,12 @@ REFUSALS = [
     case("solver.polishing", ("solver", {"polishing": 1}), id="type-polishing"),
     case("tracker.solver.unit_scaling", ("tracker.solver", {"unit_scaling": "yes"}),
          id="type-unit-scaling"),
+    *[case("solver.bound_tolerance", ("solver", {"bound_tolerance": v}),
+           id=f"bound-tolerance-{v!r}") for v in (0.0, -1e-3, INF, "1e-3")],
+    *[case("solver.linearisation_tolerance", ("solver", {"linearisation_tolerance": v}),
+           id=f"linearisation-tolerance-{v!r}") for v in (0.0, -0.01, INF)],
+    *[case("replanner.solver.extra_iterations", ("replanner.solver", {"extra_iterations": v}),
+           id=f"extra-iterations-{v!r}") for v in (-1, 1.5, "1")],
     *[case("tracker.disturbance_time_constant", ("tracker.disturbance_time_constant", v),
            id=f"disturbance-time-constant-{v!r}") for v in (0.0, -2.0, "10")],
     # version 2 vehicle keys in the wrong places (dynamic vehicles: tests/test_fossen.py,
@@ -779,9 +785,20 @@ def test_solver_scaling_refuses_a_negative_count(tmp_path):
 
 
 def test_solver_unit_scaling_key_per_layer(tmp_path):
-    data = mutate(VALID, [("tracker.solver", {"unit_scaling": True})])
+    data = mutate(VALID, [("tracker.solver", {"unit_scaling": False})])
     scenario = load_scenario(write(tmp_path, data, "unit.toml"))
-    assert scenario.tracker.solver.unit_scaling and not scenario.replanner.solver.unit_scaling
+    assert not scenario.tracker.solver.unit_scaling and scenario.replanner.solver.unit_scaling
+
+
+def test_solver_check_and_extra_iteration_keys(tmp_path):
+    data = mutate(VALID, [("solver", {"bound_tolerance": 0.01, "linearisation_tolerance": 0.05}),
+                          ("replanner.solver", {"extra_iterations": 2})])
+    scenario = load_scenario(write(tmp_path, data, "checks.toml"))
+    for layer in (scenario.replanner, scenario.tracker):
+        assert layer.solver.bound_tolerance == 0.01
+        assert layer.solver.linearisation_tolerance == 0.05
+    assert scenario.replanner.solver.extra_iterations == 2
+    assert scenario.tracker.solver.extra_iterations == 0
 
 
 def test_tracker_disturbance_time_constant_key(tmp_path):

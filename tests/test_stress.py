@@ -45,20 +45,19 @@ run = _load_runner()
 SUBSET = {"dense_field": 160, "hairpin": 320, "fast_reference": 120}
 BACKENDS = ("osqp", "daqp")
 
-# Measured on main at f2fd288 (library as of fc966c7; 2-core VM, Python 3.11.7), Euler plant,
-# these steps. Before the rescue backend (8d129c8) dense_field/osqp failed "fallbacks"
-# (3.75 % of steps at the iteration cap) and "scaled" (the x25 copy froze, 42 % of the scene
-# size off); before the side hysteresis (fc966c7) hairpin/daqp failed "yaw_flips" (21
-# against 1); before the adaptive damping, hairpin/osqp (9 against 1) and fast_reference on
-# both backends (59 in 60 steps against 0) failed "yaw_flips": those cases now guard the fixes.
+# Measured on main at 0a440dd plus the unit-free QP by default (2-core VM, Python 3.11.7),
+# Euler plant, these steps. Before that default (SI units) hairpin/osqp failed "rms" (1.53x)
+# and "scaled" (the x25 copy 1.4 % of the scene off). Before the rescue backend (8d129c8)
+# dense_field/osqp failed "fallbacks" (3.75 % of steps at the iteration cap) and "scaled"
+# (the x25 copy froze, 42 % of the scene size off); before the side hysteresis (fc966c7)
+# hairpin/daqp failed "yaw_flips" (21 against 1); before the adaptive damping, hairpin/osqp
+# (9 against 1) and fast_reference on both backends (59 in 60 steps against 0) failed
+# "yaw_flips": those cases now guard the fixes.
 KNOWN_FAILURES = {
-    ("hairpin", "osqp", "rms"):
-        "RMS 0.583 m against 0.381 m converged: 1.53x (limit 1.5x; marginal)",
     ("hairpin", "daqp", "rms"):
-        "RMS 0.583 m against 0.381 m converged: 1.53x (limit 1.5x; marginal)",
-    ("hairpin", "osqp", "scaled"):
-        "unit dependence: OSQP reports SOLVED in both units, but the x25 copy ends 1.4 % of the "
-        "scene size off (limit 1 %): its eps 1e-4 is not unit-free",
+        "RMS 0.573 m against 0.378 m converged: 1.515x (limit 1.5x; marginal). The real-time "
+        "iteration's lag in the turn: SolverSettings(extra_iterations=1) passes (1.35x) but is "
+        "not the default (see its docstring)",
 }
 
 _ROWS: dict[tuple[str, str], dict] = {}

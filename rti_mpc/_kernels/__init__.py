@@ -18,6 +18,7 @@ from .dynamics import (
     estimate_disturbance,
     linear_rollout,
     linearise_dynamics,
+    position_defect,
     rollout,
     shift_and_linearise,
     shift_duals,
@@ -44,14 +45,14 @@ from .phases import (
     record_progress,
     sample_plan,
 )
-from .sparse import fill_sparse, scale_bounds, scale_data
+from .sparse import fill_sparse
 
 __all__ = [
     "INF", "accept_solution", "adapt_damping", "add_disturbance", "all_finite",
     "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
     "disturbed_rollout", "encounter_sides", "estimate_disturbance",
-    "expand_condensed", "fill_sparse", "scale_bounds", "scale_data", "gauss_newton_value",
-    "guess_active_set", "linear_rollout",
+    "expand_condensed", "fill_sparse", "gauss_newton_value",
+    "guess_active_set", "linear_rollout", "position_defect",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",
     "obstacle_stage_positions", "path_reference_time", "first_input", "pin_measurement",
     "place_rows", "publish_plan", "record_progress", "sample_plan", "potential_shape", "reference_fill",

@@ -49,14 +49,26 @@ def pin_measurement(measured, x0, x_predicted, heading, offset, cold):
 def accept_solution(
     x, w, slack, x0, x_lin, w_lin, stage_hessian, stage_gradient, stage_cost, r_delta, u_prev,
     lm_weight, slack_quadratic, slack_linear, adapt, last_input, last_change, threshold,
-    damping, lm_base,
+    damping, lm_base, u_lower, u_upper, rate_step, bound_slack,
 ):
-    """Start the predicted states exactly at ``x0``; return the QP's objective there.
+    """Accept a solved QP's iterate if its inputs keep their bounds; its objective, else NaN.
 
-    An iterative solver meets the initial-state rows only to its tolerance, hence the
-    copy. With ``adapt`` the Levenberg-Marquardt weights are then adapted to the new
-    first input (:func:`~rti_mpc._kernels.costs.adapt_damping`).
+    The free inputs ``w`` must lie in their box and their rate band (from ``u_prev``)
+    within ``bound_slack`` (nu,) each: an iterative solver's "solved" can be far outside
+    where its relative tolerance is dominated by large rows. Outside, NaN is returned
+    and nothing is written. Inside, the predicted states start exactly at ``x0`` (an
+    iterative solver meets the initial-state rows only to its tolerance) and with
+    ``adapt`` the Levenberg-Marquardt weights are adapted to the new first input
+    (:func:`~rti_mpc._kernels.costs.adapt_damping`).
     """
+    for j in range(w.shape[0]):
+        for i in range(w.shape[1]):
+            value = w[j, i]
+            step = value - (u_prev[i] if j == 0 else w[j - 1, i])
+            tolerance = bound_slack[i]
+            if (value < u_lower[i] - tolerance or value > u_upper[i] + tolerance
+                    or abs(step) > rate_step[i] + tolerance):
+                return math.nan
     for i in range(x0.shape[0]):
         x[0, i] = x0[i]
     value = gauss_newton_value(x, w, slack, x_lin, w_lin, stage_hessian, stage_gradient,

@@ -6,6 +6,8 @@ these kernels only write numbers through them, so the pattern never changes.
 
 from __future__ import annotations
 
+import math
+
 from numba import njit
 
 from .geometry import INF
@@ -132,6 +134,12 @@ def scale_data(p_data, p_factor, a_data, a_factor, q, d, p_out, a_out, q_out):
         p_out[i] = p_data[i] * p_factor[i]
     for i in range(a_data.shape[0]):
         a_out[i] = a_data[i] * a_factor[i]
+    scale_gradient(q, d, q_out)
+
+
+@njit(cache=True)
+def scale_gradient(q, d, q_out):
+    """The scaled linear term ``D q``."""
     for i in range(q.shape[0]):
         q_out[i] = q[i] * d[i]
 
@@ -142,3 +150,29 @@ def scale_bounds(lower, upper, e, lower_out, upper_out):
     for r in range(lower.shape[0]):
         lower_out[r] = -INF if lower[r] <= -INF else lower[r] / e[r]
         upper_out[r] = INF if upper[r] >= INF else upper[r] / e[r]
+
+
+@njit(cache=True)
+def scale_iterate(z, d, y, e, z_out, y_out):
+    """A primal-dual iterate in scaled variables: ``z / d`` and ``y e``."""
+    for i in range(z.shape[0]):
+        z_out[i] = z[i] / d[i]
+    for r in range(y.shape[0]):
+        y_out[r] = y[r] * e[r]
+
+
+@njit(cache=True)
+def unscale_iterate(z_scaled, y_scaled, d, e, z, y):
+    """A solution in scaled variables back in the stage QP's units.
+
+    Returns False, writing nothing, if any primal entry is not finite (``z`` is the
+    fallback's starting point and must stay whole).
+    """
+    for i in range(z.shape[0]):
+        if not math.isfinite(z_scaled[i]):
+            return False
+    for i in range(z.shape[0]):
+        z[i] = d[i] * z_scaled[i]
+    for r in range(y.shape[0]):
+        y[r] = y_scaled[r] / e[r]
+    return True

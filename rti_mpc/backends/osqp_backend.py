@@ -14,7 +14,14 @@ import time
 import numpy as np
 import osqp
 
-from .._kernels import all_finite, scale_bounds, scale_data, shift_duals
+from .._kernels import all_finite, shift_duals
+from .._kernels.sparse import (
+    scale_bounds,
+    scale_data,
+    scale_gradient,
+    scale_iterate,
+    unscale_iterate,
+)
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
 from .base import SolverStatus
@@ -66,6 +73,10 @@ class OsqpBackend:
         A position (and a clearance slack) is measured in the layer's length scale, an
         input in its bound, a heading in radians; each row in the unit of the quantity it
         constrains. The same problem in other units is then the same numbers to OSQP.
+        (Solving for the step from the linearisation point instead was tried: OSQP's
+        relative tolerances then scale with the step, not with the data, which took 2-4
+        times the iterations on the stress scenes at eps 1e-4 and did not converge at
+        the converged loops' 1e-7.)
         """
         qp, lay = self.qp, self.form.layout
         nx, N, Nc, nh = qp.nx, qp.n_stages, qp.n_free, qp.n_rows
@@ -159,10 +170,15 @@ class OsqpBackend:
         q = None
         if self._q_pending:
             self._q_pending = False
-            q = np.multiply(form.q, self._d, out=self._qs) if self._unit else form.q
+            if self._unit:
+                scale_gradient(form.q, self._d, self._qs)
+                q = self._qs
+            else:
+                q = form.q
         z, y = qp.z, self.y
         if self._unit:
-            z, y = np.divide(qp.z, self._d, out=self._zs), np.multiply(self.y, self._e, out=self._ys)
+            scale_iterate(qp.z, self._d, self.y, self._e, self._zs, self._ys)
+            z, y = self._zs, self._ys
         t0 = time.perf_counter_ns()
         if self._ext is not None:
             ext = self._ext
@@ -186,14 +202,14 @@ class OsqpBackend:
         if status is not SolverStatus.SOLVED:
             return status
         x = solution.x
+        if self._unit:
+            if not unscale_iterate(x, solution.y, self._d, self._e, qp.z, self.y):
+                return SolverStatus.NON_FINITE_SOLUTION
+            return status
         if not all_finite(x):
             return SolverStatus.NON_FINITE_SOLUTION
-        if self._unit:
-            np.multiply(x, self._d, out=qp.z)
-            np.divide(solution.y, self._e, out=self.y)
-        else:
-            qp.z[:] = x
-            self.y[:] = solution.y
+        qp.z[:] = x
+        self.y[:] = solution.y
         return status
 
     def shift_duals(self) -> None:

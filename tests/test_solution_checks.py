@@ -1,0 +1,211 @@
+"""What the core checks in a "solved" QP before acting on it, and when it solves once more.
+
+- ``SolverSettings.bound_tolerance``: a solution whose free inputs miss their box or rate
+  band by more than that share of the bound is not acted on (``SOLVED_INACCURATE``):
+  the rescue backend solves the QP, or the layer falls back to the shifted previous
+  solution, never to the inaccurate one.
+- ``SolverSettings.extra_iterations``: where the solution's positions stray from the
+  model by more than ``linearisation_tolerance`` of a sample's way, the sample solves a
+  second QP, exactly as a layer with one more SQP iteration would.
+
+The references are computed here: the shifted, clipped previous inputs in numpy; the
+defect from :func:`rti_mpc.model.euler_step`; a layer that runs one more SQP iteration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rti_mpc
+from rti_mpc import Replanner, SolverSettings, Tracker, TrackerSettings
+from rti_mpc._kernels import position_defect
+from rti_mpc._kernels.sparse import scale_iterate, unscale_iterate
+from rti_mpc.backends import SolverStatus
+from rti_mpc.model import euler_step
+
+SCENES = Path(__file__).resolve().parent / "stress_scenes"
+
+
+# --------------------------------------------------------------------------- bound check
+
+
+def _tracker_run(solver: SolverSettings, corrupt_from: int, share: float, steps: int):
+    """A tracker following a straight plan at 0.6 m/s; from step ``corrupt_from`` on its
+    backend's solutions miss a bound by ``share`` (see :func:`_corrupt`).
+
+    Yields (step, tracker, output) after each step, the output before the vehicle moves.
+    """
+    settings = TrackerSettings(solver=solver)
+    tracker = Tracker(settings)
+    eta = np.zeros(3)
+    for n in range(steps):
+        if n == corrupt_from:
+            _corrupt(tracker.core, share)
+        times = (n + np.arange(settings.horizon + 1)) * settings.dt
+        plan = np.column_stack([0.6 * times, 0.2 * np.ones_like(times), np.zeros_like(times)])
+        nu = tracker.step(eta, plan).copy()
+        yield n, tracker, nu
+        eta = euler_step(eta, nu, settings.dt)
+
+
+def _corrupt(core, share: float) -> None:
+    """Make the backend's solved first surge input miss its upper bound by ``share`` of it."""
+    solve = core.backend.feedback
+
+    def feedback(warm_start):
+        status = solve(warm_start)
+        if status is SolverStatus.SOLVED:
+            core.qp.w[0, 0] = core.qp.u_upper[0] * (1.0 + share)
+        return status
+    core.backend.feedback = feedback
+
+
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
+def test_an_input_outside_its_bound_is_rescued(backend):
+    solver = SolverSettings(backend=backend, rescue="daqp" if backend == "osqp" else "osqp")
+    for n, tracker, _ in _tracker_run(solver, 6, 10 * solver.bound_tolerance, 12):
+        info = tracker.info
+        assert info.rescued is (n >= 6)
+        assert not info.fallback and info.status is SolverStatus.SOLVED
+        upper = tracker.core.qp.u_upper
+        assert np.all(tracker.core.w_solution <= upper * (1 + solver.bound_tolerance))
+    assert tracker.info.rescue_count == 6
+
+
+def test_without_a_rescue_an_input_outside_its_bound_falls_back_to_the_shifted_solution():
+    solver = SolverSettings(rescue=None)
+    solutions = {}
+    for n, tracker, nu in _tracker_run(solver, 6, 10 * solver.bound_tolerance, 8):
+        solutions[n] = tracker.core.w_solution.copy()
+        info = tracker.info
+        assert info.fallback is (n >= 6)
+        if n >= 6:
+            assert info.status is SolverStatus.SOLVED_INACCURATE
+            # the shifted previous inputs, clipped into the box (no rate bounds here)
+            upper = tracker.core.qp.u_upper
+            previous = solutions[n - 1]
+            shifted = np.clip(np.vstack([previous[1:], previous[-1:]]), -upper, upper)
+            np.testing.assert_array_equal(solutions[n], shifted)
+            assert np.all(np.abs(nu) <= upper)
+
+
+@pytest.mark.parametrize("share, tolerance, accepted", [
+    (0.5e-3, 1e-3, True),     # inside the tolerance: acted on as solved
+    (2e-3, 1e-3, False),
+    (0.5, math.inf, True),    # no check
+])
+def test_the_bound_tolerance_is_a_share_of_the_bound(share, tolerance, accepted):
+    solver = SolverSettings(bound_tolerance=tolerance, rescue=None)
+    for n, tracker, nu in _tracker_run(solver, 6, share, 7):
+        pass
+    info = tracker.info
+    upper = tracker.core.qp.u_upper[0]
+    assert info.fallback is not accepted
+    if accepted:
+        assert info.status is SolverStatus.SOLVED
+        assert tracker.core.w_solution[0, 0] == upper * (1 + share)
+        # the command is clipped into the box all the same
+        assert nu[0] == upper
+
+
+# --------------------------------------------------------------------------- extra iterations
+
+
+def test_position_defect_against_the_model_step():
+    rng = np.random.default_rng(4)
+    model = TrackerSettings().prediction_model
+    dynamics, _ = model.kernel_functions
+    for _ in range(20):
+        x = rng.normal(size=(10, 3)) * [3.0, 3.0, 2.0]
+        w = rng.normal(size=(4, 3))
+        expected = max(
+            float(np.hypot(*(euler_step(x[k], w[min(k, 3)], 0.1)[:2] - x[k + 1, :2])))
+            for k in range(9))
+        assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3)) == pytest.approx(
+            expected, rel=1e-12)
+    # states that follow the model have no defect
+    x[0] = [1.0, -2.0, 0.3]
+    for k in range(9):
+        x[k + 1] = euler_step(x[k], w[min(k, 3)], 0.1)
+    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3)) <= 1e-12
+
+
+def _hairpin_measurements():
+    """The hairpin stress scene's closed loop: measured states and applied inputs."""
+    scenario = rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(backend="daqp")
+    result = rti_mpc.simulate(scenario, steps=200)
+    return scenario, result.states, result.inputs
+
+
+def _replanner(scenario, **solver_changes) -> Replanner:
+    settings = scenario.replanner
+    settings = dataclasses.replace(
+        settings, solver=dataclasses.replace(settings.solver, **solver_changes))
+    return Replanner(settings, scenario.reference, scenario.obstacles, scenario.vehicle_radius)
+
+
+def test_an_extra_iteration_is_one_more_sqp_iteration_where_the_model_strays():
+    scenario, states, inputs = _hairpin_measurements()
+    extra = _replanner(scenario, extra_iterations=1)
+    single = _replanner(scenario)
+    assert single.core.solver_settings.extra_iterations == 0  # the default
+    triggered = None
+    for n in range(states.shape[0] - 1):
+        t, u_prev = n * scenario.dt, inputs[n - 1] if n else np.zeros(3)
+        if triggered is None:
+            # until the first extra QP both do the same; there the single-QP layer is
+            # given a second SQP iteration for this one sample
+            last = single.core.solver_settings
+            single.core.solver_settings = dataclasses.replace(last, sqp_iterations=2)
+            probe = extra.step(states[n], t, u_prev).copy()
+            if extra.info.qp_count == 2:
+                triggered = n
+                assert np.array_equal(probe, single.step(states[n], t, u_prev))
+                break
+            single.core.solver_settings = last
+            assert np.array_equal(probe, single.step(states[n], t, u_prev))
+            assert single.info.qp_count == (last.first_step_iterations if n == 0 else 1)
+    assert triggered is not None and triggered > 1  # the turn, not the cold start
+
+
+def test_no_extra_iteration_with_zero_budget_and_a_few_in_the_hairpin():
+    scenario, states, inputs = _hairpin_measurements()
+    counts = {}
+    for budget in (0, 1):
+        layer = _replanner(scenario, extra_iterations=budget)
+        qps = []
+        for n in range(states.shape[0] - 1):
+            layer.step(states[n], n * scenario.dt, inputs[n - 1] if n else np.zeros(3))
+            qps.append(layer.info.qp_count)
+        qps = qps[1:]  # the cold first sample solves first_step_iterations QPs
+        counts[budget] = np.bincount(qps, minlength=3)[:3]
+    assert counts[0][2] == 0 and counts[0][1] == len(qps)
+    # the turn only: measured 5 of 199 samples at the default tolerance
+    assert 0 < counts[1][2] <= 0.1 * len(qps)
+
+
+# --------------------------------------------------------------------------- scaled iterates
+
+
+def test_a_scaled_solution_comes_back_whole_or_not_at_all():
+    rng = np.random.default_rng(7)
+    d, e = rng.uniform(0.1, 10.0, 6), rng.uniform(0.1, 10.0, 4)
+    z, y = rng.normal(size=6), rng.normal(size=4)
+    zs, ys = np.empty(6), np.empty(4)
+    scale_iterate(z, d, y, e, zs, ys)
+    np.testing.assert_allclose(zs, z / d, rtol=1e-15)
+    np.testing.assert_allclose(ys, y * e, rtol=1e-15)
+    z_back, y_back = np.empty(6), np.empty(4)
+    assert unscale_iterate(zs, ys, d, e, z_back, y_back)
+    np.testing.assert_allclose(z_back, z, rtol=1e-14)
+    np.testing.assert_allclose(y_back, y, rtol=1e-14)
+    # a non-finite entry anywhere: nothing is written (the fallback starts from z)
+    zs[4] = math.nan
+    kept = z_back.copy()
+    assert not unscale_iterate(zs, ys, d, e, z_back, y_back)
+    np.testing.assert_array_equal(z_back, kept)
