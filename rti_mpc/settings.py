@@ -140,13 +140,16 @@ class SolverSettings:
         clearance slacks) measured in the layer's length scale (the way covered over the
         horizon at the speed bound), inputs in their bounds, headings in radians and each
         row in the unit of what it constrains: the same problem in other units is then
-        the same numbers to OSQP. DAQP (whose
-        condensed QP has no positions) solves for the inputs in their bounds: its
+        the same numbers to OSQP. DAQP (whose condensed QP has no positions) solves for
+        the inputs in their bounds where some bound lies outside [0.01, 100] (forces in
+        newtons; the kinematic model's speeds and rates are left as they are): its
         tolerances are absolute, and forces in newtons made it cycle (the supply
         vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of 400 samples;
         scaled, a median of 1 iteration and none capped). On by default; ``False`` gives
-        the first release's SI-unit QP (on the stress scenes its x25 copies end 1-4 % of
-        the scene off, and OSQP's inputs are 3-20 times farther from the exact QP's).
+        the first release's SI-unit QP: on the stress scenes OSQP's x25 copies then end
+        1-4 % of the scene off (0.00-0.08 % scaled), while on the built-ins its inputs
+        are somewhat closer to the exact QP's (98th percentile 1-10 % of the bound
+        against 7-12 %, ``tests/test_accuracy.py``).
     bound_tolerance : float
         How far a solved QP's free inputs may lie outside their box or rate band and
         still be acted on, as a share of each input's bound (of its rate band where it

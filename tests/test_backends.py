@@ -22,6 +22,7 @@ import scipy.sparse as sp
 from closed_loop import phased_loop, simulate
 
 import rti_mpc
+import rti_mpc.backends.daqp_backend as daqp_backend
 from rti_mpc import (
     CircleObstacle,
     Limits,
@@ -367,11 +368,17 @@ def test_a_refused_late_plan_keeps_the_prepared_one():
 
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
 @pytest.mark.parametrize("kind", ["tracker", "replanner"])
-def test_a_backend_in_unit_free_variables_solves_the_same_qp(kind, backend):
+def test_a_backend_in_unit_free_variables_solves_the_same_qp(kind, backend, monkeypatch):
     """With ``unit_scaling`` OSQP and DAQP solve for scaled variables; unscaled, their
     solution is the dense reference's (the scaling is undone exactly, OSQP's duals included;
-    the re-planner's rate and soft clearance rows keep their units in DAQP's)."""
+    the re-planner's rate and soft clearance rows keep their units in DAQP's).
+
+    DAQP scales only inputs whose bounds are far from unit size: these bounds (0.5-2) are
+    not, so its range is narrowed here to exercise the scaled path."""
+    assert not _layer(kind, "daqp", unit_scaling=True)[1].core.backend._unit
+    monkeypatch.setattr(daqp_backend, "_UNIT_RANGE", (10.0, 20.0))
     settings, layer, obstacles = _layer(kind, backend, unit_scaling=True)
+    assert layer.core.backend._unit
     for seed in range(3):
         point = _random_point(settings, layer, seed)
         _, expected = _dense_reference(kind, settings, obstacles, *point)

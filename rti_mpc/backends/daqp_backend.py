@@ -32,6 +32,7 @@ from .base import SolverStatus
 __all__ = ["DaqpBackend"]
 
 _SOFT = 8  # DAQP's sense flag of a soft constraint
+_UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
 
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
 _STATUS = {
@@ -59,8 +60,10 @@ class DaqpBackend:
         ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
         DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
         With ``unit_scaling`` DAQP solves for each free input divided by its larger bound
-        magnitude (``StageQp.input_scales``); the slacks and every general row keep their
-        units, and the solution is scaled back before anything else sees it.
+        magnitude (``StageQp.input_scales``) if any of those lies outside [0.01, 100]
+        (forces in newtons; not the kinematic model's speeds and rates, whose QP is then
+        unchanged); the slacks and every general row keep their units, and the solution
+        is scaled back before anything else sees it.
     """
 
     name = "daqp"
@@ -95,7 +98,11 @@ class DaqpBackend:
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
         self.solve_time = 0.0
-        self._unit = settings.unit_scaling
+        scales = qp.input_scales()
+        # bounds near unit size (kinematic speeds and rates) gain nothing from scaling,
+        # which costs about 2 us a call in each phase
+        self._unit = settings.unit_scaling and bool(
+            np.any((scales < _UNIT_RANGE[0]) | (scales > _UNIT_RANGE[1])))
         if self._unit:
             self._scales()
         self._setup()
