@@ -142,8 +142,10 @@ class RtiCore:
         Apply ``damping`` to an input only while its first planned value alternates
         from sample to sample (see ``_kernels.adapt_damping``).
     length_scale : float, optional
-        A length [m] typical of the problem, e.g. the way covered over the horizon at
-        the speed bound: the OSQP backend measures positions in it (unit-free solving).
+        The way [m] covered over the horizon at the speed bound (the layers pass
+        ``settings.length_scale``): the OSQP backend measures positions in it (unit-free
+        solving), and its share of one sample, ``length_scale / horizon``, is the way
+        ``SolverSettings.linearisation_tolerance`` is a share of.
     disturbance : bool, optional
         Predict with ``f(x, u) + d``: the constant :attr:`disturbance` d, which the layer
         writes (an estimate of what its model leaves out), enters every stage's
@@ -213,11 +215,10 @@ class RtiCore:
         # the length scale is the horizon's way at the speed bound: a share of one sample's
         self._defect_limit = (solver.linearisation_tolerance * float(length_scale)
                               / max(self.horizon, 1))
-        magnitude = np.maximum(np.abs(qp.u_lower), np.abs(qp.u_upper))
-        # a "solved" input may miss its box or rate band by this much, in its own unit:
-        # a share of its bound (of its rate band for an input with no box)
-        self._bound_slack = solver.bound_tolerance * np.where(
-            magnitude < 1e29, magnitude, np.where(np.isfinite(self.rate_step), self.rate_step, 0.0))
+        # a "solved" input may miss its box or rate band by this much, in its own unit: a
+        # share of its bound (of 1 where it has no finite, non-zero one)
+        self._bound_slack = (np.full(nu, math.inf) if math.isinf(solver.bound_tolerance)
+                             else solver.bound_tolerance * qp.input_scales())
         self._last_first_input = np.zeros(nu)
         self._last_change = np.zeros(nu)
         self.heading_offset = 0.0
@@ -475,6 +476,8 @@ class RtiCore:
         else:
             iterations = self.solver_settings.sqp_iterations
             linearised = True
+        relinearising = 0.0
+        kept_objective = math.nan
         info.iterations = 0
         info.qp_count = 0
         info.qp_time = 0.0
@@ -482,37 +485,48 @@ class RtiCore:
         info.rescued = False
         warm = self.solver_settings.warm_start
         extra = 0 if cold else self.solver_settings.extra_iterations
+        planned = iterations
         it = 0
         while it < iterations:
             if not linearised:
                 t_prep = time.perf_counter_ns()
                 self._linearise(cost)
-                info.preparation_time += (time.perf_counter_ns() - t_prep) * 1e-9
+                t_lin = (time.perf_counter_ns() - t_prep) * 1e-9
+                info.preparation_time += t_lin
+                relinearising += t_lin
             linearised = False
             status = self.backend.feedback(warm)
             info.qp_time += self.backend.solve_time
             info.qp_count += 1
             info.iterations += self.backend.iterations
             last = it == iterations - 1
-            # one more QP where the model disagrees with the linearisation just solved
-            more = status is SolverStatus.SOLVED and last and extra > 0 and self._strays()
-            # the damping adapts once per step, to the step's last solution
-            if status is SolverStatus.SOLVED and not self._accept(self._adaptive and last
-                                                                  and not more):
-                status = SolverStatus.SOLVED_INACCURATE
-                more = False
+            more = False
+            if status is SolverStatus.SOLVED:
+                accepted, more = self._take(last, extra)
+                if not accepted:
+                    status = SolverStatus.SOLVED_INACCURATE
             info.status = status
             if status is not SolverStatus.SOLVED and self.rescue is not None:
-                status = self._rescue(status)
-                if status is SolverStatus.SOLVED and not self._accept(self._adaptive and last):
-                    status = info.status = SolverStatus.SOLVED_INACCURATE
+                status, more = self._rescue(status, last, extra)
             if status is not SolverStatus.SOLVED:
+                if it >= planned:
+                    # an extra QP is optional: the sample keeps the solution it had
+                    qp.z[:] = self._z_lin
+                    info.status = SolverStatus.SOLVED
+                    info.objective = kept_objective
+                    self.backend.reset(cold=False)
+                    if self._adaptive:
+                        K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
+                                        self._chatter_threshold, self._damping, self._lm_base,
+                                        qp.lm_weight)
+                    break
                 self._fall_back()
                 break
             info.consecutive_failures = 0
             if more:
                 extra -= 1
                 iterations += 1
+                kept_objective = info.objective
             it += 1
         self._rescued_last = info.rescued
         if self._adaptive and info.fallback:
@@ -520,7 +534,8 @@ class RtiCore:
                             self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
-        info.total_time = info.preparation_time + info.feedback_time
+        # the re-linearisations inside the feedback count once, in its latency
+        info.total_time = info.preparation_time - relinearising + info.feedback_time
         return info
 
     def step(self, x0: np.ndarray, u_prev: np.ndarray, cost: Cost) -> StepInfo:
@@ -556,14 +571,28 @@ class RtiCore:
         """Whether the solution's positions stray from the model beyond ``linearisation_tolerance``."""
         qp = self.qp
         px, py = qp.position_indices
-        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py, self._x_next)
+        # the QP predicts with f(x, u) + d where a disturbance is estimated (zero otherwise)
+        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py, self.disturbance,
+                                   self._x_next)
         return defect > self._defect_limit
+
+    def _take(self, last: bool, extra: int) -> tuple[bool, bool]:
+        """Accept a solved iterate (:meth:`_accept`); whether it was, and whether to solve once more.
+
+        One more QP follows the sample's last planned one where ``extra`` allows and the
+        solution strays from the model; the damping adapts only to the final solution.
+        """
+        more = last and extra > 0 and self._strays()
+        if not self._accept(self._adaptive and last and not more):
+            return False, False
+        return True, more
 
     def _accept(self, adapt: bool) -> bool:
         """Take the solved iterate in ``qp.z`` if its inputs keep their bounds (see ``bound_tolerance``).
 
         A refused iterate is replaced by the linearisation point (the shifted previous
-        solution), which a rescue or the fallback then starts from.
+        solution, or this sample's accepted one before an extra QP), which a rescue or
+        the fallback then starts from.
         """
         qp = self.qp
         objective = K.accept_solution(
@@ -579,8 +608,12 @@ class RtiCore:
         self.info.objective = objective
         return True
 
-    def _rescue(self, failed: SolverStatus) -> SolverStatus:
-        """Solve the same stage QP on the rescue backend; its status (SOLVED on success)."""
+    def _rescue(self, failed: SolverStatus, last: bool, extra: int) -> tuple[SolverStatus, bool]:
+        """Solve the same stage QP on the rescue backend and accept it as :meth:`_take` does.
+
+        Returns the status (``SOLVED`` once accepted, else ``failed``) and whether one more
+        QP follows. Only an accepted rescue counts and warns as one.
+        """
         info = self.info
         rescue = self.rescue
         rescue.prepare()
@@ -588,7 +621,10 @@ class RtiCore:
         info.qp_time += rescue.solve_time
         info.iterations += rescue.iterations
         if status is not SolverStatus.SOLVED:
-            return failed
+            return failed, False
+        accepted, more = self._take(last, extra)
+        if not accepted:
+            return failed, False
         info.rescued = True
         info.rescue_count += 1
         if not self._rescued_last:  # once per streak of rescued steps
@@ -600,7 +636,7 @@ class RtiCore:
         # the primary's duals and adapted rho belong to the failed solve
         self.backend.reset(cold=False)
         info.status = SolverStatus.SOLVED
-        return SolverStatus.SOLVED
+        return SolverStatus.SOLVED, more
 
     def _fall_back(self) -> None:
         """Keep the shifted previous inputs, clipped to the bounds, rolled out from x0."""

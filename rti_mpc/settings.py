@@ -147,13 +147,15 @@ class SolverSettings:
         vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of 400 samples;
         scaled, a median of 1 iteration and none capped). On by default; ``False`` gives
         the first release's SI-unit QP: on the stress scenes OSQP's x25 copies then end
-        1-4 % of the scene off (0.00-0.08 % scaled), while on the built-ins its inputs
+        1-4 % of the scene off (0.00-0.4 % scaled), while on the built-ins its inputs
         are somewhat closer to the exact QP's (98th percentile 1-10 % of the bound
         against 7-12 %, ``tests/test_accuracy.py``).
     bound_tolerance : float
         How far a solved QP's free inputs may lie outside their box or rate band and
-        still be acted on, as a share of each input's bound (of its rate band where it
-        has no box; ``inf`` for no check). Farther out the QP counts as
+        still be acted on, as a share of each input's larger bound magnitude (in the
+        input's own unit where it has no finite, non-zero bound; the same share for the
+        rate band; ``inf`` for no check, which a scenario file cannot write: it allows
+        only finite numbers, so a large value stands for it). Farther out the QP counts as
         ``SOLVED_INACCURATE``: the rescue backend solves it, or the step falls back.
         An iterative solver's tolerances are relative to its largest rows, so a
         measurement far from the prediction can let a "solved" input miss its bound by

@@ -53,16 +53,20 @@ def _tracker_run(solver: SolverSettings, corrupt_from: int, share: float, steps:
         eta = euler_step(eta, nu, settings.dt)
 
 
-def _corrupt(core, share: float) -> None:
-    """Make the backend's solved first surge input miss its upper bound by ``share`` of it."""
-    solve = core.backend.feedback
+def _corrupt(core, share: float, backend=None, rate: bool = False) -> None:
+    """Make ``backend``'s (the core's) solved first surge input miss its upper bound by
+    ``share`` of it, or with ``rate`` its rate band (from the last applied input)."""
+    backend = core.backend if backend is None else backend
+    solve = backend.feedback
 
     def feedback(warm_start):
         status = solve(warm_start)
         if status is SolverStatus.SOLVED:
-            core.qp.w[0, 0] = core.qp.u_upper[0] * (1.0 + share)
+            qp = core.qp
+            miss = share * qp.u_upper[0]
+            qp.w[0, 0] = (qp.u_prev[0] + qp.rate_step[0] + miss) if rate else qp.u_upper[0] + miss
         return status
-    core.backend.feedback = feedback
+    backend.feedback = feedback
 
 
 @pytest.mark.parametrize("backend", ["osqp", "daqp"])
@@ -92,6 +96,36 @@ def test_without_a_rescue_an_input_outside_its_bound_falls_back_to_the_shifted_s
             shifted = np.clip(np.vstack([previous[1:], previous[-1:]]), -upper, upper)
             np.testing.assert_array_equal(solutions[n], shifted)
             assert np.all(np.abs(nu) <= upper)
+
+
+def test_a_refused_rescue_is_a_fallback_not_a_rescue():
+    solver = SolverSettings()
+    for n, tracker, _ in _tracker_run(solver, 6, 10 * solver.bound_tolerance, 8):
+        if n == 5:
+            _corrupt(tracker.core, 10 * solver.bound_tolerance, backend=tracker.core.rescue)
+        info = tracker.info
+        assert info.fallback is (n >= 6) and not info.rescued
+        if n >= 6:
+            assert info.status is SolverStatus.SOLVED_INACCURATE
+    assert tracker.info.rescue_count == 0 and tracker.info.fallback_count == 2
+
+
+def test_an_increment_outside_its_rate_band_is_refused():
+    solver = SolverSettings(rescue=None)
+    settings = TrackerSettings(limits=rti_mpc.Limits(1.0, 0.5, 0.5, du=2.0), solver=solver)
+    for share, refused in ((0.5e-3, False), (2e-3, True)):
+        tracker = Tracker(settings)
+        eta = np.zeros(3)
+        for n in range(7):
+            if n == 6:
+                _corrupt(tracker.core, share, rate=True)
+            times = (n + np.arange(settings.horizon + 1)) * settings.dt
+            plan = np.column_stack([0.6 * times, 0.2 * np.ones_like(times),
+                                    np.zeros_like(times)])
+            nu = tracker.step(eta, plan).copy()
+            eta = euler_step(eta, nu, settings.dt)
+        assert tracker.info.fallback is refused
+        assert tracker.core.qp.rate_step[0] < tracker.core.qp.u_upper[0]  # the band binds
 
 
 @pytest.mark.parametrize("share, tolerance, accepted", [
@@ -126,13 +160,20 @@ def test_position_defect_against_the_model_step():
         expected = max(
             float(np.hypot(*(euler_step(x[k], w[min(k, 3)], 0.1)[:2] - x[k + 1, :2])))
             for k in range(9))
-        assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3)) == pytest.approx(
+        assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
             expected, rel=1e-12)
     # states that follow the model have no defect
     x[0] = [1.0, -2.0, 0.3]
     for k in range(9):
         x[k + 1] = euler_step(x[k], w[min(k, 3)], 0.1)
-    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3)) <= 1e-12
+    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) <= 1e-12
+    # ... and states that follow the model plus a constant offset have none against it
+    offset = np.array([0.02, -0.01, 0.0])
+    for k in range(9):
+        x[k + 1] = euler_step(x[k], w[min(k, 3)], 0.1) + offset
+    assert position_defect(dynamics, x, w, 0.1, 0, 1, offset, np.zeros(3)) <= 1e-12
+    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
+        np.hypot(0.02, 0.01), rel=1e-9)
 
 
 def _hairpin_measurements():
@@ -149,8 +190,10 @@ def _replanner(scenario, **solver_changes) -> Replanner:
     return Replanner(settings, scenario.reference, scenario.obstacles, scenario.vehicle_radius)
 
 
-def test_an_extra_iteration_is_one_more_sqp_iteration_where_the_model_strays():
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_an_extra_iteration_is_one_more_sqp_iteration_where_the_model_strays(backend):
     scenario, states, inputs = _hairpin_measurements()
+    scenario = scenario.with_solver(backend=backend)
     extra = _replanner(scenario, extra_iterations=1)
     single = _replanner(scenario)
     assert single.core.solver_settings.extra_iterations == 0  # the default
@@ -171,6 +214,48 @@ def test_an_extra_iteration_is_one_more_sqp_iteration_where_the_model_strays():
             assert np.array_equal(probe, single.step(states[n], t, u_prev))
             assert single.info.qp_count == (last.first_step_iterations if n == 0 else 1)
     assert triggered is not None and triggered > 1  # the turn, not the cold start
+
+
+def test_a_failed_extra_qp_keeps_the_sample_s_solution():
+    """An extra QP that fails (no rescue) is no fallback: the sample keeps its first solution,
+    so the layer retraces one without extra QPs to the bit (DAQP keeps no duals to reset)."""
+    scenario, states, inputs = _hairpin_measurements()
+    extra = _replanner(scenario, extra_iterations=1, rescue=None)
+    single = _replanner(scenario, rescue=None)
+    solve, core = extra.core.backend.feedback, extra.core
+
+    def failing_second(warm_start):
+        # after the cold first sample (its QPs are planned ones), every QP past the first fails
+        if core.info.steps >= 1 and core.info.qp_count >= 1:
+            return SolverStatus.MAX_ITER_REACHED
+        return solve(warm_start)
+    core.backend.feedback = failing_second
+    tried = 0
+    for n in range(states.shape[0] - 1):
+        t, u_prev = n * scenario.dt, inputs[n - 1] if n else np.zeros(3)
+        plan = extra.step(states[n], t, u_prev).copy()
+        tried += n > 0 and extra.info.qp_count == 2
+        assert np.array_equal(plan, single.step(states[n], t, u_prev))
+        assert not extra.info.fallback and extra.info.status is SolverStatus.SOLVED
+        assert extra.info.objective == single.info.objective
+    assert tried > 0 and extra.info.fallback_count == 0
+
+
+def test_an_estimated_disturbance_is_not_a_straying_model():
+    """With the offset-free estimate the QP predicts with f + d: its solution follows that,
+    so a steady current makes no extra QPs."""
+    settings = TrackerSettings(disturbance_time_constant=1.0,
+                               solver=SolverSettings(backend="daqp", extra_iterations=1))
+    tracker = Tracker(settings)
+    eta, drift = np.zeros(3), np.array([0.0, 0.2 * settings.dt, 0.0])
+    extra = 0
+    for n in range(120):
+        times = (n + np.arange(settings.horizon + 1)) * settings.dt
+        plan = np.column_stack([0.6 * times, np.zeros_like(times), np.zeros_like(times)])
+        nu = tracker.step(eta, plan).copy()
+        extra += n > 0 and tracker.info.qp_count == 2
+        eta = euler_step(eta, nu, settings.dt) + drift  # a 0.2 m/s current across the line
+    assert extra <= 3, extra
 
 
 def test_no_extra_iteration_with_zero_budget_and_a_few_in_the_hairpin():

@@ -208,11 +208,12 @@ def disturbed_rollout(dynamics, x0, w, h, d, out):
 
 
 @njit(cache=True)
-def position_defect(dynamics, x, w, h, position_x, position_y, x_next):
+def position_defect(dynamics, x, w, h, position_x, position_y, offset, x_next):
     """Largest one-step defect [m] of the positions in ``x`` (N+1, nx) under ``w`` (Nc, nu).
 
-    ``max_k |p(f(x_k, u_k)) - p(x_{k+1})|``: zero where the states follow the model,
-    the linearisation's error where they follow its linearisation (a QP's solution).
+    ``max_k |p(f(x_k, u_k) + offset) - p(x_{k+1})|``: zero where the states follow the
+    model (plus a constant ``offset`` (nx,), an estimated disturbance), the
+    linearisation's error where they follow its linearisation (a QP's solution).
     ``x_next`` (nx,) is scratch.
     """
     f = dynamics[0]
@@ -220,7 +221,7 @@ def position_defect(dynamics, x, w, h, position_x, position_y, x_next):
     worst = 0.0
     for k in range(x.shape[0] - 1):
         f(x[k], w[min(k, last)], h, x_next)
-        dx = x_next[position_x] - x[k + 1, position_x]
-        dy = x_next[position_y] - x[k + 1, position_y]
+        dx = x_next[position_x] + offset[position_x] - x[k + 1, position_x]
+        dy = x_next[position_y] + offset[position_y] - x[k + 1, position_y]
         worst = max(worst, math.sqrt(dx * dx + dy * dy))
     return worst
