@@ -149,7 +149,8 @@ class SolverSettings:
         the first release's SI-unit QP: on the stress scenes OSQP's x25 copies then end
         1-4 % of the scene off (0.00-0.4 % scaled), while on the built-ins its inputs
         are somewhat closer to the exact QP's (98th percentile 1-10 % of the bound
-        against 7-12 %, ``tests/test_accuracy.py``).
+        against 7-12 %, ``tests/test_accuracy.py``; on the hairpin stress scene the
+        tracker's 5 % against 45 %). Where accuracy matters, DAQP is exact.
     bound_tolerance : float
         How far a solved QP's free inputs may lie outside their box or rate band and
         still be acted on, as a share of each input's larger bound magnitude (in the
