@@ -161,7 +161,13 @@ class SolverSettings:
         An iterative solver's tolerances are relative to its largest rows, so a
         measurement far from the prediction can let a "solved" input miss its bound by
         a tenth of it (measured on OSQP at eps 1e-4: 14 % with a reference 50 m away
-        and 0.1 m/s bounds).
+        and 0.1 m/s bounds). The default, 0.1 %, also catches some of OSQP's ordinary
+        inaccuracy, which the rescue then solves exactly: on the stress scenes
+        dense_field and long_horizon OSQP's QPs are rescued at 5-12 % of the samples in
+        each layer (``bench/results/stress.md``); at 1 % the trackers are never rescued
+        and dense_field's re-planner at under 1 % (long_horizon's stays at 8-12 %, its
+        iteration cap), with the criteria alike but for lawnmower's yaw flips on OSQP
+        (8 against the converged loop's 6).
     extra_iterations : int
         QPs a sample may add after its ``sqp_iterations`` when the last solution strays
         from the model: the layer is linearised again at that solution and the QP solved

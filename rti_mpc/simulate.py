@@ -115,6 +115,10 @@ class SimResult:
         OSQP iterations of the re-planner and the tracker.
     fallback : ndarray of bool, shape (n,)
         Whether any layer fell back.
+    rescued : ndarray of bool, shape (n, 2)
+        Whether the re-planner's and the tracker's QP was solved by the rescue backend
+        (``SolverSettings.rescue``) after the layer's own backend failed on it or gave
+        inputs outside their bounds (empty in a result from before this field).
     clearance : ndarray, shape (n+1, n_obs)
         Clearance of the true state to each inflated obstacle [m] (< 0 inside).
     limits : ndarray, shape (3,)
@@ -176,6 +180,7 @@ class SimResult:
     input_names: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=str))
     obstacle_first_seen: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obstacle_track: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    rescued: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=bool))
 
     @property
     def dynamic(self) -> bool:
@@ -354,6 +359,7 @@ def simulate(
     status = np.zeros((n, 2), dtype=np.int64)
     iterations = np.zeros((n, 2), dtype=np.int64)
     fallback = np.zeros(n, dtype=bool)
+    rescued = np.zeros((n, 2), dtype=bool)
     clearance = np.zeros((n + 1, packed.count))
     states[0] = scenario.initial_state
     # obstacles that appear late do not exist before (no clearance: inf); with a sensor
@@ -396,11 +402,13 @@ def simulate(
             status[k] = (int(rp.status) if ran else 0, int(tk.status))
             iterations[k] = (rp.iterations if ran else 0, tk.iterations)
             fallback[k] = ctrl.info.fallback
+            rescued[k] = (ran and rp.rescued, tk.rescued)
         else:
             timing[k] = (rp.total_time, rp.total_time, 0.0)
             status[k] = (int(rp.status), 0)
             iterations[k] = (rp.iterations, 0)
             fallback[k] = rp.fallback
+            rescued[k] = (rp.rescued, False)
         if plant is not None:
             inputs[k] = states[k, 3:6]
             planned[k] = ctrl.replanner.core.w_solution[0]
@@ -431,7 +439,7 @@ def simulate(
         measurements=measurements, inputs=inputs, references=reference.evaluate(time_s),
         plans=plans, step_time=timing[:, 0], replanner_time=timing[:, 1],
         tracker_time=timing[:, 2], replanner_status=status[:, 0], tracker_status=status[:, 1],
-        iterations=iterations, fallback=fallback, clearance=clearance,
+        iterations=iterations, fallback=fallback, rescued=rescued, clearance=clearance,
         limits=scenario.limits.upper, turning_times=turning, obstacle_a=packed.a,
         obstacle_b=packed.b, obstacle_radius=packed.radius, obstacle_own_radius=own,
         planned_velocities=planned, forces=forces, forces_applied=forces_applied,

@@ -193,7 +193,7 @@ def test_field_shapes(scenarios, name, controller) -> None:
         "time": (n + 1,), "states": (n + 1, 3), "measurements": (n, 3), "inputs": (n, 3),
         "references": (n + 1, 3), "plans": (n, n_plan, 3), "step_time": (n,),
         "replanner_time": (n,), "tracker_time": (n,), "replanner_status": (n,),
-        "tracker_status": (n,), "iterations": (n, 2), "fallback": (n,),
+        "tracker_status": (n,), "iterations": (n, 2), "fallback": (n,), "rescued": (n, 2),
         "clearance": (n + 1, n_obs), "limits": (3,),
         "turning_times": (len(scenario.reference.times) - 2,) if name == "polyline" else (0,),
         "obstacle_a": (n_obs, 2), "obstacle_b": (n_obs, 2), "obstacle_radius": (n_obs,),

@@ -26,6 +26,7 @@ from rti_mpc import Replanner, SolverSettings, Tracker, TrackerSettings
 from rti_mpc._kernels import position_defect
 from rti_mpc._kernels.sparse import scale_iterate, unscale_iterate
 from rti_mpc.backends import SolverStatus
+from rti_mpc.backends.osqp_backend import OsqpBackend
 from rti_mpc.model import euler_step
 
 SCENES = Path(__file__).resolve().parent / "stress_scenes"
@@ -113,7 +114,8 @@ def test_a_refused_rescue_is_a_fallback_not_a_rescue():
 def test_an_increment_outside_its_rate_band_is_refused():
     solver = SolverSettings(rescue=None)
     settings = TrackerSettings(limits=rti_mpc.Limits(1.0, 0.5, 0.5, du=2.0), solver=solver)
-    for share, refused in ((0.5e-3, False), (2e-3, True)):
+    tolerance = solver.bound_tolerance
+    for share, refused in ((0.5 * tolerance, False), (2 * tolerance, True)):
         tracker = Tracker(settings)
         eta = np.zeros(3)
         for n in range(7):
@@ -294,3 +296,23 @@ def test_a_scaled_solution_comes_back_whole_or_not_at_all():
     kept = z_back.copy()
     assert not unscale_iterate(zs, ys, d, e, z_back, y_back)
     np.testing.assert_array_equal(z_back, kept)
+
+
+def test_simulate_records_the_rescued_steps_of_each_layer(monkeypatch):
+    """``SimResult.rescued`` is each layer's ``info.rescued``, step by step: with the
+    re-planner's OSQP failing every QP (the layer with clearance rows), DAQP solves them;
+    the tracker's own OSQP solves all of its QPs."""
+    scenario = rti_mpc.load_scenario("circle")
+    assert not rti_mpc.simulate(scenario, steps=40).rescued.any()
+    solve = OsqpBackend.feedback
+
+    def failing_on_the_replanner(self, warm_start):
+        if self.qp.n_rows > 0:
+            return SolverStatus.MAX_ITER_REACHED
+        return solve(self, warm_start)
+    monkeypatch.setattr(OsqpBackend, "feedback", failing_on_the_replanner)
+    with pytest.warns(rti_mpc.RtiMpcWarning, match="rescue"):
+        result = rti_mpc.simulate(scenario, steps=40)
+    assert result.rescued.shape == (40, 2)
+    assert result.rescued[:, 0].all() and not result.rescued[:, 1].any()
+    assert not result.fallback.any()

@@ -229,6 +229,9 @@ def measure(result: SimResult) -> dict[str, Any]:
         "collision_steps": int(np.count_nonzero(nearest < 0)),
         "replanner_fallback_pct": 100.0 * float(np.mean(result.replanner_status != solved)),
         "tracker_fallback_pct": 100.0 * float(np.mean(result.tracker_status != solved)),
+        # solved, but by the rescue backend (the layer's own failed or missed its bounds)
+        "replanner_rescued_pct": 100.0 * float(np.mean(result.rescued[:, 0])),
+        "tracker_rescued_pct": 100.0 * float(np.mean(result.rescued[:, 1])),
         "fallback_steps": int(result.fallback.sum()),
         # a long streak is the lock-in of issue 10 item 1: the fallback replayed into the same failure
         "replanner_longest_fallback_streak": longest_run(result.replanner_status != solved),
@@ -325,7 +328,8 @@ def _verdict(c: dict) -> str:
 
 def table(rows: Iterable[dict[str, Any]]) -> str:
     """The markdown table: one line per (scene, backend, plant), rt value / converged value."""
-    head = ("| scene | backend | plant | collisions rt/conv (min clr m) | fallbacks % rp/tk (rp streak) "
+    head = ("| scene | backend | plant | collisions rt/conv (min clr m) "
+            "| fallbacks % rp/tk (rp streak; rescued % rp/tk) "
             "| yaw flips rt/conv | RMS m rt/conv | scaled dev / size (its rp fallbacks) "
             "| step med/p99 us |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -336,7 +340,8 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
             f"| {_verdict(c['collisions'])} {rt['collision_steps']}/{cv['collision_steps']} "
             f"({rt['min_clearance_m']:.3f}/{cv['min_clearance_m']:.3f}) "
             f"| {_verdict(c['fallbacks'])} {rt['replanner_fallback_pct']:.1f}/"
-            f"{rt['tracker_fallback_pct']:.1f} ({rt['replanner_longest_fallback_streak']}) "
+            f"{rt['tracker_fallback_pct']:.1f} ({rt['replanner_longest_fallback_streak']}; "
+            f"{rt['replanner_rescued_pct']:.1f}/{rt['tracker_rescued_pct']:.1f}) "
             f"| {_verdict(c['yaw_flips'])} {rt['yaw_flips']}/{cv['yaw_flips']} "
             f"| {_verdict(c['rms'])} {rt['rms_m']:.3f}/{cv['rms_m']:.3f} "
             f"| {_verdict(c['scaled'])} {100 * c['scaled']['value']:.2f} % "
@@ -408,7 +413,9 @@ def main(argv: list[str] | None = None) -> int:
         "Each cell: verdict, then the real-time loop's value / the converged loop's "
         f"(30 SQP iterations, eps 1e-7). Criteria: no collision where conv has none; "
         f"fallbacks < {100 * FALLBACK_LIMIT} % of steps in each layer (rp = re-planner, "
-        f"tk = tracker; in brackets the re-planner's longest streak of failed steps); "
+        f"tk = tracker; in brackets the re-planner's longest streak of failed steps, then "
+        f"the share of steps each layer's QP was solved by the rescue backend, which is no "
+        f"fallback but costs a second solve); "
         f"yaw flips (2nd half, |r| > {FLIP_DEADBAND}) <= {FLIP_RATIO} x conv; "
         f"RMS <= {RMS_RATIO} x conv; the x{SCALE:g} copy's positions / {SCALE:g} within "
         f"{100 * SCALED_TOLERANCE:g} % of the scene size of the original's. Plants: euler = "
