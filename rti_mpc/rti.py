@@ -217,8 +217,8 @@ class RtiCore:
                               / max(self.horizon, 1))
         # a "solved" input may miss its box or rate band by this much, in its own unit: a
         # share of its bound (of 1 where it has no finite, non-zero one)
-        self._bound_slack = (np.full(nu, math.inf) if math.isinf(solver.bound_tolerance)
-                             else solver.bound_tolerance * qp.input_scales())
+        # (input_scales are positive, so an infinite tolerance gives no check, never NaN)
+        self._bound_slack = solver.bound_tolerance * qp.input_scales()
         self._last_first_input = np.zeros(nu)
         self._last_change = np.zeros(nu)
         self.heading_offset = 0.0
@@ -333,10 +333,7 @@ class RtiCore:
         qp = self.qp
         qp.x0[:] = x0
         qp.u_prev[:] = u_prev
-        qp.stage_cost = cost.linearise(self)
-        qp.linearise_dynamics()
-        if self._disturbed:
-            K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, False)
+        self._linearise_terms(cost)
         form = getattr(self.backend, "form", None) or SparseForm(qp)
         constant = form.fill()
         form.pin_initial_state()
@@ -478,6 +475,7 @@ class RtiCore:
             linearised = True
         relinearising = 0.0
         kept_objective = math.nan
+        unadapted = False  # the step's final inputs were not accepted through _accept
         info.iterations = 0
         info.qp_count = 0
         info.qp_time = 0.0
@@ -510,17 +508,16 @@ class RtiCore:
                 status, more = self._rescue(status, last, extra)
             if status is not SolverStatus.SOLVED:
                 if it >= planned:
-                    # an extra QP is optional: the sample keeps the solution it had
+                    # an extra QP is optional: the sample keeps the solution it had, whose
+                    # acceptance left the damping's adaptation to the extra QP
                     qp.z[:] = self._z_lin
                     info.status = SolverStatus.SOLVED
                     info.objective = kept_objective
                     self.backend.reset(cold=False)
-                    if self._adaptive:
-                        K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
-                                        self._chatter_threshold, self._damping, self._lm_base,
-                                        qp.lm_weight)
+                    unadapted = True
                     break
                 self._fall_back()
+                unadapted = True
                 break
             info.consecutive_failures = 0
             if more:
@@ -529,7 +526,7 @@ class RtiCore:
                 kept_objective = info.objective
             it += 1
         self._rescued_last = info.rescued
-        if self._adaptive and info.fallback:
+        if self._adaptive and unadapted:
             K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
                             self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
         info.steps += 1
@@ -559,13 +556,17 @@ class RtiCore:
         return self.feedback(x0, cost)
 
     def _linearise(self, cost: Cost) -> None:
+        self._linearise_terms(cost)
+        self._z_lin[:] = self.qp.z
+        self.backend.prepare()
+
+    def _linearise_terms(self, cost: Cost) -> None:
+        """The cost's and the model's linearisation at the current iterate (no shift)."""
         qp = self.qp
         qp.stage_cost = cost.linearise(self)
         qp.linearise_dynamics()
         if self._disturbed:
             K.add_disturbance(self.disturbance, qp.dyn_c, qp.x, self._x_lin_saved, False)
-        self._z_lin[:] = qp.z
-        self.backend.prepare()
 
     def _strays(self) -> bool:
         """Whether the solution's positions stray from the model beyond ``linearisation_tolerance``."""
