@@ -62,10 +62,13 @@ def interpolate_plan(plan: np.ndarray, every: int, phase: int, rows: int, headin
 
 @pytest.mark.parametrize("name", ["circle", "otter-circle"])
 def test_every_sample_is_the_controller_before_this_feature(name):
-    """k = 1 (the re-planner's dt is the sample time): the recorded whole run, to the bit.
+    """k = 1 (the re-planner's dt is the sample time): the recorded whole run.
 
     Recorded before the unit-free QP became the default: the SI-unit QP, without the
-    bound check of "solved" inputs, is put back.
+    bound check of "solved" inputs, is put back. The circle (OSQP) is the recording to
+    the bit; otter-circle (DAQP) to 1e-9 of each field's largest value, because the
+    dense backend's condensing has summed in another order since (a backward recursion
+    for the Hessian: 2e-13 m and 5e-11 N apart over the whole run when it came in).
     """
     scenario = load_scenario(name).with_solver(unit_scaling=False, bound_tolerance=math.inf)
     assert rti_mpc.Controller.from_scenario(scenario).replan_every == 1
@@ -73,8 +76,13 @@ def test_every_sample_is_the_controller_before_this_feature(name):
         warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)
         result = rti_mpc.simulate(scenario, disturbances=CURRENT)
     for field in ("states", "inputs", "forces"):
-        np.testing.assert_array_equal(getattr(result, field), BEFORE[f"{name}_{field}"],
-                                      err_msg=f"{name} {field}")
+        recorded = BEFORE[f"{name}_{field}"]
+        if scenario.tracker.solver.backend == "osqp":
+            np.testing.assert_array_equal(getattr(result, field), recorded, err_msg=f"{name} {field}")
+        else:
+            scale = max(1.0, float(np.abs(recorded).max(initial=0.0)))
+            np.testing.assert_allclose(getattr(result, field), recorded, rtol=0, atol=1e-9 * scale,
+                                       err_msg=f"{name} {field}")
 
 
 # --------------------------------------------------------------------------- the tables

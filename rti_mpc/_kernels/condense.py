@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
 from .dynamics import linear_rollout
@@ -25,27 +24,17 @@ def active(k, nu, n_free):
 
 
 @njit(cache=True, inline="always")
-def _three(rows, count, t):
-    """Entries t, t + 1, t + 2 of ``rows[:count]`` and whether the last two exist.
+def _widen(Y, start, first):
+    """Let ``Y``'s non-zero columns begin at ``start`` if before ``first``; the new beginning.
 
-    A missing entry repeats entry t (its term then gets a zero coefficient).
+    The columns it gains are zeroed: they hold what the other buffer of the pair had.
     """
-    r0 = rows[t]
-    r1 = rows[t + 1] if t + 1 < count else r0
-    r2 = rows[t + 2] if t + 2 < count else r0
-    return r0, r1, r2, t + 1 < count, t + 2 < count
-
-
-@njit(cache=True, inline="always")
-def _add_three_rows(out, row, width, src, c0, r0, c1, r1, c2, r2):
-    """``out[row, :width] += c0 src[r0] + c1 src[r1] + c2 src[r2]``, the terms added one by one.
-
-    Three row updates in one pass over ``out``, in a loop the compiler vectorises:
-    each entry gets the same three additions in the same order as in three passes,
-    so the same number. A padding term ``0 * src`` adds an exact zero.
-    """
-    for m in range(width):
-        out[row, m] = out[row, m] + c0 * src[r0, m] + c1 * src[r1, m] + c2 * src[r2, m]
+    if start >= first:
+        return first
+    for a in range(Y.shape[0]):
+        for m in range(start, first):
+            Y[a, m] = 0.0
+    return start
 
 
 @njit(cache=True)
@@ -53,7 +42,7 @@ def condense(
     x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
     r_delta, lm_weight, u_prev, slack_quadratic, slack_linear, normals, rhs,
     position_x, position_y, has_rates, rate_step, u_lower, u_upper,
-    M, G, e, T, HM, lin, H, f0, F, A, lower0, upper0, Bx, gradient=True,
+    M, G, e, W, Y, WB, D, lam, lin, H, f0, F, A, lower0, upper0, Bx, gradient=True,
 ):
     """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
 
@@ -62,112 +51,143 @@ def condense(
     written without slacks, for a solver that prices their violation itself.
     ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
     (rate rows, then soft position rows); the position rows' lower bound still lacks
-    ``- Bx x0`` (Bx (N nh, nx)). ``M`` (N+1, nx, nx), ``G`` (N+1, nx, n_w), ``e``
-    (N+1, nx), ``T`` (nz, n_w), ``HM`` (nz, nx) and ``lin`` (nz,) are scratch. See
-    :mod:`rti_mpc.stage_qp` for the QP. ``gradient`` false leaves ``f0`` unwritten, for
-    a caller that writes it with :func:`condensed_gradient` once the stage gradients
-    are final.
+    ``- Bx x0`` (Bx (N nh, nx)). Scratch: ``e`` (N+1, nx), the free response of the
+    linearised dynamics; ``M`` (N+1, nx, nx) and ``G`` (N+1, nx, n_w), the states'
+    sensitivities to x0 and w (written only where soft rows read them); ``W`` (2, nx,
+    nx), ``Y`` (2, nx, n_w), ``WB`` (nx, nu), ``D`` (Nc, nu, nu), ``lam`` (2, nx) and
+    ``lin`` (nz,). See :mod:`rti_mpc.stage_qp` for the QP. ``gradient`` false leaves
+    ``f0`` unwritten, for a caller that writes it with :func:`condensed_gradient` once
+    the stage gradients are final. The stage Hessians must be symmetric (Gauss-Newton
+    Hessians are).
+
+    The Hessian comes from a backward recursion over the stages instead of summing
+    ``G_k' Q_k G_k``: with ``W_k = Q_k + A_k' W_{k+1} A_k`` and ``Y_k = Sx_k S_{k-1} +
+    A_k' (W_{k+1} B_k S_k + Y_{k+1})`` (``Q``, ``Sx`` the stage Hessian's state and
+    state-input blocks, ``S_k`` the selection of the input applied at stage k), the
+    cost's Hessian in w collects ``S_{k-1}' R_k S_{k-1} + S_k' B_k' W_{k+1} B_k S_k +
+    S_k' B_k' Y_{k+1} + Y_{k+1}' B_k S_k`` and ``F = Y_0'``. That is N nx^2 (nx + n_w)
+    operations, not N nx n_w^2; past the control horizon ``Y`` has one input's columns.
     """
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
     nu = w_lin.shape[1]
-    nz = nx + nu
     n_free = w_lin.shape[0]
     last = n_free - 1
     n_w = n_free * nu
     n_rows = rhs.shape[1]
     n_var = H.shape[0]
     H[:, :] = 0.0
-    F[:, :] = 0.0
     A[:, :] = 0.0
-    # state sensitivities: M_{k+1} = A_k M_k, G_{k+1} = A_k G_k + B_k S_k, e_{k+1} = A_k e_k + c_k
-    M[0, :, :] = 0.0
-    G[0, :, :] = 0.0
+    # the free response: e_{k+1} = A_k e_k + c_k
     e[0, :] = 0.0
-    for i in range(nx):
-        M[0, i, i] = 1.0
-    rows = np.empty(nx, dtype=np.int64)  # non-zero columns of a row of A_k, weighted states
     for k in range(n_stages):
-        col = nu * min(k, last)
-        # x_k depends on the inputs applied before stage k only: columns from
-        # active(k) on are zero (so are their products, which are not formed)
-        n_act = active(k, nu, n_free)
-        M_k, G_k, M_next, G_next = M[k], G[k], M[k + 1], G[k + 1]
         for i in range(nx):
             value = dyn_c[k, i]
             for j in range(nx):
                 value += dyn_A[k, i, j] * e[k, j]
             e[k + 1, i] = value
-            # rows i of A_k M_k and A_k G_k: the rows of M_k and G_k times the non-zeros of
-            # row i of A_k, three at a time, in order (each entry is the dot product's
-            # sum less its exact zeros: the same number, with vectorised loops)
-            count = 0
-            for j in range(nx):
-                if dyn_A[k, i, j] != 0.0:
-                    rows[count] = j
-                    count += 1
-            for m in range(nx):
-                M_next[i, m] = 0.0
-            for m in range(n_w):
-                G_next[i, m] = 0.0
-            for t in range(0, count, 3):
-                r0, r1, r2, has1, has2 = _three(rows, count, t)
-                c0 = dyn_A[k, i, r0]
-                c1 = dyn_A[k, i, r1] if has1 else 0.0
-                c2 = dyn_A[k, i, r2] if has2 else 0.0
-                _add_three_rows(M_next, i, nx, M_k, c0, r0, c1, r1, c2, r2)
-                _add_three_rows(G_next, i, n_act, G_k, c0, r0, c1, r1, c2, r2)
-            for j in range(nu):
-                G_next[i, col + j] += dyn_B[k, i, j]
-    # stage costs over z_k = [x_k, u_{k-1}] = Zx x0 + Zw w + ze, in absolute variables
-    for k in range(1, n_stages + 1):
-        Hk = stage_hessian[k - 1]
-        col = nu * min(k - 1, last)
-        # T = Hk Zw (nz, n_w): Zw = [G_k; selection of w_{k-1}], and HM = Hk Zx (nz, nx):
-        # Zx = [M_k; 0]; the tracker's Hk is diagonal, so its zeros are skipped (adding
-        # their products would add exact zeros: the sums are the same numbers)
-        n_act = active(k, nu, n_free)
-        for a in range(nz):  # the columns from n_act on are not read
-            for m in range(n_act):
-                T[a, m] = 0.0
+    if n_rows > 0:
+        _sensitivities(dyn_A, dyn_B, n_free, M, G)
+    # backward, from W_{N+1} = 0 and Y_{N+1} = 0. Every inner loop runs along a row
+    # (independent multiply-adds, which the compiler vectorises; dot products would
+    # chain their additions). H first collects the upper block triangle U of the
+    # cross terms S_k' B_k' Y_{k+1}; the diagonal blocks' symmetric terms wait in D.
+    W_now, W_tmp = W[0], W[1]
+    W_now[:, :] = 0.0
+    Y_now, Y_next = Y[0], Y[1]
+    Y_now[:, :] = 0.0
+    D[:, :, :] = 0.0
+    first = n_w  # the columns of Y from ``first`` on may be non-zero
+    for k in range(n_stages, -1, -1):
+        if k < n_stages:
+            col = nu * min(k, last)
+            block = min(k, last)
+            WB[:, :] = 0.0
+            for a in range(nx):
+                for b in range(nx):
+                    c = W_now[a, b]
+                    if c == 0.0:  # the zeros of sparse models (and of W_N for unweighted states)
+                        continue
+                    for j in range(nu):
+                        WB[a, j] += c * dyn_B[k, b, j]
+            for a in range(nx):
+                for i in range(nu):
+                    c = dyn_B[k, a, i]
+                    if c == 0.0:
+                        continue
+                    for j in range(nu):
+                        D[block, i, j] += c * WB[a, j]
+                    for m in range(first, n_w):
+                        H[col + i, m] += c * Y_now[a, m]
+            # Y_k = A_k' (W_{k+1} B_k S_k + Y_{k+1}) (+ stage k's cross term, below)
+            first = _widen(Y_now, col, first)
+            for a in range(nx):
+                for j in range(nu):
+                    Y_now[a, col + j] += WB[a, j]
             for p in range(nx):
-                HM[a, p] = 0.0
-        for a in range(nz):
-            for b in range(nx):
-                h = Hk[a, b]
-                if h == 0.0:
-                    continue
-                for m in range(n_act):
-                    T[a, m] += h * G[k, b, m]
+                for m in range(first, n_w):
+                    Y_next[p, m] = 0.0
+            for a in range(nx):
                 for p in range(nx):
-                    HM[a, p] += h * M[k, b, p]
-            for j in range(nu):
-                T[a, col + j] += Hk[a, nx + j]
-        # H += Zw' T, F += Zw' HM: the state rows of Zw are G_k (rows of an unweighted
-        # state, zero in T and HM, are skipped; the weighted ones are taken three at a
-        # time, in order: the same sums as one at a time) ...
-        count = 0
-        for b in range(nx):
-            for a in range(nz):
-                if Hk[b, a] != 0.0:
-                    rows[count] = b
-                    count += 1
-                    break
-        for t in range(0, count, 3):
-            r0, r1, r2, has1, has2 = _three(rows, count, t)
-            for m in range(n_act):
-                c0 = G[k, r0, m]
-                c1 = G[k, r1, m] if has1 else 0.0
-                c2 = G[k, r2, m] if has2 else 0.0
-                _add_three_rows(H, m, n_act, T, c0, r0, c1, r1, c2, r2)
-                _add_three_rows(F, m, nx, HM, c0, r0, c1, r1, c2, r2)
-        # ... and its input rows select w_{k-1}
-        for j in range(nu):
-            m = col + j
-            for m2 in range(n_act):
-                H[m, m2] += T[nx + j, m2]
+                    c = dyn_A[k, a, p]
+                    if c == 0.0:
+                        continue
+                    for m in range(first, n_w):
+                        Y_next[p, m] += c * Y_now[a, m]
+            Y_now, Y_next = Y_next, Y_now
+        if k >= 1:
+            Hk = stage_hessian[k - 1]
+            block = min(k - 1, last)
+            col = nu * block
+            # stage k's own terms: S_{k-1}' R_k S_{k-1} and the cross term Sx_k S_{k-1}
+            first = _widen(Y_now, col, first)
+            for i in range(nu):
+                for j in range(nu):
+                    D[block, i, j] += Hk[nx + i, nx + j]
             for p in range(nx):
-                F[m, p] += HM[nx + j, p]
+                for i in range(nu):
+                    Y_now[p, col + i] += Hk[p, nx + i]
+            # W_k = Q_k + A_k' W_{k+1} A_k (W_N = Q_N)
+            if k < n_stages:
+                W_tmp[:, :] = 0.0
+                for a in range(nx):
+                    for b in range(nx):
+                        c = W_now[a, b]
+                        if c == 0.0:
+                            continue
+                        for p in range(nx):
+                            W_tmp[a, p] += c * dyn_A[k, b, p]
+                for a in range(nx):
+                    for p in range(nx):
+                        W_now[a, p] = Hk[a, p]
+                for b in range(nx):
+                    for a in range(nx):
+                        c = dyn_A[k, b, a]
+                        if c == 0.0:
+                            continue
+                        for p in range(nx):
+                            W_now[a, p] += c * W_tmp[b, p]
+            else:
+                for a in range(nx):
+                    for p in range(nx):
+                        W_now[a, p] = Hk[a, p]
+    # H = U + U' + D: symmetric to the last bit
+    for m in range(n_w):
+        H[m, m] = 2.0 * H[m, m]
+        for m2 in range(m + 1, n_w):
+            value = H[m, m2] + H[m2, m]
+            H[m, m2] = value
+            H[m2, m] = value
+    for block in range(n_free):
+        for i in range(nu):
+            for j in range(nu):
+                H[nu * block + i, nu * block + j] += 0.5 * (D[block, i, j] + D[block, j, i])
+    for m in range(n_w):
+        for p in range(nx):
+            F[m, p] = Y_now[p, m]
+    for m in range(n_w, n_var):
+        for p in range(nx):
+            F[m, p] = 0.0
     # increment weights (first increment from the last applied input) and LM damping
     for j in range(n_free):
         for i in range(nu):
@@ -181,8 +201,8 @@ def condense(
     for m in range(n_w, n_var):
         H[m, m] += 2.0 * slack_quadratic
     if gradient:
-        condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight,
-                           u_prev, slack_linear, G, e, lin, f0)
+        condensed_gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta,
+                           lm_weight, u_prev, slack_linear, e, lam, lin, f0)
     # simple bounds
     for j in range(n_free):
         for i in range(nu):
@@ -224,14 +244,49 @@ def condense(
 
 
 @njit(cache=True)
-def condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_weight, u_prev,
-                       slack_linear, G, e, lin, f0):
-    """The condensed linear term ``f0`` from the stage terms and the sensitivities of :func:`condense`.
+def _sensitivities(dyn_A, dyn_B, n_free, M, G):
+    """``M_{k+1} = A_k M_k`` and ``G_{k+1} = A_k G_k + B_k S_k`` from ``M_0 = I``, ``G_0 = 0``.
+
+    x_k depends on the inputs applied before stage k only: columns of G_k from
+    ``nu min(k, Nc)`` on are zero, and their products are not formed.
+    """
+    n_stages, nx, nu = dyn_B.shape
+    last = n_free - 1
+    M[0, :, :] = 0.0
+    G[0, :, :] = 0.0
+    for i in range(nx):
+        M[0, i, i] = 1.0
+    for k in range(n_stages):
+        col = nu * min(k, last)
+        n_act = active(k, nu, n_free)
+        for i in range(nx):
+            for m in range(nx):
+                value = 0.0
+                for j in range(nx):
+                    value += dyn_A[k, i, j] * M[k, j, m]
+                M[k + 1, i, m] = value
+            for m in range(G.shape[2]):
+                G[k + 1, i, m] = 0.0
+            for j in range(nx):
+                a = dyn_A[k, i, j]
+                if a != 0.0:
+                    for m in range(n_act):
+                        G[k + 1, i, m] += a * G[k, j, m]
+            for j in range(nu):
+                G[k + 1, i, col + j] += dyn_B[k, i, j]
+
+
+@njit(cache=True)
+def condensed_gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta,
+                       lm_weight, u_prev, slack_linear, e, lam, lin, f0):
+    """The condensed linear term ``f0`` from the stage terms and the free response ``e`` of :func:`condense`.
 
     Apart from :func:`condense` (which calls it) so that a cost whose gradient changed
     after the preparation, and not its Hessian (a tracker's new reference), refreshes
-    ``f0`` (n,) alone: ``G`` and ``e`` are still those :func:`condense` wrote.
-    ``lin`` (nz,) is scratch.
+    ``f0`` (n,) alone: ``e`` is still the one :func:`condense` wrote. The stage terms
+    ``l_k`` reach the inputs through the adjoint ``lambda_k = l_k + A_k' lambda_{k+1}``:
+    ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
+    ``lam`` (2, nx) and ``lin`` (nz,) are scratch.
     """
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
@@ -239,12 +294,14 @@ def condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_
     nz = nx + nu
     last = n_free - 1
     f0[:] = 0.0
-    for k in range(1, n_stages + 1):
+    adjoint, tmp = lam[0], lam[1]
+    adjoint[:] = 0.0
+    for k in range(n_stages, 0, -1):
         Hk = stage_hessian[k - 1]
         gk = stage_gradient[k - 1]
         col = nu * min(k - 1, last)
         # the stage's linear term Hk ze + gk - Hk zl, with ze = [e_k, 0] (Hk's zeros,
-        # which add exact zeros, left out) ...
+        # which add exact zeros, left out)
         for a in range(nz):
             value = gk[a]
             for b in range(nx):
@@ -256,16 +313,23 @@ def condensed_gradient(x_lin, w_lin, stage_hessian, stage_gradient, r_delta, lm_
                 if h != 0.0:
                     value -= h * w_lin[min(k - 1, last), j]
             lin[a] = value
-        # ... through Zw: its state rows are G_k, its input rows select w_{k-1} (no test
-        # on G's zeros: they add exact zeros, and the loop vectorises without the test)
-        for b in range(nx):
-            lb = lin[b]
-            if lb == 0.0:  # an unweighted state
-                continue
-            for m in range(active(k, nu, n_free)):
-                f0[m] += G[k, b, m] * lb
+        # lambda_k = l_k + A_k' lambda_{k+1} (lambda_{N+1} = 0), along rows of A_k
+        for p in range(nx):
+            tmp[p] = lin[p]
+        if k < n_stages:
+            for a in range(nx):
+                c = adjoint[a]
+                for p in range(nx):
+                    tmp[p] += c * dyn_A[k, a, p]
+        for p in range(nx):
+            adjoint[p] = tmp[p]
+        # the input applied at stage k - 1: its own weight and B_{k-1}' lambda_k
         for j in range(nu):
             f0[col + j] += lin[nx + j]
+        for a in range(nx):
+            c = adjoint[a]
+            for j in range(nu):
+                f0[col + j] += c * dyn_B[k - 1, a, j]
     # Levenberg-Marquardt damping, the first increment from the last applied input, slacks
     for j in range(n_free):
         for i in range(nu):

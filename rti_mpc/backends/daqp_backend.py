@@ -81,8 +81,11 @@ class DaqpBackend:
         self._M = np.zeros((N + 1, nx, nx))
         self._G = np.zeros((N + 1, nx, self.n_w))
         self._e = np.zeros((N + 1, nx))
-        self._T = np.zeros((nz, self.n_w))
-        self._HM = np.zeros((nz, nx))
+        self._W = np.zeros((2, nx, nx))
+        self._Y = np.zeros((2, nx, self.n_w))
+        self._WB = np.zeros((nx, nu))
+        self._D = np.zeros((Nc, nu, nu))
+        self._lam = np.zeros((2, nx))
         self._lin = np.zeros(nz)
         self.H = np.zeros((self.n_var, self.n_var))
         self.f0 = np.zeros(self.n_var)
@@ -152,7 +155,8 @@ class DaqpBackend:
             qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
             qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
             qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step, qp.u_lower,
-            qp.u_upper, self._M, self._G, self._e, self._T, self._HM, self._lin,
+            qp.u_upper, self._M, self._G, self._e, self._W, self._Y, self._WB, self._D,
+            self._lam, self._lin,
             self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx, gradient,
         )
         H, A = self.H, self.A
@@ -168,8 +172,9 @@ class DaqpBackend:
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
         qp = self.qp
-        condensed_gradient(qp.x, qp.w, qp.cost_H, qp.cost_g, qp.r_delta, qp.lm_weight, qp.u_prev,
-                           qp.slack_linear, self._G, self._e, self._lin, self.f0)
+        condensed_gradient(qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.cost_H, qp.cost_g, qp.r_delta,
+                           qp.lm_weight, qp.u_prev, qp.slack_linear, self._e, self._lam, self._lin,
+                           self.f0)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""

@@ -1,0 +1,198 @@
+"""The condensed QP of the dense backend against the states eliminated by hand in numpy.
+
+``_kernels.condense`` builds the Hessian by a backward recursion over the stages; the
+reference here stacks the lifted dynamics ``X = Mx x0 + Gw w + E`` as explicit
+matrices and forms ``Zw' blkdiag(H_k) Zw`` directly, on random stage QPs of the
+dynamic vehicles' size (6 states, full A_k and B_k, stage Hessians with state-input
+cross terms), with and without soft rows and rate rows. Tolerance: 1e-10 relative to
+the largest entry (the two orders of summation differ in rounding only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rti_mpc._kernels.condense import condense, condensed_gradient
+
+INF = 1e30
+
+
+def _random_qp(rng, N, Nc, nx, nu, nh):
+    nz = nx + nu
+    qp = dict(
+        x_lin=rng.normal(size=(N + 1, nx)),
+        w_lin=rng.normal(size=(Nc, nu)),
+        dyn_A=np.eye(nx) + 0.2 * rng.normal(size=(N, nx, nx)),
+        dyn_B=rng.normal(size=(N, nx, nu)),
+        dyn_c=rng.normal(size=(N, nx)),
+        r_delta=rng.uniform(0.0, 2.0, nu),
+        lm_weight=rng.uniform(0.0, 1.0, nu),
+        u_prev=rng.normal(size=nu),
+        normals=rng.normal(size=(N, nh, 2)),
+        rhs=rng.normal(size=(N, nh)),
+        rate_step=rng.uniform(0.1, 1.0, nu),
+        u_lower=-rng.uniform(0.5, 2.0, nu),
+        u_upper=rng.uniform(0.5, 2.0, nu),
+    )
+    roots = rng.normal(size=(N, nz, nz))
+    qp["stage_hessian"] = np.einsum("kab,kcb->kac", roots, roots)  # symmetric, coupled
+    qp["stage_gradient"] = rng.normal(size=(N, nz))
+    if nh:
+        qp["rhs"][0, 0] = -INF  # an inactive row keeps an infinite bound
+    return qp
+
+
+def _lifted(qp):
+    """``X = Mx x0 + Gw w + E``: the stacked states x_1..x_N as explicit matrices."""
+    A, B, c = qp["dyn_A"], qp["dyn_B"], qp["dyn_c"]
+    N, nx, nu = B.shape
+    Nc = qp["w_lin"].shape[0]
+    Mx = np.zeros((N + 1, nx, nx))
+    Gw = np.zeros((N + 1, nx, Nc * nu))
+    E = np.zeros((N + 1, nx))
+    Mx[0] = np.eye(nx)
+    for k in range(N):
+        S = np.zeros((nu, Nc * nu))
+        S[:, nu * min(k, Nc - 1):][:, :nu] = np.eye(nu)
+        Mx[k + 1] = A[k] @ Mx[k]
+        Gw[k + 1] = A[k] @ Gw[k] + B[k] @ S
+        E[k + 1] = A[k] @ E[k] + c[k]
+    return Mx, Gw, E
+
+
+def _reference(qp, slack_quadratic, slack_linear, explicit_slacks):
+    """H, f0, F, the general rows and bounds of the condensed QP, formed directly."""
+    N, nx, nu = qp["dyn_B"].shape
+    Nc = qp["w_lin"].shape[0]
+    nh = qp["rhs"].shape[1]
+    n_w = Nc * nu
+    Mx, Gw, E = _lifted(qp)
+    H = np.zeros((n_w, n_w))
+    F = np.zeros((n_w, nx))
+    f = np.zeros(n_w)
+    for k in range(1, N + 1):
+        S = np.zeros((nu, n_w))
+        S[:, nu * min(k - 1, Nc - 1):][:, :nu] = np.eye(nu)
+        Zw = np.vstack([Gw[k], S])
+        Zx = np.vstack([Mx[k], np.zeros((nu, nx))])
+        Hk, gk = qp["stage_hessian"][k - 1], qp["stage_gradient"][k - 1]
+        ze = np.concatenate([E[k] - qp["x_lin"][k], -qp["w_lin"][min(k - 1, Nc - 1)]])
+        H += Zw.T @ Hk @ Zw
+        F += Zw.T @ Hk @ Zx
+        f += Zw.T @ (Hk @ ze + gk)
+    # increments (the first from the last applied input) and Levenberg-Marquardt damping
+    D = np.eye(n_w) - np.eye(n_w, k=-nu)
+    R = np.diag(np.tile(qp["r_delta"], Nc))
+    H += 2.0 * D.T @ R @ D + 2.0 * np.diag(np.tile(qp["lm_weight"], Nc))
+    f -= 2.0 * np.tile(qp["lm_weight"], Nc) * qp["w_lin"].ravel()
+    f[:nu] -= 2.0 * qp["r_delta"] * qp["u_prev"]
+    n_s = N * nh if explicit_slacks else 0
+    n_var = n_w + n_s
+    Hv = np.zeros((n_var, n_var))
+    Hv[:n_w, :n_w] = H
+    Hv[n_w:, n_w:] = 2.0 * slack_quadratic * np.eye(n_s)
+    fv = np.concatenate([f, np.full(n_s, slack_linear)])
+    Fv = np.vstack([F, np.zeros((n_s, nx))])
+    rate = np.hstack([D, np.zeros((n_w, n_s))])
+    rate_base = np.zeros(n_w)
+    rate_base[:nu] = qp["u_prev"]
+    step = np.tile(qp["rate_step"], Nc)
+    rows, Bx, lower = [], [], []
+    for k in range(N):
+        for o in range(nh):
+            n = qp["normals"][k, o]
+            row = np.zeros(n_var)
+            row[:n_w] = n @ Gw[k + 1][:2]
+            if explicit_slacks:
+                row[n_w + k * nh + o] = 1.0
+            rows.append(row)
+            Bx.append(n @ Mx[k + 1][:2])
+            rhs = qp["rhs"][k, o]
+            lower.append(-INF if rhs <= -INF else rhs - n @ E[k + 1][:2])
+    return dict(H=Hv, f0=fv, F=Fv, rate=rate, rate_lower=rate_base - step, rate_upper=rate_base + step,
+                rows=np.array(rows).reshape(-1, n_var), Bx=np.array(Bx).reshape(-1, nx),
+                row_lower=np.array(lower))
+
+
+def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks):
+    N, nx, nu = qp["dyn_B"].shape
+    Nc = qp["w_lin"].shape[0]
+    nh = qp["rhs"].shape[1]
+    n_w = Nc * nu
+    n_var = n_w + (N * nh if explicit_slacks else 0)
+    n_general = n_w + N * nh
+    out = dict(
+        M=np.full((N + 1, nx, nx), np.nan), G=np.full((N + 1, nx, n_w), np.nan),
+        e=np.full((N + 1, nx), np.nan), W=np.full((2, nx, nx), np.nan),
+        Y=np.full((2, nx, n_w), np.nan), WB=np.full((nx, nu), np.nan), D=np.full((Nc, nu, nu), np.nan),
+        lam=np.full((2, nx), np.nan), lin=np.full(nx + nu, np.nan),
+        H=np.full((n_var, n_var), np.nan), f0=np.full(n_var, np.nan),
+        F=np.full((n_var, nx), np.nan), A=np.full((n_general, n_var), np.nan),
+        lower0=np.full(n_var + n_general, np.nan), upper0=np.full(n_var + n_general, np.nan),
+        Bx=np.full((N * nh, nx), np.nan),
+    )
+    condense(
+        qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["dyn_c"], qp["stage_hessian"],
+        qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], slack_quadratic,
+        slack_linear, qp["normals"], qp["rhs"], 0, 1, True, qp["rate_step"], qp["u_lower"],
+        qp["u_upper"], out["M"], out["G"], out["e"], out["W"], out["Y"], out["WB"], out["D"],
+        out["lam"], out["lin"], out["H"], out["f0"], out["F"], out["A"], out["lower0"], out["upper0"],
+        out["Bx"], True,
+    )
+    return out
+
+
+def _close(got, expected):
+    scale = max(1.0, float(np.abs(expected).max(initial=0.0)))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-10 * scale)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("N, Nc, nx, nu, nh, explicit", [
+    (30, 10, 6, 2, 0, False),   # a dynamic tracker: no soft rows
+    (30, 10, 6, 3, 2, False),   # soft rows priced by the solver
+    (12, 12, 3, 3, 3, False),   # control horizon = horizon
+    (9, 1, 3, 3, 4, True),      # one free input, explicit slacks
+    (5, 3, 4, 1, 1, True),
+])
+def test_condensed_qp_equals_the_states_eliminated_by_hand(seed, N, Nc, nx, nu, nh, explicit):
+    rng = np.random.default_rng(seed)
+    qp = _random_qp(rng, N, Nc, nx, nu, nh)
+    slack_quadratic, slack_linear = (0.0, 50.0) if explicit else (1e4, 10.0)
+    got = _condensed(qp, slack_quadratic, slack_linear, explicit)
+    ref = _reference(qp, slack_quadratic, slack_linear, explicit)
+    n_w = Nc * nu
+    n_var = got["H"].shape[0]
+    _close(got["H"], ref["H"])
+    np.testing.assert_array_equal(got["H"], got["H"].T)  # built symmetric, not only close
+    _close(got["F"], ref["F"])
+    _close(got["f0"], ref["f0"])
+    # simple bounds, then the rate rows, then the soft position rows
+    np.testing.assert_array_equal(got["lower0"][:n_w], np.tile(qp["u_lower"], Nc))
+    np.testing.assert_array_equal(got["upper0"][:n_w], np.tile(qp["u_upper"], Nc))
+    np.testing.assert_array_equal(got["lower0"][n_w:n_var], 0.0)
+    np.testing.assert_array_equal(got["A"][:n_w], ref["rate"])
+    _close(got["lower0"][n_var:n_var + n_w], ref["rate_lower"])
+    _close(got["upper0"][n_var:n_var + n_w], ref["rate_upper"])
+    _close(got["A"][n_w:], ref["rows"])
+    _close(got["Bx"], ref["Bx"])
+    lower_rows = got["lower0"][n_var + n_w:]
+    assert lower_rows.shape == ref["row_lower"].shape
+    if nh:
+        assert lower_rows[0] == -INF
+    _close(lower_rows, ref["row_lower"])
+    np.testing.assert_array_equal(got["upper0"][n_var + n_w:], INF)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_gradient_refresh_alone_gives_the_same_linear_term(seed):
+    """A new stage gradient after the condensing: ``condensed_gradient`` on the kept free response."""
+    rng = np.random.default_rng(seed)
+    qp = _random_qp(rng, 30, 10, 6, 2, 0)
+    got = _condensed(qp, 1e4, 10.0, False)
+    qp["stage_gradient"] = rng.normal(size=qp["stage_gradient"].shape)
+    condensed_gradient(qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["stage_hessian"],
+                       qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], 10.0,
+                       got["e"], got["lam"], got["lin"], got["f0"])
+    _close(got["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
