@@ -37,6 +37,29 @@ def _widen(Y, start, first):
     return start
 
 
+@njit(cache=True, inline="always")
+def _next_w(W, W_tmp, A_k, Hk, nx):
+    """``W <- Q_k + A_k' W A_k`` in place (``Q_k`` the state block of ``Hk``); ``W_tmp`` is scratch."""
+    W_tmp[:, :] = 0.0
+    for a in range(nx):
+        for b in range(nx):
+            c = W[a, b]
+            if c == 0.0:
+                continue
+            for p in range(nx):
+                W_tmp[a, p] += c * A_k[b, p]
+    for a in range(nx):
+        for p in range(nx):
+            W[a, p] = Hk[a, p]
+    for b in range(nx):
+        for a in range(nx):
+            c = A_k[b, a]
+            if c == 0.0:
+                continue
+            for p in range(nx):
+                W[a, p] += c * W_tmp[b, p]
+
+
 @njit(cache=True)
 def condense(
     x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
@@ -147,26 +170,16 @@ def condense(
             for p in range(nx):
                 for i in range(nu):
                     Y_now[p, col + i] += Hk[p, nx + i]
-            # W_k = Q_k + A_k' W_{k+1} A_k (W_N = Q_N)
+            # W_k = Q_k + A_k' W_{k+1} A_k (W_N = Q_N); the built-in models' state sizes
+            # as constants, whose fixed-length loops the compiler unrolls (the rest of the
+            # recursion gains less from it than it costs to compile)
             if k < n_stages:
-                W_tmp[:, :] = 0.0
-                for a in range(nx):
-                    for b in range(nx):
-                        c = W_now[a, b]
-                        if c == 0.0:
-                            continue
-                        for p in range(nx):
-                            W_tmp[a, p] += c * dyn_A[k, b, p]
-                for a in range(nx):
-                    for p in range(nx):
-                        W_now[a, p] = Hk[a, p]
-                for b in range(nx):
-                    for a in range(nx):
-                        c = dyn_A[k, b, a]
-                        if c == 0.0:
-                            continue
-                        for p in range(nx):
-                            W_now[a, p] += c * W_tmp[b, p]
+                if nx == 3:
+                    _next_w(W_now, W_tmp, dyn_A[k], Hk, 3)
+                elif nx == 6:
+                    _next_w(W_now, W_tmp, dyn_A[k], Hk, 6)
+                else:
+                    _next_w(W_now, W_tmp, dyn_A[k], Hk, nx)
             else:
                 for a in range(nx):
                     for p in range(nx):
@@ -288,9 +301,30 @@ def condensed_gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient
     ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
     ``lam`` (2, nx) and ``lin`` (nz,) are scratch.
     """
-    n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
-    n_free, nu = w_lin.shape
+    nu = w_lin.shape[1]
+    # the built-in models' sizes as constants, whose short loops the compiler unrolls
+    # (2-2.7x faster, and a small function to compile four times)
+    if nx == 3 and nu == 3:
+        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+                  u_prev, slack_linear, e, lam, lin, f0, 3, 3)
+    elif nx == 6 and nu == 2:
+        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+                  u_prev, slack_linear, e, lam, lin, f0, 6, 2)
+    elif nx == 6 and nu == 3:
+        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+                  u_prev, slack_linear, e, lam, lin, f0, 6, 3)
+    else:
+        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+                  u_prev, slack_linear, e, lam, lin, f0, nx, nu)
+
+
+@njit(cache=True, inline="always")
+def _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+              u_prev, slack_linear, e, lam, lin, f0, nx, nu):
+    """:func:`condensed_gradient` with the sizes ``nx`` and ``nu`` given."""
+    n_stages = x_lin.shape[0] - 1
+    n_free = w_lin.shape[0]
     nz = nx + nu
     last = n_free - 1
     f0[:] = 0.0
