@@ -38,26 +38,26 @@ def _widen(Y, start, first):
 
 
 @njit(cache=True, inline="always")
+def _add_product(out, left, right, nx, transposed):
+    """``out += left @ right`` (``left.T @ right`` if ``transposed``), skipping left's zeros."""
+    for a in range(nx):
+        for b in range(nx):
+            c = left[b, a] if transposed else left[a, b]
+            if c == 0.0:
+                continue
+            for p in range(nx):
+                out[a, p] += c * right[b, p]
+
+
+@njit(cache=True, inline="always")
 def _next_w(W, W_tmp, A_k, Hk, nx):
     """``W <- Q_k + A_k' W A_k`` in place (``Q_k`` the state block of ``Hk``); ``W_tmp`` is scratch."""
     W_tmp[:, :] = 0.0
-    for a in range(nx):
-        for b in range(nx):
-            c = W[a, b]
-            if c == 0.0:
-                continue
-            for p in range(nx):
-                W_tmp[a, p] += c * A_k[b, p]
+    _add_product(W_tmp, W, A_k, nx, False)
     for a in range(nx):
         for p in range(nx):
             W[a, p] = Hk[a, p]
-    for b in range(nx):
-        for a in range(nx):
-            c = A_k[b, a]
-            if c == 0.0:
-                continue
-            for p in range(nx):
-                W[a, p] += c * W_tmp[b, p]
+    _add_product(W, A_k, W_tmp, nx, True)
 
 
 @njit(cache=True)
