@@ -351,7 +351,7 @@ class Controller:
                 self.replanner._prepare_checked(t, self._nu)
             else:
                 # the planner's last input is the velocity last measured
-                np.take(self._x, self._plan_input_cols, out=self._plan_u)
+                self._x.take(self._plan_input_cols, out=self._plan_u)  # np.take: 3x the cost
                 self.replanner._prepare_checked(t, self._plan_u)
             # with the last plan: the new one changes only the gradient, which the
             # feedback's refresh computes (so the preparation leaves it out)
@@ -412,7 +412,7 @@ class Controller:
         """The re-planner's feedback on the measurement (its states, for mixed layers)."""
         if self._same_models:
             return self.replanner._feedback_checked(self._x)
-        np.take(self._x, self._plan_state_cols, out=self._plan_x)
+        self._x.take(self._plan_state_cols, out=self._plan_x)
         return self.replanner._feedback_checked(self._plan_x)
 
     def _prepare_between_plans(self, t: float) -> None:

@@ -179,6 +179,21 @@ def test_read_vector_accepts_exactly_three_finite_numbers(values, kind):
             read_vector(given_value, out, "nu", "[u, v, r]")
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(FLOATS, min_size=5, max_size=7), st.sampled_from(["list", "array"]))
+def test_read_vector_of_a_dynamic_state_accepts_exactly_six_finite_numbers(values, kind):
+    """The general branch (any size but three): a 6-state of a dynamic model."""
+    given_value = {"list": list, "array": np.array}[kind](values)
+    out = np.full(6, -7.0)
+    ok = len(values) == 6 and all(math.isfinite(v) for v in values)
+    if ok:
+        assert read_vector(given_value, out, "x", "[x, y, psi, u, v, r]") is out
+        np.testing.assert_array_equal(out, values)
+    else:
+        with pytest.raises(ValueError, match=r"^x: expected "):
+            read_vector(given_value, out, "x", "[x, y, psi, u, v, r]")
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.one_of(st.booleans(), st.text(max_size=2), st.complex_numbers()),
                 min_size=1, max_size=3), st.integers(0, 2))
