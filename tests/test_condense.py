@@ -13,7 +13,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rti_mpc._kernels.condense import condense, condensed_gradient
+from rti_mpc._kernels.condense import (
+    condense,
+    condensed_gradient,
+    scale_condensed,
+    scale_measurement,
+)
 
 INF = 1e30
 
@@ -196,3 +201,28 @@ def test_the_gradient_refresh_alone_gives_the_same_linear_term(seed):
                        qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], 10.0,
                        got["e"], got["lam"], got["lin"], got["f0"])
     _close(got["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
+
+
+def test_the_scaled_copies_are_the_qp_in_scaled_variables():
+    """``scale_condensed`` and ``scale_measurement`` against D H D, A D, D f and the bounds / d."""
+    rng = np.random.default_rng(4)
+    n, m = 7, 5
+    d = rng.uniform(0.01, 1e4, n)
+    H, A, f = rng.normal(size=(n, n)), rng.normal(size=(m, n)), rng.normal(size=n)
+    lower, upper = rng.normal(size=n + m) - 2.0, rng.normal(size=n + m) + 2.0
+    lower[[1, n + 2]] = -INF
+    upper[[3, n + 4]] = np.inf  # beyond INF: INF out
+    H_out, A_out = np.full_like(H, np.nan), np.full_like(A, np.nan)
+    scale_condensed(H, A, d, H_out, A_out)
+    D = np.diag(d)
+    np.testing.assert_allclose(H_out, D @ H @ D, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(A_out, A @ D, rtol=1e-15, atol=0)
+    f_out, l_out, u_out = (np.full(k, np.nan) for k in (n, n + m, n + m))
+    scale_measurement(f, lower, upper, d, f_out, l_out, u_out)
+    np.testing.assert_allclose(f_out, d * f, rtol=1e-15, atol=0)
+    scale = np.concatenate([d, np.ones(m)])
+    expected_lower = np.where(lower <= -INF, -INF, lower / scale)
+    expected_upper = np.where(upper >= INF, INF, upper / scale)
+    np.testing.assert_array_equal(l_out, expected_lower)
+    np.testing.assert_array_equal(u_out, expected_upper)
+    assert l_out[1] == l_out[n + 2] == -INF and u_out[3] == u_out[n + 4] == INF

@@ -489,3 +489,36 @@ def expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_ou
     expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_out, slack_out,
                      x_out)
     return True
+
+
+@njit(cache=True)
+def scale_condensed(H, A, d, H_out, A_out):
+    """The condensed QP's matrices in ``v / d``: ``D H D`` into ``H_out``, ``A D`` into ``A_out``.
+
+    ``d`` (n,) holds the variables' scales. One call for what two NumPy products cost
+    twice as much in calls.
+    """
+    n = d.shape[0]
+    for i in range(n):
+        for j in range(n):
+            H_out[i, j] = H[i, j] * (d[i] * d[j])
+    for r in range(A.shape[0]):
+        for j in range(n):
+            A_out[r, j] = A[r, j] * d[j]
+
+
+@njit(cache=True)
+def scale_measurement(f, lower, upper, d, f_out, lower_out, upper_out):
+    """The measurement's terms in ``v / d``: ``f d``, and the simple bounds divided by ``d``.
+
+    ``lower``/``upper`` (n + m,) are the simple bounds on v, then the general rows',
+    which keep their units; bounds beyond INF become INF, as in the sparse form's scaling.
+    """
+    n = d.shape[0]
+    for i in range(n):
+        f_out[i] = f[i] * d[i]
+        lower_out[i] = -INF if lower[i] <= -INF else lower[i] / d[i]
+        upper_out[i] = INF if upper[i] >= INF else upper[i] / d[i]
+    for r in range(n, lower.shape[0]):
+        lower_out[r] = -INF if lower[r] <= -INF else lower[r]
+        upper_out[r] = INF if upper[r] >= INF else upper[r]

@@ -22,9 +22,10 @@ from .._kernels.condense import (
     condensed_gradient,
     condensed_measurement,
     expand_finite,
+    scale_condensed,
+    scale_measurement,
 )
 from .._kernels.geometry import INF
-from .._kernels.sparse import scale_bounds
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
 from .base import SolverStatus
@@ -115,9 +116,6 @@ class DaqpBackend:
         d = np.ones(self.n_var)
         d[: self.n_w] = np.tile(self.qp.input_scales(), self.qp.n_free)
         self._d = d
-        # bounds on v are divided by d; the general rows' (rates, clearance) keep their units
-        self._bound_scale = np.concatenate([d, np.ones(self.A.shape[0])])
-        self._dd = np.outer(d, d)
         self._Hs = np.zeros_like(self.H)
         self._As = np.zeros_like(self.A)
         self._fs = np.zeros_like(self.f)
@@ -162,8 +160,8 @@ class DaqpBackend:
         H, A = self.H, self.A
         if self._unit:
             # D H D and A D: the QP in v / d (A's columns are v's)
-            H = np.multiply(self.H, self._dd, out=self._Hs)
-            A = np.multiply(self.A, self._d, out=self._As)
+            scale_condensed(self.H, self.A, self._d, self._Hs, self._As)
+            H, A = self._Hs, self._As
         if A.shape[0]:
             self._model.update(H=H, A=A)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
@@ -187,9 +185,9 @@ class DaqpBackend:
         f, lower, upper = self.f, self.lower, self.upper0
         if self._unit:
             # the active-set guess above is made in the inputs' own units: the same set
-            f = np.multiply(self.f, self._d, out=self._fs)
-            scale_bounds(self.lower, self.upper0, self._bound_scale, self._ls, self._us)
-            lower, upper = self._ls, self._us
+            scale_measurement(self.f, self.lower, self.upper0, self._d, self._fs, self._ls,
+                              self._us)
+            f, lower, upper = self._fs, self._ls, self._us
         model.update(f=f, bupper=upper, blower=lower, sense=self.sense)
         x, fval, exitflag, info = model.solve()
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
