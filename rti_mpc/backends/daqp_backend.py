@@ -79,8 +79,10 @@ class DaqpBackend:
         self.n_rate_rows = self.n_w if qp.has_rates else 0
         n_general = self.n_rate_rows + N * nh
         self.first_position_row = self.n_var + self.n_rate_rows
-        self._M = np.zeros((N + 1, nx, nx))
-        self._G = np.zeros((N + 1, nx, self.n_w))
+        # the states' sensitivities are read only by soft rows (the re-planner's)
+        stages = N + 1 if nh else 0
+        self._M = np.zeros((stages, nx, nx))
+        self._G = np.zeros((stages, nx, self.n_w))
         self._e = np.zeros((N + 1, nx))
         self._W = np.zeros((2, nx, nx))
         self._Y = np.zeros((2, nx, self.n_w))
