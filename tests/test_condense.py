@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rti_mpc._kernels.condense import (
     condense,
@@ -226,3 +228,24 @@ def test_the_scaled_copies_are_the_qp_in_scaled_variables():
     np.testing.assert_array_equal(l_out, expected_lower)
     np.testing.assert_array_equal(u_out, expected_upper)
     assert l_out[1] == l_out[n + 2] == -INF and u_out[3] == u_out[n + 4] == INF
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 12), st.data())
+def test_any_size_condenses_to_the_states_eliminated_by_hand(N, data):
+    """Sizes the parametrised cases miss: one stage, one input, Nc = N, up to 7 states."""
+    Nc = data.draw(st.integers(1, N), label="Nc")
+    nx = data.draw(st.integers(2, 7), label="nx")  # the rows read positions 0 and 1
+    nu = data.draw(st.integers(1, 4), label="nu")
+    nh = data.draw(st.integers(0, 3), label="nh")
+    explicit = data.draw(st.booleans(), label="explicit slacks") and nh > 0
+    seed = data.draw(st.integers(0, 2**32 - 1), label="seed")
+    qp = _random_qp(np.random.default_rng(seed), N, Nc, nx, nu, nh)
+    slack_quadratic, slack_linear = (0.0, 50.0) if explicit else (1e4, 10.0)
+    got = _condensed(qp, slack_quadratic, slack_linear, explicit)
+    ref = _reference(qp, slack_quadratic, slack_linear, explicit)
+    _close(got["H"], ref["H"])
+    _close(got["F"], ref["F"])
+    _close(got["f0"], ref["f0"])
+    _close(got["A"][Nc * nu:], ref["rows"])
+    _close(got["Bx"], ref["Bx"])
