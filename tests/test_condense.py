@@ -122,13 +122,13 @@ def _reference(qp, slack_quadratic, slack_linear, explicit_slacks):
                 row_lower=np.array(lower))
 
 
-def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks):
+def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks, has_rates=True):
     N, nx, nu = qp["dyn_B"].shape
     Nc = qp["w_lin"].shape[0]
     nh = qp["rhs"].shape[1]
     n_w = Nc * nu
     n_var = n_w + (N * nh if explicit_slacks else 0)
-    n_general = n_w + N * nh
+    n_general = (n_w if has_rates else 0) + N * nh
     out = dict(
         M=np.full((N + 1, nx, nx), np.nan), G=np.full((N + 1, nx, n_w), np.nan),
         e=np.full((N + 1, nx), np.nan), W=np.full((2, nx, nx), np.nan),
@@ -142,7 +142,7 @@ def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks):
     condense(
         qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["dyn_c"], qp["stage_hessian"],
         qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], slack_quadratic,
-        slack_linear, qp["normals"], qp["rhs"], 0, 1, True, qp["rate_step"], qp["u_lower"],
+        slack_linear, qp["normals"], qp["rhs"], 0, 1, has_rates, qp["rate_step"], qp["u_lower"],
         qp["u_upper"], out["M"], out["G"], out["e"], out["W"], out["Y"], out["WB"], out["D"],
         out["lam"], out["lin"], out["H"], out["f0"], out["F"], out["A"], out["lower0"], out["upper0"],
         out["Bx"], True,
@@ -233,19 +233,24 @@ def test_the_scaled_copies_are_the_qp_in_scaled_variables():
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 12), st.data())
 def test_any_size_condenses_to_the_states_eliminated_by_hand(N, data):
-    """Sizes the parametrised cases miss: one stage, one input, Nc = N, up to 7 states."""
+    """Sizes the parametrised cases miss: one stage, one input, Nc = N, up to 7 states, no rate rows."""
     Nc = data.draw(st.integers(1, N), label="Nc")
     nx = data.draw(st.integers(2, 7), label="nx")  # the rows read positions 0 and 1
     nu = data.draw(st.integers(1, 4), label="nu")
     nh = data.draw(st.integers(0, 3), label="nh")
     explicit = data.draw(st.booleans(), label="explicit slacks") and nh > 0
+    has_rates = data.draw(st.booleans(), label="rate rows")
     seed = data.draw(st.integers(0, 2**32 - 1), label="seed")
     qp = _random_qp(np.random.default_rng(seed), N, Nc, nx, nu, nh)
     slack_quadratic, slack_linear = (0.0, 50.0) if explicit else (1e4, 10.0)
-    got = _condensed(qp, slack_quadratic, slack_linear, explicit)
+    got = _condensed(qp, slack_quadratic, slack_linear, explicit, has_rates)
     ref = _reference(qp, slack_quadratic, slack_linear, explicit)
     _close(got["H"], ref["H"])
     _close(got["F"], ref["F"])
     _close(got["f0"], ref["f0"])
-    _close(got["A"][Nc * nu:], ref["rows"])
+    n_rate = Nc * nu if has_rates else 0  # the soft rows follow the rate rows, if any
+    n_var = got["H"].shape[0]
+    assert got["A"].shape[0] == n_rate + N * nh
+    _close(got["A"][n_rate:], ref["rows"])
+    _close(got["lower0"][n_var + n_rate:], ref["row_lower"])
     _close(got["Bx"], ref["Bx"])
