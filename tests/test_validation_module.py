@@ -165,33 +165,24 @@ def test_model_reexports_the_readers():
 FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
+@pytest.mark.parametrize("size, name, what", [
+    (3, "nu", "[u, v, r]"),               # the unrolled branch
+    (6, "x", "[x, y, psi, u, v, r]"),     # the general one: a dynamic model's state
+])
 @settings(max_examples=200, deadline=None)
-@given(st.lists(FLOATS, min_size=0, max_size=5), st.sampled_from(["list", "tuple", "array"]))
-def test_read_vector_accepts_exactly_three_finite_numbers(values, kind):
+@given(data=st.data())
+def test_read_vector_accepts_exactly_its_size_of_finite_numbers(size, name, what, data):
+    values = data.draw(st.lists(FLOATS, min_size=0, max_size=size + 2), label="values")
+    kind = data.draw(st.sampled_from(["list", "tuple", "array"]), label="kind")
     given_value = {"list": list, "tuple": tuple, "array": np.array}[kind](values)
-    out = np.full(3, -7.0)
-    ok = len(values) == 3 and bool(np.all(np.isfinite(np.asarray(values, dtype=float))))
+    out = np.full(size, -7.0)
+    ok = len(values) == size and all(math.isfinite(v) for v in values)
     if ok:
-        assert read_vector(given_value, out, "nu", "[u, v, r]") is out
+        assert read_vector(given_value, out, name, what) is out
         np.testing.assert_array_equal(out, values)
     else:
-        with pytest.raises(ValueError, match=r"^nu: expected "):
-            read_vector(given_value, out, "nu", "[u, v, r]")
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.lists(FLOATS, min_size=5, max_size=7), st.sampled_from(["list", "array"]))
-def test_read_vector_of_a_dynamic_state_accepts_exactly_six_finite_numbers(values, kind):
-    """The general branch (any size but three): a 6-state of a dynamic model."""
-    given_value = {"list": list, "array": np.array}[kind](values)
-    out = np.full(6, -7.0)
-    ok = len(values) == 6 and all(math.isfinite(v) for v in values)
-    if ok:
-        assert read_vector(given_value, out, "x", "[x, y, psi, u, v, r]") is out
-        np.testing.assert_array_equal(out, values)
-    else:
-        with pytest.raises(ValueError, match=r"^x: expected "):
-            read_vector(given_value, out, "x", "[x, y, psi, u, v, r]")
+        with pytest.raises(ValueError, match=rf"^{name}: expected "):
+            read_vector(given_value, out, name, what)
 
 
 @settings(max_examples=100, deadline=None)
