@@ -229,6 +229,8 @@ class RtiCore:
         """d, shape (nx,) [state units per sample]: added to every predicted state update
         when the core was built with ``disturbance``; read at each linearisation (write it
         before :meth:`prepare`)."""
+        # what the model's own rollouts add to f(x, u): d where the QP predicts with it
+        self._model_offset = self.disturbance if self._disturbed else np.zeros(model.nx)
         self.info = StepInfo()
         self._nominal()
         self.backend = make_backend(qp, solver)
@@ -572,9 +574,8 @@ class RtiCore:
         """Whether the solution's positions stray from the model beyond ``linearisation_tolerance``."""
         qp = self.qp
         px, py = qp.position_indices
-        # the QP predicts with f(x, u) + d where a disturbance is estimated (zero otherwise)
-        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py, self.disturbance,
-                                   self._x_next)
+        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py,
+                                   self._model_offset, self._x_next)
         return defect > self._defect_limit
 
     def _take(self, last: bool, extra: int) -> tuple[bool, bool]:
@@ -653,10 +654,7 @@ class RtiCore:
                 "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=3,
             )
         K.clip_inputs(qp.w, qp.u_lower, qp.u_upper, qp.u_prev, qp.rate_step)
-        if self._disturbed:
-            K.disturbed_rollout(self._dynamics, qp.x0, qp.w, self.dt, self.disturbance, qp.x)
-        else:
-            K.rollout(self._dynamics, qp.x0, qp.w, self.dt, qp.x)
+        K.rollout(self._dynamics, qp.x0, qp.w, self.dt, self._model_offset, qp.x)
         info.objective = math.nan
         if info.consecutive_failures % self.solver_settings.max_consecutive_failures == 0:
             self._cold = True

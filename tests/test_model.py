@@ -155,7 +155,7 @@ def test_rollout_kernel_matches_model(seed, N, Nc):
     for k in range(N):
         expected[k + 1] = model.euler_step(expected[k], w[min(k, Nc - 1)], h)
     out = np.full((N + 1, 3), np.nan)
-    K.rollout(KINEMATIC.kernel_functions[0], x0, np.ascontiguousarray(w), h, out)
+    K.rollout(KINEMATIC.kernel_functions[0], x0, np.ascontiguousarray(w), h, np.zeros(3), out)
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-12)
 
 

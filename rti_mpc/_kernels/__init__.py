@@ -14,7 +14,6 @@ from .dynamics import (
     add_disturbance,
     all_finite,
     clip_inputs,
-    disturbed_rollout,
     estimate_disturbance,
     linear_rollout,
     linearise_dynamics,
@@ -50,7 +49,7 @@ from .sparse import fill_sparse
 __all__ = [
     "INF", "accept_solution", "adapt_damping", "add_disturbance", "all_finite",
     "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
-    "disturbed_rollout", "encounter_sides", "estimate_disturbance",
+    "encounter_sides", "estimate_disturbance",
     "expand_condensed", "fill_sparse", "gauss_newton_value",
     "guess_active_set", "linear_rollout", "position_defect",
     "linearise_dynamics", "min_active_clearance", "nearest_on_segment", "obstacle_clearances",

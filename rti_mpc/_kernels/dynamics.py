@@ -70,14 +70,20 @@ def shift_and_linearise(dynamics, jacobians, z, x_view, w_view, slack_offset, n_
 
 
 @njit(cache=True)
-def rollout(dynamics, x0, w, h, out):
-    """States from ``x0`` under the held inputs ``w`` (Nc, nu), into ``out`` (N+1, nx)."""
+def rollout(dynamics, x0, w, h, d, out):
+    """States from ``x0`` under the held inputs ``w`` (Nc, nu), into ``out`` (N+1, nx).
+
+    Each step is ``f(x, u) + d``, ``d`` (nx,) a constant disturbance (zeros for the
+    model alone: adding 0.0 leaves every number as it is).
+    """
     f = dynamics[0]
     n_stages = out.shape[0] - 1
     last = w.shape[0] - 1
     out[0, :] = x0
     for k in range(n_stages):
         f(out[k], w[min(k, last)], h, out[k + 1])
+        for i in range(out.shape[1]):
+            out[k + 1, i] += d[i]
 
 
 @njit(cache=True)
@@ -157,7 +163,8 @@ def all_finite(values):
 # --------------------------------------------------------------------- an additive disturbance
 # The prediction model x_{k+1} = f(x_k, u_k) + d with a constant d (nx,) estimated by a layer
 # from its one-step prediction errors (offset-free tracking); these run only where d is on,
-# so a layer without it computes exactly what it did before.
+# so a layer without it computes exactly what it did before (rollout and position_defect
+# take d as an argument: zeros there).
 
 
 @njit(cache=True)
@@ -193,18 +200,6 @@ def add_disturbance(d, c, x, x_saved, shifted):
         for i in range(x.shape[1]):
             x[last, i] += d[i]
             x_saved[last, i] += d[i]
-
-
-@njit(cache=True)
-def disturbed_rollout(dynamics, x0, w, h, d, out):
-    """:func:`rollout` of the disturbed model ``f(x, u) + d``, into ``out`` (N+1, nx)."""
-    f = dynamics[0]
-    last = w.shape[0] - 1
-    out[0, :] = x0
-    for k in range(out.shape[0] - 1):
-        f(out[k], w[min(k, last)], h, out[k + 1])
-        for i in range(out.shape[1]):
-            out[k + 1, i] += d[i]
 
 
 @njit(cache=True)
