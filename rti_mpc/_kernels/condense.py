@@ -15,6 +15,7 @@ from numba import njit
 
 from .dynamics import linear_rollout
 from .geometry import INF
+from .sparse import scale_bounds, scale_gradient
 
 
 @njit(cache=True, inline="always")
@@ -508,17 +509,12 @@ def scale_condensed(H, A, d, H_out, A_out):
 
 
 @njit(cache=True)
-def scale_measurement(f, lower, upper, d, f_out, lower_out, upper_out):
-    """The measurement's terms in ``v / d``: ``f d``, and the simple bounds divided by ``d``.
+def scale_measurement(f, lower, upper, d, e, f_out, lower_out, upper_out):
+    """The measurement's terms in ``v / d``: ``f d``, and the bounds divided by ``e``.
 
-    ``lower``/``upper`` (n + m,) are the simple bounds on v, then the general rows',
-    which keep their units; bounds beyond INF become INF, as in the sparse form's scaling.
+    ``lower``/``upper`` (n + m,) are the simple bounds on v, then the general rows';
+    ``e`` is ``d`` then ones (the rows keep their units). The sparse form's kernels,
+    in one call.
     """
-    n = d.shape[0]
-    for i in range(n):
-        f_out[i] = f[i] * d[i]
-        lower_out[i] = -INF if lower[i] <= -INF else lower[i] / d[i]
-        upper_out[i] = INF if upper[i] >= INF else upper[i] / d[i]
-    for r in range(n, lower.shape[0]):
-        lower_out[r] = -INF if lower[r] <= -INF else lower[r]
-        upper_out[r] = INF if upper[r] >= INF else upper[r]
+    scale_gradient(f, d, f_out)
+    scale_bounds(lower, upper, e, lower_out, upper_out)

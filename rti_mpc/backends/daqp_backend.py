@@ -118,6 +118,8 @@ class DaqpBackend:
         d = np.ones(self.n_var)
         d[: self.n_w] = np.tile(self.qp.input_scales(), self.qp.n_free)
         self._d = d
+        # bounds on v are divided by d; the general rows' (rates, clearance) keep their units
+        self._bound_scale = np.concatenate([d, np.ones(self.A.shape[0])])
         self._Hs = np.zeros_like(self.H)
         self._As = np.zeros_like(self.A)
         self._fs = np.zeros_like(self.f)
@@ -187,8 +189,8 @@ class DaqpBackend:
         f, lower, upper = self.f, self.lower, self.upper0
         if self._unit:
             # the active-set guess above is made in the inputs' own units: the same set
-            scale_measurement(self.f, self.lower, self.upper0, self._d, self._fs, self._ls,
-                              self._us)
+            scale_measurement(self.f, self.lower, self.upper0, self._d, self._bound_scale,
+                              self._fs, self._ls, self._us)
             f, lower, upper = self._fs, self._ls, self._us
         model.update(f=f, bupper=upper, blower=lower, sense=self.sense)
         x, fval, exitflag, info = model.solve()
