@@ -33,12 +33,12 @@ DYNAMIC = ("otter-circle", "remus100-polyline", "supply-circle")
 CURRENT = (0.2, 0.0)  # [m/s] along +x: a head current on parts of every run
 
 # measured RMS [m] of the dynamic MPC at CURRENT -> the bound the test holds it to
-RMS_BOUND = {"otter-circle": 0.30,        # measured 0.190
+RMS_BOUND = {"otter-circle": 0.30,        # measured 0.167 (re-planner at 0.3 s, 3 s ahead)
              "remus100-polyline": 0.80,   # measured 0.584 (re-planner at 0.3 s, 9 s ahead)
-             "supply-circle": 1.20}       # measured 0.840 (DAQP with unit_scaling)
+             "supply-circle": 1.20}       # measured 0.857 (re-planner at 3 s; DAQP, unit_scaling)
 # the goal: the polyline's last waypoint passed within this [m] (an AUV without astern
 # thrust cannot hold station: it passes its goal, measured 0.08 m), a circle's end of the
-# reference within this at the last sample (measured 0.09 and 0.07 m)
+# reference within this at the last sample (measured 0.10 and 0.08 m)
 GOAL_BOUND = {"otter-circle": 0.5, "remus100-polyline": 0.5, "supply-circle": 0.5}
 
 _RUNS: dict = {}
@@ -88,11 +88,13 @@ def test_dynamic_mpc_beats_the_kinematic_mpc_through_a_velocity_loop(name):
     """Issue 11's closing note: avoid every collision the baseline makes, half its RMS or better.
 
     Measured at a 0.2 m/s current along +x (dynamic MPC vs baseline, RMS [m], collisions,
-    min clearance [m]): otter-circle 0.190 vs 7.73 (the baseline stalls in front of the
-    obstacle), 0 vs 0, 0.08 vs 0.29; remus100-polyline 0.584 vs 1.46, 0 vs 0, 0.79 vs
-    0.58 (both with the file's re-planner at 0.3 s; at 0.1 s and 40 stages the baseline
-    collided, 1.67 m, clearance -0.13 m); supply-circle 0.840 vs 2.48, 0 vs 0, 1.06 vs 1.77
-    (1.10 m with the tracker's DAQP in newtons: ``unit_scaling`` in the file).
+    min clearance [m]), each with its file's re-planner (every third sample):
+    otter-circle 0.167 vs 1.17, 0 vs 1, 0.19 vs -0.31 (re-planning every sample the
+    baseline stalled in front of the obstacle instead, 7.73 m, the MPC 0.190 m);
+    remus100-polyline 0.584 vs 1.46, 0 vs 0, 0.79 vs 0.58 (at 0.1 s and 40 stages the
+    baseline collided, 1.67 m, clearance -0.13 m); supply-circle 0.857 vs 2.14, 0 vs 0,
+    1.17 vs 0.75 (re-planning every second, a 30-stage tracker: 0.840 vs 2.48; 1.10 m with
+    the tracker's DAQP in newtons: ``unit_scaling`` in the file).
     """
     mpc, baseline = _run(name, "mpc"), _run(name, "baseline")
     assert mpc["collisions"] == 0
@@ -112,8 +114,10 @@ def test_other_current_directions_stay_clear_and_inside_the_bounds(name, current
 
     The halving is claimed at CURRENT only. Measured (dynamic MPC vs baseline RMS [m],
     north / west / south): remus100-polyline 0.88 / 0.56 / 0.60 vs 1.00 / 0.97 / 1.14
-    (better, not half); otter-circle 0.18 / 0.18 / 0.17 vs 0.91 / 0.47 / 1.03;
-    supply-circle 0.90 / 0.93 / 0.85 vs 1.84 / 1.57 / 2.02. The supply vessel's north run
+    (better, not half); otter-circle 0.17 / 0.19 / 0.17 vs 0.55 / 0.33 / 0.67;
+    supply-circle 0.93 / 1.00 / 0.92 vs 1.47 / 1.18 / 1.87 (re-planning every sample:
+    otter-circle 0.18 / 0.18 / 0.17 vs 0.91 / 0.47 / 1.03, supply-circle 0.90 / 0.93 /
+    0.85 vs 1.84 / 1.57 / 2.02). The supply vessel's north run
     was 5.35 m with the tracker's DAQP in newtons: capped QPs (fallbacks) past the
     obstacle left its heading 0.6 rad behind and the hull 10 m outside the circle for a
     minute (the file's ``unit_scaling`` since; a tracker predicting with the true current
@@ -147,9 +151,10 @@ def test_a_given_model_gets_no_damping_by_default():
 def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
-    The whole run at the current towards +y, the tracker's QPs (measured: scaled, none
-    capped and a median of 1 iteration; in SI units 92 capped at 1000 iterations, each a
-    fallback to the previous solution, and a median of 273).
+    The whole run at the current towards +y, the tracker's QPs (measured with the file's
+    20-stage tracker: scaled, none capped and a median of 1 iteration; in SI units 5 capped
+    at 1000 iterations, each a fallback to the previous solution, and a median of 15; with
+    30 stages 135 capped and a median of 479, scaled again none and 1).
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
@@ -168,7 +173,7 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     if unit_scaling:
         assert capped == 0 and np.median(iterations) <= 3
     else:
-        assert capped >= 20
+        assert capped >= 1 and np.median(iterations) >= 10
 
 
 def test_simulate_drives_the_dynamic_plant_as_an_independent_loop_does():

@@ -60,6 +60,10 @@ def interpolate_plan(plan: np.ndarray, every: int, phase: int, rows: int, headin
 # --------------------------------------------------------------------------- k = 1
 
 
+# otter-circle's re-planner when it was recorded (its file re-plans every third sample now)
+RECORDED_REPLANNER = {"otter-circle": dict(dt=0.1, horizon=30, control_horizon=10)}
+
+
 @pytest.mark.parametrize("name", ["circle", "otter-circle"])
 def test_every_sample_is_the_controller_before_this_feature(name):
     """k = 1 (the re-planner's dt is the sample time): the recorded whole run.
@@ -71,6 +75,9 @@ def test_every_sample_is_the_controller_before_this_feature(name):
     for the Hessian: 2e-13 m and 5e-11 N apart over the whole run when it came in).
     """
     scenario = load_scenario(name).with_solver(unit_scaling=False, bound_tolerance=math.inf)
+    if name in RECORDED_REPLANNER:  # the file has re-planned more slowly since
+        scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(
+            scenario.replanner, **RECORDED_REPLANNER[name]))
     assert rti_mpc.Controller.from_scenario(scenario).replan_every == 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", rti_mpc.RtiMpcWarning)

@@ -50,7 +50,10 @@ def test_a_constant_current_leaves_no_steady_offset_with_the_estimate():
 
 
 def _supply_settings(tau):
-    """The supply-circle file's tracker, asked to hold a pose."""
+    """The supply-circle file's tracker weights, asked to hold a pose.
+
+    With the 30 stages the file's tracker had when this was measured (it has 20 since).
+    """
     return rti_mpc.TrackerSettings(
         model=preset("supply"), dt=1.0, horizon=30, control_horizon=10, Q=(10.0, 10.0, 1000.0),
         Q_terminal=(10.0, 10.0, 1000.0), R=(1e-11, 1e-11, 1e-15), R_delta=(1e-11, 1e-11, 1e-15),
