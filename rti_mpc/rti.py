@@ -197,7 +197,7 @@ class RtiCore:
         self.input_upper = qp.u_upper
         self.rate_step = rates * self.dt
         self._heading = qp.heading_index
-        self._dynamics, self._jacobians = model.kernel_functions
+        self._functions = model.kernel_functions
         self._x_next = np.zeros(model.nx)
         self._x_view = qp.x.view()
         self._x_view.flags.writeable = False
@@ -385,7 +385,7 @@ class RtiCore:
             # tolerances are absolute, so the numbers must not grow with every turn) and
             # linearise the model, in one kernel call
             turns = K.shift_and_linearise(
-                self._dynamics, self._jacobians, qp.z, qp.x, qp.w, qp.slack_offset,
+                self._functions, qp.z, qp.x, qp.w, qp.slack_offset,
                 qp.n_stages, qp.n_rows, self.dt, self._heading, qp.dyn_A, qp.dyn_B, qp.dyn_c,
                 self._x_next, self._z_lin,
             )
@@ -574,7 +574,7 @@ class RtiCore:
         """Whether the solution's positions stray from the model beyond ``linearisation_tolerance``."""
         qp = self.qp
         px, py = qp.position_indices
-        defect = K.position_defect(self._dynamics, qp.x, qp.w, self.dt, px, py,
+        defect = K.position_defect(self._functions, qp.x, qp.w, self.dt, px, py,
                                    self._model_offset, self._x_next)
         return defect > self._defect_limit
 
@@ -654,7 +654,7 @@ class RtiCore:
                 "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=3,
             )
         K.clip_inputs(qp.w, qp.u_lower, qp.u_upper, qp.u_prev, qp.rate_step)
-        K.rollout(self._dynamics, qp.x0, qp.w, self.dt, self._model_offset, qp.x)
+        K.rollout(self._functions, qp.x0, qp.w, self.dt, self._model_offset, qp.x)
         info.objective = math.nan
         if info.consecutive_failures % self.solver_settings.max_consecutive_failures == 0:
             self._cold = True

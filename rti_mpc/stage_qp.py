@@ -145,6 +145,5 @@ class StageQp:
 
     def linearise_dynamics(self) -> None:
         """Write ``dyn_A``, ``dyn_B``, ``dyn_c`` around the current iterate ``z``."""
-        dynamics, jacobians = self.model.kernel_functions
-        linearise_dynamics(dynamics, jacobians, self.x, self.w, self.dt, self.dyn_A,
+        linearise_dynamics(self.model.kernel_functions, self.x, self.w, self.dt, self.dyn_A,
                            self.dyn_B, self.dyn_c, self._x_next)

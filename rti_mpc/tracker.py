@@ -287,7 +287,7 @@ class Tracker:
         if self._gain > 0.0:
             # the input prepared with is the one applied since the last measurement
             if self._has_last:
-                K.estimate_disturbance(self.model.kernel_functions[0], self._x_last,
+                K.estimate_disturbance(self.model.kernel_functions, self._x_last,
                                        self._u_prev, core.dt, x, self._heading, self._gain,
                                        self._estimate, self._predicted)
             self._x_last[:] = x

@@ -225,8 +225,8 @@ def test_circle_is_the_first_release_closed_loop_up_to_the_affine_term_rounding(
         original(self)
         closed_form(self.x, self.w, self.dt, self.dyn_c)
 
-    def fused_with_closed_form(dynamics, jacobians, z, x, w, *rest):
-        turns = fused(dynamics, jacobians, z, x, w, *rest)
+    def fused_with_closed_form(functions, z, x, w, *rest):
+        turns = fused(functions, z, x, w, *rest)
         h, c = rest[3], rest[7]
         closed_form(x, w, h, c)
         return turns

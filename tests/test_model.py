@@ -155,7 +155,7 @@ def test_rollout_kernel_matches_model(seed, N, Nc):
     for k in range(N):
         expected[k + 1] = model.euler_step(expected[k], w[min(k, Nc - 1)], h)
     out = np.full((N + 1, 3), np.nan)
-    K.rollout(KINEMATIC.kernel_functions[0], x0, np.ascontiguousarray(w), h, np.zeros(3), out)
+    K.rollout(KINEMATIC.kernel_functions, x0, np.ascontiguousarray(w), h, np.zeros(3), out)
     np.testing.assert_allclose(out, expected, rtol=1e-13, atol=1e-12)
 
 
@@ -171,8 +171,7 @@ def test_linearise_dynamics_kernel_matches_model(seed, N, Nc):
     A = np.full((N, 3, 3), np.nan)
     B = np.full((N, 3, 3), np.nan)
     c = np.full((N, 3), np.nan)
-    dyn, jac = KINEMATIC.kernel_functions
-    K.linearise_dynamics(dyn, jac, x_lin, w_lin, h, A, B, c, np.zeros(3))
+    K.linearise_dynamics(KINEMATIC.kernel_functions, x_lin, w_lin, h, A, B, c, np.zeros(3))
     for k in range(N):
         u = w_lin[min(k, Nc - 1)]
         A_m, B_m = model.euler_jacobians(x_lin[k], u, h)
@@ -239,3 +238,54 @@ def test_model_wrap_angle_vectorised():
     want = np.array([direct_wrap(a) for a in angles])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     np.testing.assert_allclose(got, [K.wrap_angle(a) for a in angles], rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def _models_for_entry_points():
+    from rti_mpc.models import preset
+
+    return [KINEMATIC, preset("otter"), preset("supply")]
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_kernel_functions_call_the_models_own_functions(index):
+    """A kernel given a model's entry points computes that model: its njit functions called directly.
+
+    The Otter (two thrust inputs) and the supply vessel (three forces) beside the
+    kinematic model, so entry points that pointed at another model's code, or at the
+    Jacobians instead of the dynamics, would give other numbers.
+    """
+    m = _models_for_entry_points()[index]
+    rng = np.random.default_rng(index)
+    N, Nc, h = 7, 3, 0.1
+    x0 = rng.normal(size=m.nx) * 0.5
+    w = np.clip(rng.normal(size=(Nc, m.nu)) * 0.5 * m.upper, m.lower, m.upper)
+    expected = np.zeros((N + 1, m.nx))
+    expected[0] = x0
+    for k in range(N):
+        m.dynamics(expected[k], np.ascontiguousarray(w[min(k, Nc - 1)]), h, expected[k + 1])
+    out = np.full((N + 1, m.nx), np.nan)
+    K.rollout(m.kernel_functions, x0, np.ascontiguousarray(w), h, np.zeros(m.nx), out)
+    np.testing.assert_array_equal(out, expected)
+    A = np.full((N, m.nx, m.nx), np.nan)
+    B = np.full((N, m.nx, m.nu), np.nan)
+    c = np.full((N, m.nx), np.nan)
+    K.linearise_dynamics(m.kernel_functions, expected, np.ascontiguousarray(w), h, A, B, c,
+                         np.zeros(m.nx))
+    for k in range(N):
+        A_k, B_k = np.zeros((m.nx, m.nx)), np.zeros((m.nx, m.nu))
+        m.jacobians(expected[k], np.ascontiguousarray(w[min(k, Nc - 1)]), h, A_k, B_k)
+        np.testing.assert_array_equal(A[k], A_k)
+        np.testing.assert_array_equal(B[k], B_k)
+
+
+def test_kernel_functions_are_read_only_entry_points_per_model():
+    models = _models_for_entry_points()
+    for m in models:
+        points = m.kernel_functions
+        assert points.dtype == np.int64 and points.shape == (4,)
+        assert not points.flags.writeable
+        assert np.all(points != 0) and len(set(points.tolist())) == 4
+    assert len({tuple(m.kernel_functions.tolist()) for m in models}) == len(models)

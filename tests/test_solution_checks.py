@@ -155,26 +155,26 @@ def test_the_bound_tolerance_is_a_share_of_the_bound(share, tolerance, accepted)
 def test_position_defect_against_the_model_step():
     rng = np.random.default_rng(4)
     model = TrackerSettings().prediction_model
-    dynamics, _ = model.kernel_functions
+    functions = model.kernel_functions
     for _ in range(20):
         x = rng.normal(size=(10, 3)) * [3.0, 3.0, 2.0]
         w = rng.normal(size=(4, 3))
         expected = max(
             float(np.hypot(*(euler_step(x[k], w[min(k, 3)], 0.1)[:2] - x[k + 1, :2])))
             for k in range(9))
-        assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
+        assert position_defect(functions, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
             expected, rel=1e-12)
     # states that follow the model have no defect
     x[0] = [1.0, -2.0, 0.3]
     for k in range(9):
         x[k + 1] = euler_step(x[k], w[min(k, 3)], 0.1)
-    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) <= 1e-12
+    assert position_defect(functions, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) <= 1e-12
     # ... and states that follow the model plus a constant offset have none against it
     offset = np.array([0.02, -0.01, 0.0])
     for k in range(9):
         x[k + 1] = euler_step(x[k], w[min(k, 3)], 0.1) + offset
-    assert position_defect(dynamics, x, w, 0.1, 0, 1, offset, np.zeros(3)) <= 1e-12
-    assert position_defect(dynamics, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
+    assert position_defect(functions, x, w, 0.1, 0, 1, offset, np.zeros(3)) <= 1e-12
+    assert position_defect(functions, x, w, 0.1, 0, 1, np.zeros(3), np.zeros(3)) == pytest.approx(
         np.hypot(0.02, 0.01), rel=1e-9)
 
 

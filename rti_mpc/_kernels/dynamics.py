@@ -1,8 +1,8 @@
 """Kernels that evaluate a model over the horizon, and the iterate's shift and clip.
 
-The model's two functions arrive as one-element typed lists of first-class
-functions (see :mod:`rti_mpc.models.base`), which keeps these kernels cached and
-cheap to call for any model. The input applied at stage ``k`` is
+The model's two functions arrive as their entry points, ``functions`` (int64 (4,),
+``Model.kernel_functions``; see :mod:`rti_mpc.models.functions`), which keeps these
+kernels cached and cheap to call for any model. The input applied at stage ``k`` is
 ``w[min(k, Nc-1)]``.
 """
 
@@ -12,18 +12,20 @@ import math
 
 from numba import njit
 
+from ..models.functions import dynamics_of, jacobians_of
 from .geometry import wrap_angle
 
 _TWO_PI = 2.0 * math.pi
 
 
 @njit(cache=True)
-def linearise_dynamics(dynamics, jacobians, x_lin, w_lin, h, A, B, c, x_next):
+def linearise_dynamics(functions, x_lin, w_lin, h, A, B, c, x_next):
     """``x_{k+1} ~ A[k] x_k + B[k] u_k + c[k]`` around (x_lin[k], u_k), k = 0..N-1.
 
     Writes A (N, nx, nx), B (N, nx, nu) and c (N, nx); ``x_next`` (nx,) is scratch.
     """
-    _linearise(dynamics[0], jacobians[0], x_lin, w_lin, h, A, B, c, x_next)
+    _linearise(dynamics_of(functions), jacobians_of(functions), x_lin, w_lin, h, A, B, c,
+               x_next)
 
 
 @njit(cache=True)
@@ -47,36 +49,36 @@ def _linearise(f, jac, x_lin, w_lin, h, A, B, c, x_next):
 
 
 @njit(cache=True)
-def shift_and_linearise(dynamics, jacobians, z, x_view, w_view, slack_offset, n_slack_stages,
+def shift_and_linearise(functions, z, x_view, w_view, slack_offset, n_slack_stages,
                         slack_per_stage, h, heading, A, B, c, x_next, z_lin):
     """The preparation phase's model work in one call: shift, heading branch, linearise.
 
     Shifts the primal iterate (:func:`_shift`), moves the predicted headings
     (state ``heading``, -1 for none) to the branch nearest zero, linearises the model
     there (:func:`linearise_dynamics`) and copies the iterate into ``z_lin``. Returns
-    the whole turns subtracted from the headings (the model's functions cross the
-    Python boundary once, which costs about a microsecond each time).
+    the whole turns subtracted from the headings.
     """
-    _shift(dynamics[0], z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
+    f = dynamics_of(functions)
+    _shift(f, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
     turns = 0.0
     if heading >= 0:
         turns = float(round(x_view[0, heading] / _TWO_PI))
         if turns != 0.0:
             for k in range(x_view.shape[0]):
                 x_view[k, heading] -= turns * _TWO_PI
-    _linearise(dynamics[0], jacobians[0], x_view, w_view, h, A, B, c, x_next)
+    _linearise(f, jacobians_of(functions), x_view, w_view, h, A, B, c, x_next)
     z_lin[:] = z
     return turns
 
 
 @njit(cache=True)
-def rollout(dynamics, x0, w, h, d, out):
+def rollout(functions, x0, w, h, d, out):
     """States from ``x0`` under the held inputs ``w`` (Nc, nu), into ``out`` (N+1, nx).
 
     Each step is ``f(x, u) + d``, ``d`` (nx,) a constant disturbance (zeros for the
     model alone: adding 0.0 leaves every number as it is).
     """
-    f = dynamics[0]
+    f = dynamics_of(functions)
     n_stages = out.shape[0] - 1
     last = w.shape[0] - 1
     out[0, :] = x0
@@ -168,7 +170,7 @@ def all_finite(values):
 
 
 @njit(cache=True)
-def estimate_disturbance(dynamics, x_last, u, h, x, heading, gain, d, predicted):
+def estimate_disturbance(functions, x_last, u, h, x, heading, gain, d, predicted):
     """First-order filter of the one-step prediction error into ``d`` (nx,), in place.
 
     The error is ``x - f(x_last, u)`` (the heading's wrapped into (-pi, pi], ``heading``
@@ -176,7 +178,7 @@ def estimate_disturbance(dynamics, x_last, u, h, x, heading, gain, d, predicted)
     measurement under the input applied since. ``d += gain (error - d)``; ``predicted``
     (nx,) receives ``f(x_last, u)``.
     """
-    dynamics[0](x_last, u, h, predicted)
+    dynamics_of(functions)(x_last, u, h, predicted)
     for i in range(x.shape[0]):
         error = x[i] - predicted[i]
         if i == heading:
@@ -203,7 +205,7 @@ def add_disturbance(d, c, x, x_saved, shifted):
 
 
 @njit(cache=True)
-def position_defect(dynamics, x, w, h, position_x, position_y, offset, x_next):
+def position_defect(functions, x, w, h, position_x, position_y, offset, x_next):
     """Largest one-step defect [m] of the positions in ``x`` (N+1, nx) under ``w`` (Nc, nu).
 
     ``max_k |p(f(x_k, u_k) + offset) - p(x_{k+1})|``: zero where the states follow the
@@ -211,7 +213,7 @@ def position_defect(dynamics, x, w, h, position_x, position_y, offset, x_next):
     linearisation's error where they follow its linearisation (a QP's solution).
     ``x_next`` (nx,) is scratch.
     """
-    f = dynamics[0]
+    f = dynamics_of(functions)
     last = w.shape[0] - 1
     worst = 0.0
     for k in range(x.shape[0] - 1):

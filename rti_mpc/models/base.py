@@ -11,32 +11,29 @@ from numba import njit, types
 from numba.core.registry import CPUDispatcher
 from numba.typed import List
 
+from .functions import (
+    DYNAMICS_SIGNATURE,
+    DYNAMICS_TYPE,
+    JACOBIANS_SIGNATURE,
+    JACOBIANS_TYPE,
+    entry_points,
+)
+
 __all__ = ["Model", "check_jacobians", "DYNAMICS_SIGNATURE", "JACOBIANS_SIGNATURE"]
-
-_VECTOR = types.float64[::1]
-_MATRIX = types.float64[:, ::1]
-DYNAMICS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _VECTOR)
-"""``dynamics(x, u, dt, x_next)``: writes the state after one sample into ``x_next``."""
-JACOBIANS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _MATRIX, _MATRIX)
-"""``jacobians(x, u, dt, A, B)``: writes d x_next / d x into ``A`` and d x_next / d u into ``B``."""
-
-
-_DYNAMICS_TYPE = types.FunctionType(DYNAMICS_SIGNATURE)
-_JACOBIANS_TYPE = types.FunctionType(JACOBIANS_SIGNATURE)
 
 
 # Built in cached njit functions: a typed list filled from Python compiles its append in
 # every process (0.2-1.7 s a model); these load from numba's cache in a millisecond.
-@njit(types.ListType(_DYNAMICS_TYPE)(_DYNAMICS_TYPE), cache=True)
+@njit(types.ListType(DYNAMICS_TYPE)(DYNAMICS_TYPE), cache=True)
 def _dynamics_list(function):  # pragma: no cover - compiled
-    holder = List.empty_list(_DYNAMICS_TYPE)
+    holder = List.empty_list(DYNAMICS_TYPE)
     holder.append(function)
     return holder
 
 
-@njit(types.ListType(_JACOBIANS_TYPE)(_JACOBIANS_TYPE), cache=True)
+@njit(types.ListType(JACOBIANS_TYPE)(JACOBIANS_TYPE), cache=True)
 def _jacobians_list(function):  # pragma: no cover - compiled
-    holder = List.empty_list(_JACOBIANS_TYPE)
+    holder = List.empty_list(JACOBIANS_TYPE)
     holder.append(function)
     return holder
 
@@ -44,10 +41,10 @@ def _jacobians_list(function):  # pragma: no cover - compiled
 def _function_list(function: Any, signature: Any, name: str) -> List:
     """A one-element typed list holding ``function`` as a first-class function.
 
-    The kernels take the model's functions through such a list: a list of a
-    function *type* keeps them cacheable (a dispatcher argument would be typed by
-    its identity and recompiled in every process) and costs about a microsecond to
-    pass, where a bare function object costs tens.
+    The list makes numba compile the function for its signature and cast it to a
+    function *type* (a dispatcher argument would be typed by its identity, and each
+    kernel recompiled for every model in every process); the kernels take the
+    entry points read from it (:mod:`rti_mpc.models.functions`).
     """
     if not isinstance(function, CPUDispatcher):
         raise ValueError(f"Model.{name}: expected a numba.njit function, got {type(function).__name__}")
@@ -145,7 +142,7 @@ class Model:
     speed_indices: tuple[int | None, int | None] = (3, 4)
     a_pattern: Any = None
     b_pattern: Any = None
-    _kernel_functions: tuple[List, List] = field(init=False, repr=False)
+    _kernel_functions: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -181,10 +178,13 @@ class Model:
         set_(self, "speed_indices", tuple(-1 if v is None else int(v) for v in speeds))
         set_(self, "a_pattern", _pattern("a_pattern", self.a_pattern, (nx, nx)))
         set_(self, "b_pattern", _pattern("b_pattern", self.b_pattern, (nx, nu)))
-        set_(self, "_kernel_functions", (
-            _function_list(self.dynamics, DYNAMICS_SIGNATURE, "dynamics"),
-            _function_list(self.jacobians, JACOBIANS_SIGNATURE, "jacobians"),
-        ))
+        # entry points into the code of ``dynamics`` and ``jacobians``, which this model holds
+        points = entry_points(_function_list(self.dynamics, DYNAMICS_SIGNATURE, "dynamics"),
+                              _function_list(self.jacobians, JACOBIANS_SIGNATURE, "jacobians"))
+        if not np.all(points[[1, 3]]):  # no numba entry point: calls would need Python
+            raise ValueError(f"Model.dynamics: no compiled entry point for {self.name!r}")
+        points.flags.writeable = False
+        set_(self, "_kernel_functions", points)
 
     @staticmethod
     def _indices(owner: str, value: Any, limit: int) -> tuple[int, ...]:
@@ -217,8 +217,12 @@ class Model:
         return np.array(self.input_upper)
 
     @property
-    def kernel_functions(self) -> tuple[List, List]:
-        """The dynamics and Jacobians as the kernels take them (typed one-element lists)."""
+    def kernel_functions(self) -> np.ndarray:
+        """The dynamics and Jacobians as the kernels take them, int64 (4,), read-only.
+
+        Their compiled entry points (:mod:`rti_mpc.models.functions`), valid while this
+        model lives.
+        """
         return self._kernel_functions
 
     def _point(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
