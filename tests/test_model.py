@@ -285,7 +285,68 @@ def test_kernel_functions_are_read_only_entry_points_per_model():
     models = _models_for_entry_points()
     for m in models:
         points = m.kernel_functions
-        assert points.dtype == np.int64 and points.shape == (4,)
+        assert points.dtype == np.int64 and points.shape == (6,)
         assert not points.flags.writeable
-        assert np.all(points != 0) and len(set(points.tolist())) == 4
+        given = 6 if m.linearisation is not None else 4
+        assert np.all(points[:given] != 0) and np.all(points[given:] == 0)
+        assert len(set(points[:given].tolist())) == given
+    assert models[0].linearisation is None and models[1].linearisation is not None
     assert len({tuple(m.kernel_functions.tolist()) for m in models}) == len(models)
+
+
+@pytest.mark.parametrize("name, lags", [("otter", None), ("remus100", None), ("supply", None),
+                                        ("otter", (0.5, 0.5))])
+def test_linearisation_is_the_dynamics_and_jacobians_to_the_bit(name, lags):
+    """The Fossen models' one-pass linearisation, and the kernels' use of it, change no number.
+
+    Against the same model without it (its dynamics and Jacobians called one after the
+    other), at random points and inside the kernel: the lag model's functions are
+    compiled closures, the presets' cached module functions.
+    """
+    import dataclasses
+
+    from rti_mpc.models import preset
+
+    fused = preset(name, lags)
+    pair = dataclasses.replace(fused, linearisation=None)
+    assert fused.linearisation is not None and not pair.kernel_functions[5]
+    rng = np.random.default_rng(7)
+    N, Nc, h = 12, 4, 0.2
+    x_lin = rng.normal(size=(N + 1, fused.nx)) * 0.5
+    w_lin = np.clip(rng.normal(size=(Nc, fused.nu)) * 0.5 * fused.upper, fused.lower, fused.upper)
+    results = []
+    for m in (fused, pair):
+        out = [np.full((N, m.nx, m.nx), np.nan), np.full((N, m.nx, m.nu), np.nan),
+               np.full((N, m.nx), np.nan)]
+        K.linearise_dynamics(m.kernel_functions, x_lin, w_lin, h, *out, np.zeros(m.nx))
+        results.append(out)
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+    x_next, A, B = np.zeros(fused.nx), np.zeros((fused.nx, fused.nx)), np.zeros((fused.nx, fused.nu))
+    fused.linearisation(x_lin[3], np.ascontiguousarray(w_lin[1]), h, x_next, A, B)
+    np.testing.assert_array_equal(x_next, fused.step(x_lin[3], w_lin[1], h))
+    A_pair, B_pair = fused.linearise(x_lin[3], w_lin[1], h)
+    np.testing.assert_array_equal(A, A_pair)
+    np.testing.assert_array_equal(B, B_pair)
+
+
+def test_check_jacobians_counts_a_linearisation_that_differs():
+    """A model whose one-pass linearisation is off by 1e-3 in the step fails the check."""
+    import dataclasses
+
+    from numba import njit
+
+    from rti_mpc.models import preset
+
+    otter = preset("otter")
+    exact = otter.linearisation
+
+    @njit
+    def off(x, u, dt, out, A, B):
+        exact(x, u, dt, out, A, B)
+        out[0] += 1e-3
+
+    wrong = dataclasses.replace(otter, linearisation=off)
+    x, u = np.array([0.0, 0.0, 0.3, 1.0, 0.1, 0.05]), np.array([30.0, 20.0])
+    assert check_jacobians(otter, x, u, 0.1) < 1e-6
+    assert check_jacobians(wrong, x, u, 0.1) == pytest.approx(1e-3, rel=1e-6)

@@ -12,7 +12,7 @@ import math
 
 from numba import njit
 
-from ..models.functions import dynamics_of, jacobians_of
+from ..models.functions import dynamics_of, has_linearisation, jacobians_of, linearisation_of
 from .geometry import wrap_angle
 
 _TWO_PI = 2.0 * math.pi
@@ -24,21 +24,27 @@ def linearise_dynamics(functions, x_lin, w_lin, h, A, B, c, x_next):
 
     Writes A (N, nx, nx), B (N, nx, nu) and c (N, nx); ``x_next`` (nx,) is scratch.
     """
-    _linearise(dynamics_of(functions), jacobians_of(functions), x_lin, w_lin, h, A, B, c,
-               x_next)
+    _linearise(functions, x_lin, w_lin, h, A, B, c, x_next)
 
 
 @njit(cache=True)
-def _linearise(f, jac, x_lin, w_lin, h, A, B, c, x_next):
+def _linearise(functions, x_lin, w_lin, h, A, B, c, x_next):
     n_stages = x_lin.shape[0] - 1
     nx = x_lin.shape[1]
     nu = w_lin.shape[1]
     last = w_lin.shape[0] - 1
+    f = dynamics_of(functions)
+    jac = jacobians_of(functions)
+    both = linearisation_of(functions)
+    fused = has_linearisation(functions)
     for k in range(n_stages):
         u = w_lin[min(k, last)]
         x = x_lin[k]
-        jac(x, u, h, A[k], B[k])
-        f(x, u, h, x_next)
+        if fused:
+            both(x, u, h, x_next, A[k], B[k])
+        else:
+            jac(x, u, h, A[k], B[k])
+            f(x, u, h, x_next)
         for i in range(nx):
             value = x_next[i]
             for j in range(nx):
@@ -66,7 +72,7 @@ def shift_and_linearise(functions, z, x_view, w_view, slack_offset, n_slack_stag
         if turns != 0.0:
             for k in range(x_view.shape[0]):
                 x_view[k, heading] -= turns * _TWO_PI
-    _linearise(f, jacobians_of(functions), x_view, w_view, h, A, B, c, x_next)
+    _linearise(functions, x_view, w_view, h, A, B, c, x_next)
     z_lin[:] = z
     return turns
 

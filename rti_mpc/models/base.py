@@ -16,10 +16,14 @@ from .functions import (
     DYNAMICS_TYPE,
     JACOBIANS_SIGNATURE,
     JACOBIANS_TYPE,
+    LINEARISATION_SIGNATURE,
+    LINEARISATION_TYPE,
+    add_linearisation,
     entry_points,
 )
 
-__all__ = ["Model", "check_jacobians", "DYNAMICS_SIGNATURE", "JACOBIANS_SIGNATURE"]
+__all__ = ["Model", "check_jacobians", "DYNAMICS_SIGNATURE", "JACOBIANS_SIGNATURE",
+           "LINEARISATION_SIGNATURE"]
 
 
 # Built in cached njit functions: a typed list filled from Python compiles its append in
@@ -38,6 +42,17 @@ def _jacobians_list(function):  # pragma: no cover - compiled
     return holder
 
 
+@njit(types.ListType(LINEARISATION_TYPE)(LINEARISATION_TYPE), cache=True)
+def _linearisation_list(function):  # pragma: no cover - compiled
+    holder = List.empty_list(LINEARISATION_TYPE)
+    holder.append(function)
+    return holder
+
+
+_LIST_MAKERS = {DYNAMICS_SIGNATURE: _dynamics_list, JACOBIANS_SIGNATURE: _jacobians_list,
+                LINEARISATION_SIGNATURE: _linearisation_list}
+
+
 def _function_list(function: Any, signature: Any, name: str) -> List:
     """A one-element typed list holding ``function`` as a first-class function.
 
@@ -51,8 +66,7 @@ def _function_list(function: Any, signature: Any, name: str) -> List:
     try:
         if tuple(signature.args) not in function.overloads:
             function.compile(signature.args)
-        maker = _dynamics_list if signature is DYNAMICS_SIGNATURE else _jacobians_list
-        holder = maker(function)
+        holder = _LIST_MAKERS[signature](function)
     except Exception as error:  # numba raises many types; report which function failed
         raise ValueError(
             f"Model.{name}: cannot compile for the signature {signature} ({error})"
@@ -108,6 +122,14 @@ class Model:
         ``jacobians(x, u, dt, A, B)``: writes ``d x_next / d x`` into A (nx, nx) and
         ``d x_next / d u`` into B (nx, nu). Every entry must be written (the arrays are
         not cleared in between). Compiled for :data:`JACOBIANS_SIGNATURE`.
+    linearisation : numba function, optional
+        ``linearisation(x, u, dt, x_next, A, B)``: what ``dynamics`` and ``jacobians``
+        write, in one call (the same numbers: :func:`check_jacobians` counts any
+        difference). For a
+        model whose Jacobians compute the step on the way, as an RK4 step's chain rule
+        does: the kernels then call it at every stage instead of the two (the built-in
+        Fossen models' saves a fifth of each stage's linearisation). Compiled for
+        :data:`LINEARISATION_SIGNATURE`.
     position_indices : tuple of 2 int
         Which states are the inertial position (x, y) [m]: obstacles act on them.
     heading_index : int or None
@@ -142,6 +164,7 @@ class Model:
     speed_indices: tuple[int | None, int | None] = (3, 4)
     a_pattern: Any = None
     b_pattern: Any = None
+    linearisation: Any = None
     _kernel_functions: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -181,7 +204,11 @@ class Model:
         # entry points into the code of ``dynamics`` and ``jacobians``, which this model holds
         points = entry_points(_function_list(self.dynamics, DYNAMICS_SIGNATURE, "dynamics"),
                               _function_list(self.jacobians, JACOBIANS_SIGNATURE, "jacobians"))
-        if not np.all(points[[1, 3]]):  # no numba entry point: calls would need Python
+        if self.linearisation is not None:
+            add_linearisation(points, _function_list(
+                self.linearisation, LINEARISATION_SIGNATURE, "linearisation"))
+        if not np.all(points[[1, 3]]) or (self.linearisation is not None and not points[5]):
+            # no numba entry point: calls would need Python
             raise ValueError(f"Model.dynamics: no compiled entry point for {self.name!r}")
         points.flags.writeable = False
         set_(self, "_kernel_functions", points)
@@ -218,9 +245,10 @@ class Model:
 
     @property
     def kernel_functions(self) -> np.ndarray:
-        """The dynamics and Jacobians as the kernels take them, int64 (4,), read-only.
+        """The model's functions as the kernels take them, int64 (6,), read-only.
 
-        Their compiled entry points (:mod:`rti_mpc.models.functions`), valid while this
+        Their compiled entry points (:mod:`rti_mpc.models.functions`): the dynamics',
+        the Jacobians' and the linearisation's (zeros without one), valid while this
         model lives.
         """
         return self._kernel_functions
@@ -305,7 +333,9 @@ def check_jacobians(
     -------
     float
         ``max |J - J_fd|`` over every entry of A and B, also counting any non-zero
-        outside the model's ``a_pattern``/``b_pattern`` and any NaN (as ``inf``).
+        outside the model's ``a_pattern``/``b_pattern`` and any NaN (as ``inf``), and,
+        for a model with a ``linearisation``, its largest difference from what
+        ``dynamics`` and ``jacobians`` write.
         With smooth dynamics expect about ``step**2`` times the third derivative;
         ``1e-6`` or less means the Jacobians match.
     """
@@ -315,6 +345,14 @@ def check_jacobians(
     if not (np.isfinite(A).all() and np.isfinite(B).all()):
         return math.inf
     worst = 0.0
+    if model.linearisation is not None:
+        xc, uc = model._point(x, u)
+        fused = (np.full(model.nx, np.nan), np.full_like(A, np.nan), np.full_like(B, np.nan))
+        model.linearisation(xc, uc, float(dt), *fused)
+        for got, expected in zip(fused, (model.step(x, u, dt), A, B)):
+            difference = np.abs(got - expected)
+            worst = max(worst, float(difference.max()) if np.isfinite(difference).all()
+                        else math.inf)
     for matrix, pattern, base, wrt_state in ((A, model.a_pattern, x, True),
                                              (B, model.b_pattern, u, False)):
         for i in range(base.shape[0]):

@@ -47,7 +47,7 @@ import numpy as np
 from numba import njit
 
 from ..validation import flag, vector
-from .base import DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE, Model
+from .base import DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE, LINEARISATION_SIGNATURE, Model
 
 __all__ = ["FossenParameters", "fossen3dof_model", "fossen_parameters", "preset", "PRESETS",
            "pack_parameters", "integrate", "mass_matrix_problem"]
@@ -113,9 +113,10 @@ def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
         out[3 + i] = p[_MINV + 3 * i] * t0 + p[_MINV + 3 * i + 1] * t1 + p[_MINV + 3 * i + 2] * t2
 
 
-# the chain rule's scratch: blocks of one (8, n - 3, max(n, 3 + nf)) array, indexed in place
-# (views reshaped out of a flat buffer cost a library call each)
-_V, _U, _DX, _DF, _PX, _PF, _VEC, _WORK = range(8)
+# the chain rule's scratch: blocks of one (9, n - 3, max(n, 3 + nf)) array, indexed in place
+# (views reshaped out of a flat buffer cost a library call each); row 0 of _STEP sums the
+# stages' slopes into the step
+_V, _U, _DX, _DF, _PX, _PF, _VEC, _WORK, _STEP = range(9)
 
 
 @njit(cache=True, inline="always")
@@ -125,7 +126,7 @@ def _velocity_jacobian(p, y, f, S):  # pragma: no cover - compiled
     Writes d x'[3:] / d x[3:] into ``S[_V]`` (n - 3, n - 3) and d x'[3:] / d f into
     ``S[_U]`` (n - 3, nf). These rows do not depend on the pose (the hydrodynamics act
     on the body velocities, and the prediction model has no current), so the rest of
-    their row is zero; the pose rows are the rotation, which :func:`_rk4_jacobians`
+    their row is zero; the pose rows are the rotation, which :func:`_rk4_chain`
     writes out. ``S[_WORK]`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d
     f_effective.
     """
@@ -191,7 +192,20 @@ def _velocity_column(S, block, col, jblock, a, nd):  # pragma: no cover - compil
 
 
 @njit(cache=True, inline="always")
-def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
+def _rk4_linearisation(p, x, f, h, out, A, B):  # pragma: no cover - compiled
+    """:func:`_rk4` (no current) into ``out`` and its Jacobians into A and B, in one pass.
+
+    The chain rule evaluates the four stages the step is made of: their slopes, summed
+    in :func:`_rk4`'s order, give its numbers to the bit.
+    """
+    S = _rk4_chain(p, x, f, h, A, B)
+    n = out.shape[0]
+    for i in range(n):
+        out[i] = x[i] + h / 6.0 * S[_STEP, 0, i]
+
+
+@njit(cache=True, inline="always")
+def _rk4_chain(p, x, f, h, A, B):  # pragma: no cover - compiled
     """Exact Jacobians of :func:`_rk4` (no current): the chain rule through the four stages.
 
     With stage points y_1 = x, y_2 = x + h/2 k_1, y_3 = x + h/2 k_2, y_4 = x + h k_3 and
@@ -205,15 +219,17 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
     entry is the same sum in the same order as the dense product's, less its exactly
     zero terms: the same numbers. The products are plain loops (a BLAS call costs more
     than the arithmetic at these sizes, n <= 6 + nf); one allocation holds every
-    scratch array. The sizes come from ``p`` (x has n = 6 + nf entries with lags, else
-    6), which makes them constants of a preset's compiled code.
+    scratch array, returned with the slopes summed as :func:`_rk4` sums them in
+    ``[_STEP, 0, :n]``. The sizes come from ``p`` (x has n = 6 + nf entries with lags,
+    else 6), which makes them constants of a preset's compiled code.
     """
     nf = int(p[0])
     n = 6 + (nf if p[1] > 0.5 else 0)
     nd = n - 3
     # S[_DX] (nd, nd), S[_DF] (nd, nf): dk_i/dx and dk_i/df in the velocity rows (and the
     # velocity columns); S[_PX] (3, n - 2), S[_PF] (3, nf): the pose rows (columns 2.. of x)
-    S = np.empty((8, nd, max(n, 3 + nf)))
+    S = np.empty((9, nd, max(n, 3 + nf)))
+    slopes = S[_STEP, 0, :n]
     k = S[_VEC, 0, :n]
     y = S[_VEC, 1, :n]
     for i in range(n):  # loops, not slice assignments: those cost more at these sizes
@@ -226,6 +242,13 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
         a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
         w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
         _rhs(p, y, f, 0.0, 0.0, k)
+        for i in range(n):  # k_1 + 2 k_2 + 2 k_3 + k_4, left to right as _rk4 adds them
+            if stage == 0:
+                slopes[i] = k[i]
+            elif stage == 3:
+                slopes[i] = slopes[i] + k[i]
+            else:
+                slopes[i] = slopes[i] + 2.0 * k[i]
         _velocity_jacobian(p, y, f, S)
         c, s = math.cos(y[2]), math.sin(y[2])
         u, v = y[3], y[4]
@@ -280,6 +303,7 @@ def _rk4_jacobians(p, x, f, h, A, B):  # pragma: no cover - compiled
             a_next = h if stage == 2 else 0.5 * h
             for i in range(n):
                 y[i] = x[i] + a_next * k[i]
+    return S
 
 
 @njit(cache=True, inline="always")
@@ -678,16 +702,18 @@ PRESETS = tuple(_PRESET_PARAMETERS)
 
 # module-level constants: numba freezes them into the wrappers below, which therefore cache.
 # The wrappers are compiled lazily (no signature at decoration; Model compiles them for
-# DYNAMICS_SIGNATURE / JACOBIANS_SIGNATURE, from the cache): importing the package then
-# costs no numba work for presets nobody uses.
+# DYNAMICS_SIGNATURE, JACOBIANS_SIGNATURE and LINEARISATION_SIGNATURE, from the cache):
+# importing the package then costs no numba work for presets nobody uses.
 _P_OTTER = pack_parameters(_PRESET_PARAMETERS["otter"])
 _P_OTTER_XN = pack_parameters(_PRESET_PARAMETERS["otter_xn"])
 _P_REMUS100 = pack_parameters(_PRESET_PARAMETERS["remus100"])
 _P_SUPPLY = pack_parameters(_PRESET_PARAMETERS["supply"])
 
-# Repeated on purpose, one pair per preset: numba caches only a module-level function, and
+# Repeated on purpose, three per preset: numba caches only a module-level function, and
 # only one whose constant array is named in its body (a factory's closures are not cached).
-# A new preset adds its array, its pair and its row in _PRESET_FUNCTIONS.
+# The Jacobians call the one-pass linearisation (the step they discard costs a fifth of
+# them), so the chain rule, most of a model's compile time, is compiled once.
+# A new preset adds its array, its three and its row in _PRESET_FUNCTIONS.
 
 
 @njit(cache=True)
@@ -696,8 +722,13 @@ def _otter_step(x, u, dt, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _otter_lin(x, u, dt, out, A, B):  # pragma: no cover - compiled
+    _rk4_linearisation(_P_OTTER, x, u, dt, out, A, B)
+
+
+@njit(cache=True)
 def _otter_jac(x, u, dt, A, B):  # pragma: no cover - compiled
-    _rk4_jacobians(_P_OTTER, x, u, dt, A, B)
+    _otter_lin(x, u, dt, np.empty(x.shape[0]), A, B)
 
 
 @njit(cache=True)
@@ -706,8 +737,13 @@ def _otter_xn_step(x, u, dt, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _otter_xn_lin(x, u, dt, out, A, B):  # pragma: no cover - compiled
+    _rk4_linearisation(_P_OTTER_XN, x, u, dt, out, A, B)
+
+
+@njit(cache=True)
 def _otter_xn_jac(x, u, dt, A, B):  # pragma: no cover - compiled
-    _rk4_jacobians(_P_OTTER_XN, x, u, dt, A, B)
+    _otter_xn_lin(x, u, dt, np.empty(x.shape[0]), A, B)
 
 
 @njit(cache=True)
@@ -716,8 +752,13 @@ def _remus100_step(x, u, dt, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _remus100_lin(x, u, dt, out, A, B):  # pragma: no cover - compiled
+    _rk4_linearisation(_P_REMUS100, x, u, dt, out, A, B)
+
+
+@njit(cache=True)
 def _remus100_jac(x, u, dt, A, B):  # pragma: no cover - compiled
-    _rk4_jacobians(_P_REMUS100, x, u, dt, A, B)
+    _remus100_lin(x, u, dt, np.empty(x.shape[0]), A, B)
 
 
 @njit(cache=True)
@@ -726,31 +767,40 @@ def _supply_step(x, u, dt, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _supply_lin(x, u, dt, out, A, B):  # pragma: no cover - compiled
+    _rk4_linearisation(_P_SUPPLY, x, u, dt, out, A, B)
+
+
+@njit(cache=True)
 def _supply_jac(x, u, dt, A, B):  # pragma: no cover - compiled
-    _rk4_jacobians(_P_SUPPLY, x, u, dt, A, B)
+    _supply_lin(x, u, dt, np.empty(x.shape[0]), A, B)
 
 
 _PRESET_FUNCTIONS = {
-    "otter": (_otter_step, _otter_jac),
-    "otter_xn": (_otter_xn_step, _otter_xn_jac),
-    "remus100": (_remus100_step, _remus100_jac),
-    "supply": (_supply_step, _supply_jac),
+    "otter": (_otter_step, _otter_jac, _otter_lin),
+    "otter_xn": (_otter_xn_step, _otter_xn_jac, _otter_xn_lin),
+    "remus100": (_remus100_step, _remus100_jac, _remus100_lin),
+    "supply": (_supply_step, _supply_jac, _supply_lin),
 }
 
 
-def _closure_functions(p: np.ndarray) -> tuple[Any, Any]:
-    """Dynamics and Jacobians for a run-time parameter array (compiled per call, not cached)."""
+def _closure_functions(p: np.ndarray) -> tuple[Any, Any, Any]:
+    """Dynamics, Jacobians and both at once for a run-time parameter array (not cached)."""
     p = p.copy()  # frozen into the closure's compiled code
 
     @njit(DYNAMICS_SIGNATURE)
     def step(x, u, dt, out):  # pragma: no cover - compiled
         _rk4(p, x, u, dt, 0.0, 0.0, out)
 
+    @njit(LINEARISATION_SIGNATURE)
+    def linearisation(x, u, dt, out, A, B):  # pragma: no cover - compiled
+        _rk4_linearisation(p, x, u, dt, out, A, B)
+
     @njit(JACOBIANS_SIGNATURE)
     def jacobians(x, u, dt, A, B):  # pragma: no cover - compiled
-        _rk4_jacobians(p, x, u, dt, A, B)
+        linearisation(x, u, dt, np.empty(x.shape[0]), A, B)
 
-    return step, jacobians
+    return step, jacobians, linearisation
 
 
 def _patterns(nf: int, lag: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -780,7 +830,7 @@ _MODEL_PARAMETERS: "weakref.WeakKeyDictionary[Model, tuple[FossenParameters, Any
     weakref.WeakKeyDictionary()
 
 
-def _build(params: FossenParameters, functions: tuple[Any, Any], lags: Any) -> Model:
+def _build(params: FossenParameters, functions: tuple[Any, Any, Any], lags: Any) -> Model:
     nf = params.nf
     state_names = ["x", "y", "psi", "u", "v", "r"]
     state_units = ["m", "m", "rad", "m/s", "m/s", "rad/s"]
@@ -793,7 +843,7 @@ def _build(params: FossenParameters, functions: tuple[Any, Any], lags: Any) -> M
         state_names=tuple(state_names), state_units=tuple(state_units),
         input_names=params.input_names, input_units=params.input_units,
         input_lower=params.input_lower, input_upper=params.input_upper,
-        dynamics=functions[0], jacobians=functions[1],
+        dynamics=functions[0], jacobians=functions[1], linearisation=functions[2],
         position_indices=(0, 1), heading_index=2, speed_indices=(3, 4),
         a_pattern=A, b_pattern=B,
     )

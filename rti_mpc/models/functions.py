@@ -1,4 +1,4 @@
-"""A model's two compiled functions as the kernels take them: four integers in one array.
+"""A model's compiled functions as the kernels take them: their entry points in one array.
 
 A first-class function (numba's ``FunctionType``) passed from Python into a kernel
 is unboxed through Python calls each time: about 1.5 us as a one-element typed list,
@@ -25,8 +25,11 @@ DYNAMICS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _VECTOR)
 """``dynamics(x, u, dt, x_next)``: writes the state after one sample into ``x_next``."""
 JACOBIANS_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _MATRIX, _MATRIX)
 """``jacobians(x, u, dt, A, B)``: writes d x_next / d x into ``A`` and d x_next / d u into ``B``."""
+LINEARISATION_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _VECTOR, _MATRIX, _MATRIX)
+"""``linearisation(x, u, dt, x_next, A, B)``: both of the above in one call."""
 DYNAMICS_TYPE = types.FunctionType(DYNAMICS_SIGNATURE)
 JACOBIANS_TYPE = types.FunctionType(JACOBIANS_SIGNATURE)
+LINEARISATION_TYPE = types.FunctionType(LINEARISATION_SIGNATURE)
 _ADDRESS = types.int64
 
 
@@ -66,6 +69,7 @@ def _function_from(function_type):
 
 _dynamics_from = _function_from(DYNAMICS_TYPE)
 _jacobians_from = _function_from(JACOBIANS_TYPE)
+_linearisation_from = _function_from(LINEARISATION_TYPE)
 
 
 @njit(cache=True, inline="always")
@@ -80,14 +84,33 @@ def jacobians_of(functions):  # pragma: no cover - compiled
     return _jacobians_from(functions[2], functions[3])
 
 
+@njit(cache=True, inline="always")
+def linearisation_of(functions):  # pragma: no cover - compiled
+    """The model's ``linearisation``: call it only where :func:`has_linearisation` says so."""
+    return _linearisation_from(functions[4], functions[5])
+
+
+@njit(cache=True, inline="always")
+def has_linearisation(functions):  # pragma: no cover - compiled
+    """Whether the model has a ``linearisation`` (else its entry points are zeros)."""
+    return functions[5] != 0
+
+
 @njit(types.int64[::1](types.ListType(DYNAMICS_TYPE), types.ListType(JACOBIANS_TYPE)),
       cache=True)
 def entry_points(dynamics, jacobians):  # pragma: no cover - compiled
-    """The entry points of both functions, int64 (4,): dynamics' two, then the Jacobians'.
+    """The entry points of both functions, int64 (6,): dynamics' two, then the Jacobians'.
 
     ``dynamics`` and ``jacobians`` are one-element typed lists of the model's functions.
+    The last two, a ``linearisation``'s (:func:`add_linearisation`), are zeros.
     """
-    out = np.empty(4, dtype=np.int64)
+    out = np.zeros(6, dtype=np.int64)
     out[0], out[1] = _entry_points(dynamics[0])
     out[2], out[3] = _entry_points(jacobians[0])
     return out
+
+
+@njit(types.void(types.int64[::1], types.ListType(LINEARISATION_TYPE)), cache=True)
+def add_linearisation(points, linearisation):  # pragma: no cover - compiled
+    """Write the entry points of a one-element typed list's ``linearisation`` into ``points``."""
+    points[4], points[5] = _entry_points(linearisation[0])
