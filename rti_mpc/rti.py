@@ -197,7 +197,7 @@ class RtiCore:
         self.input_upper = qp.u_upper
         self.rate_step = rates * self.dt
         self._heading = qp.heading_index
-        self._functions = model.kernel_functions
+        self._functions = model.kernel_functions  # the model is fixed: the QP is sized from it
         self._x_next = np.zeros(model.nx)
         self._x_view = qp.x.view()
         self._x_view.flags.writeable = False

@@ -350,3 +350,27 @@ def test_check_jacobians_counts_a_linearisation_that_differs():
     x, u = np.array([0.0, 0.0, 0.3, 1.0, 0.1, 0.05]), np.array([30.0, 20.0])
     assert check_jacobians(otter, x, u, 0.1) < 1e-6
     assert check_jacobians(wrong, x, u, 0.1) == pytest.approx(1e-3, rel=1e-6)
+
+
+def test_a_model_refuses_to_be_pickled_and_copies_as_itself():
+    """Its entry points are this process's: a pickled copy would call them elsewhere.
+
+    Refused with a TypeError that says what to do, also inside a scenario (which is
+    what a process pool or Dask would send); a copy is the model itself (immutable).
+    """
+    import copy
+    import pickle
+
+    from rti_mpc import load_scenario
+    from rti_mpc.models import preset
+
+    otter = preset("otter")
+    with pytest.raises(TypeError, match="kernel_functions are addresses"):
+        pickle.dumps(otter)
+    scenario = load_scenario("otter-circle")
+    with pytest.raises(TypeError, match="build the model where it runs"):
+        pickle.dumps(scenario)
+    assert copy.copy(otter) is otter and copy.deepcopy(otter) is otter
+    duplicate = copy.deepcopy(scenario)
+    assert duplicate.vehicle_model is scenario.vehicle_model
+    assert not duplicate.vehicle_model.kernel_functions.flags.writeable

@@ -1,6 +1,6 @@
 """Kernels that evaluate a model over the horizon, and the iterate's shift and clip.
 
-The model's two functions arrive as their entry points, ``functions`` (int64 (4,),
+The model's functions arrive as their entry points, ``functions`` (int64 (6,),
 ``Model.kernel_functions``; see :mod:`rti_mpc.models.functions`), which keeps these
 kernels cached and cheap to call for any model. The input applied at stage ``k`` is
 ``w[min(k, Nc-1)]``.
@@ -10,12 +10,67 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-from ..models.functions import dynamics_of, has_linearisation, jacobians_of, linearisation_of
+from ..models.functions import DYNAMICS_TYPE, JACOBIANS_TYPE, LINEARISATION_TYPE
 from .geometry import wrap_angle
 
 _TWO_PI = 2.0 * math.pi
+
+
+# --------------------------------------------------------------------- the model's functions
+# Decoded here, beside every kernel that inlines them, from the layout
+# rti_mpc.models.functions writes (a change of it edits both files; see there).
+
+
+def _function_from(function_type):
+    @intrinsic
+    def build(typingctx, c_address, jit_address):
+        """The first-class function value with these entry points (no Python object)."""
+        def codegen(context, builder, signature, args):
+            value = cgutils.create_struct_proxy(function_type)(context, builder)
+            pointer = context.get_value_type(types.voidptr)
+            value.c_addr = builder.inttoptr(args[0], pointer)
+            # calls go through the numba entry point, which is never null here, so the
+            # Python object (used only without one, or to box the value) is not needed
+            value.py_addr = cgutils.get_null_value(pointer)
+            value.jit_addr = builder.inttoptr(args[1], pointer)
+            return value._getvalue()
+
+        return function_type(types.int64, types.int64), codegen
+
+    return build
+
+
+_dynamics_from = _function_from(DYNAMICS_TYPE)
+_jacobians_from = _function_from(JACOBIANS_TYPE)
+_linearisation_from = _function_from(LINEARISATION_TYPE)
+
+
+@njit(cache=True, inline="always")
+def _dynamics_of(functions):  # pragma: no cover - compiled
+    return _dynamics_from(functions[0], functions[1])
+
+
+@njit(cache=True, inline="always")
+def _jacobians_of(functions):  # pragma: no cover - compiled
+    return _jacobians_from(functions[2], functions[3])
+
+
+@njit(cache=True, inline="always")
+def _linearisation_of(functions):  # pragma: no cover - compiled
+    """Call the result only where :func:`_has_linearisation` says there is one."""
+    return _linearisation_from(functions[4], functions[5])
+
+
+@njit(cache=True, inline="always")
+def _has_linearisation(functions):  # pragma: no cover - compiled
+    return functions[5] != 0
+
+
+# --------------------------------------------------------------------- the kernels
 
 
 @njit(cache=True)
@@ -33,10 +88,10 @@ def _linearise(functions, x_lin, w_lin, h, A, B, c, x_next):
     nx = x_lin.shape[1]
     nu = w_lin.shape[1]
     last = w_lin.shape[0] - 1
-    f = dynamics_of(functions)
-    jac = jacobians_of(functions)
-    both = linearisation_of(functions)
-    fused = has_linearisation(functions)
+    f = _dynamics_of(functions)
+    jac = _jacobians_of(functions)
+    both = _linearisation_of(functions)
+    fused = _has_linearisation(functions)
     for k in range(n_stages):
         u = w_lin[min(k, last)]
         x = x_lin[k]
@@ -64,7 +119,7 @@ def shift_and_linearise(functions, z, x_view, w_view, slack_offset, n_slack_stag
     there (:func:`linearise_dynamics`) and copies the iterate into ``z_lin``. Returns
     the whole turns subtracted from the headings.
     """
-    f = dynamics_of(functions)
+    f = _dynamics_of(functions)
     _shift(f, z, x_view, w_view, slack_offset, n_slack_stages, slack_per_stage, h)
     turns = 0.0
     if heading >= 0:
@@ -84,7 +139,7 @@ def rollout(functions, x0, w, h, d, out):
     Each step is ``f(x, u) + d``, ``d`` (nx,) a constant disturbance (zeros for the
     model alone: adding 0.0 leaves every number as it is).
     """
-    f = dynamics_of(functions)
+    f = _dynamics_of(functions)
     n_stages = out.shape[0] - 1
     last = w.shape[0] - 1
     out[0, :] = x0
@@ -184,7 +239,7 @@ def estimate_disturbance(functions, x_last, u, h, x, heading, gain, d, predicted
     measurement under the input applied since. ``d += gain (error - d)``; ``predicted``
     (nx,) receives ``f(x_last, u)``.
     """
-    dynamics_of(functions)(x_last, u, h, predicted)
+    _dynamics_of(functions)(x_last, u, h, predicted)
     for i in range(x.shape[0]):
         error = x[i] - predicted[i]
         if i == heading:
@@ -219,7 +274,7 @@ def position_defect(functions, x, w, h, position_x, position_y, offset, x_next):
     linearisation's error where they follow its linearisation (a QP's solution).
     ``x_next`` (nx,) is scratch.
     """
-    f = dynamics_of(functions)
+    f = _dynamics_of(functions)
     last = w.shape[0] - 1
     worst = 0.0
     for k in range(x.shape[0] - 1):

@@ -7,17 +7,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import njit, types
 from numba.core.registry import CPUDispatcher
-from numba.typed import List
 
 from .functions import (
     DYNAMICS_SIGNATURE,
-    DYNAMICS_TYPE,
     JACOBIANS_SIGNATURE,
-    JACOBIANS_TYPE,
     LINEARISATION_SIGNATURE,
-    LINEARISATION_TYPE,
     add_linearisation,
     entry_points,
 )
@@ -26,52 +21,22 @@ __all__ = ["Model", "check_jacobians", "DYNAMICS_SIGNATURE", "JACOBIANS_SIGNATUR
            "LINEARISATION_SIGNATURE"]
 
 
-# Built in cached njit functions: a typed list filled from Python compiles its append in
-# every process (0.2-1.7 s a model); these load from numba's cache in a millisecond.
-@njit(types.ListType(DYNAMICS_TYPE)(DYNAMICS_TYPE), cache=True)
-def _dynamics_list(function):  # pragma: no cover - compiled
-    holder = List.empty_list(DYNAMICS_TYPE)
-    holder.append(function)
-    return holder
+def _compiled(function: Any, signature: Any, name: str) -> Any:
+    """``function`` compiled for ``signature``: its compile result, which owns the code.
 
-
-@njit(types.ListType(JACOBIANS_TYPE)(JACOBIANS_TYPE), cache=True)
-def _jacobians_list(function):  # pragma: no cover - compiled
-    holder = List.empty_list(JACOBIANS_TYPE)
-    holder.append(function)
-    return holder
-
-
-@njit(types.ListType(LINEARISATION_TYPE)(LINEARISATION_TYPE), cache=True)
-def _linearisation_list(function):  # pragma: no cover - compiled
-    holder = List.empty_list(LINEARISATION_TYPE)
-    holder.append(function)
-    return holder
-
-
-_LIST_MAKERS = {DYNAMICS_SIGNATURE: _dynamics_list, JACOBIANS_SIGNATURE: _jacobians_list,
-                LINEARISATION_SIGNATURE: _linearisation_list}
-
-
-def _function_list(function: Any, signature: Any, name: str) -> List:
-    """A one-element typed list holding ``function`` as a first-class function.
-
-    The list makes numba compile the function for its signature and cast it to a
-    function *type* (a dispatcher argument would be typed by its identity, and each
-    kernel recompiled for every model in every process); the kernels take the
-    entry points read from it (:mod:`rti_mpc.models.functions`).
+    A ``ValueError`` names the Model field whose function is no njit function or does
+    not compile for the signature.
     """
     if not isinstance(function, CPUDispatcher):
         raise ValueError(f"Model.{name}: expected a numba.njit function, got {type(function).__name__}")
     try:
         if tuple(signature.args) not in function.overloads:
             function.compile(signature.args)
-        holder = _LIST_MAKERS[signature](function)
+        return function.overloads[tuple(signature.args)]
     except Exception as error:  # numba raises many types; report which function failed
         raise ValueError(
             f"Model.{name}: cannot compile for the signature {signature} ({error})"
         ) from error
-    return holder
 
 
 def _names(owner: str, value: Any, count: int) -> tuple[str, ...]:
@@ -165,6 +130,7 @@ class Model:
     a_pattern: Any = None
     b_pattern: Any = None
     linearisation: Any = None
+    _compiled: tuple = field(init=False, repr=False)
     _kernel_functions: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -201,15 +167,15 @@ class Model:
         set_(self, "speed_indices", tuple(-1 if v is None else int(v) for v in speeds))
         set_(self, "a_pattern", _pattern("a_pattern", self.a_pattern, (nx, nx)))
         set_(self, "b_pattern", _pattern("b_pattern", self.b_pattern, (nx, nu)))
-        # entry points into the code of ``dynamics`` and ``jacobians``, which this model holds
-        points = entry_points(_function_list(self.dynamics, DYNAMICS_SIGNATURE, "dynamics"),
-                              _function_list(self.jacobians, JACOBIANS_SIGNATURE, "jacobians"))
+        compiled = [_compiled(self.dynamics, DYNAMICS_SIGNATURE, "dynamics"),
+                    _compiled(self.jacobians, JACOBIANS_SIGNATURE, "jacobians")]
         if self.linearisation is not None:
-            add_linearisation(points, _function_list(
-                self.linearisation, LINEARISATION_SIGNATURE, "linearisation"))
-        if not np.all(points[[1, 3]]) or (self.linearisation is not None and not points[5]):
-            # no numba entry point: calls would need Python
-            raise ValueError(f"Model.dynamics: no compiled entry point for {self.name!r}")
+            compiled.append(_compiled(self.linearisation, LINEARISATION_SIGNATURE, "linearisation"))
+        # the kernels call into this code by address: the model keeps it
+        set_(self, "_compiled", tuple(compiled))
+        points = entry_points(self.dynamics, self.jacobians)
+        if self.linearisation is not None:
+            add_linearisation(points, self.linearisation)
         points.flags.writeable = False
         set_(self, "_kernel_functions", points)
 
@@ -248,10 +214,24 @@ class Model:
         """The model's functions as the kernels take them, int64 (6,), read-only.
 
         Their compiled entry points (:mod:`rti_mpc.models.functions`): the dynamics',
-        the Jacobians' and the linearisation's (zeros without one), valid while this
-        model lives.
+        the Jacobians' and the linearisation's (zeros without one), valid in this
+        process while this model lives. Read-only is part of the kernels' compiled
+        signature: a writeable copy would compile every kernel once more.
         """
         return self._kernel_functions
+
+    def __reduce__(self) -> Any:
+        raise TypeError(
+            f"Model {self.name!r} cannot be pickled: its kernel_functions are addresses in "
+            "this process; build the model where it runs (from the scenario file, or "
+            "rti_mpc.models.preset)"
+        )
+
+    def __copy__(self) -> "Model":
+        return self  # immutable, and its code is shared anyway
+
+    def __deepcopy__(self, memo: dict) -> "Model":
+        return self
 
     def _point(self, x: Any, u: Any) -> tuple[np.ndarray, np.ndarray]:
         # writable contiguous float64 copies, as the compiled signatures need

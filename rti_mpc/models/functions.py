@@ -4,12 +4,16 @@ A first-class function (numba's ``FunctionType``) passed from Python into a kern
 is unboxed through Python calls each time: about 1.5 us as a one-element typed list,
 tens of microseconds as a bare ``njit`` function. Its value inside compiled code is
 a small struct of entry points, though, and those are plain integers: an int64 array
-of them crosses into a kernel as any array does (tens of nanoseconds), and
-:func:`dynamics_of` / :func:`jacobians_of` rebuild the very same function values
-from it inside the kernel. The addresses are read from the typed lists
-:class:`~rti_mpc.models.base.Model` makes, once, and stay valid while the model (which
-holds those lists and the functions) lives; they point at code, so they are never
-written into numba's cache (kernels read them at run time).
+of them crosses into a kernel as any array does (tens of nanoseconds), and the
+kernels rebuild the very same function values from it (``rti_mpc._kernels.dynamics``).
+
+The array, ``Model.kernel_functions`` (6,): slots 0 and 1 hold the dynamics' C wrapper
+and numba entry point, 2 and 3 the Jacobians', 4 and 5 the optional linearisation's
+(zeros without one). Its decoding lives in the kernels' own file on purpose: numba's
+cache checks a kernel against its own source file only, so a change of this layout
+must edit both files, which renews both caches. The addresses belong to this process
+and to the compiled code the Model holds (``Model`` refuses to be pickled); they are
+read at run time, never written into numba's cache.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ LINEARISATION_SIGNATURE = types.void(_VECTOR, _VECTOR, types.float64, _VECTOR, _
 DYNAMICS_TYPE = types.FunctionType(DYNAMICS_SIGNATURE)
 JACOBIANS_TYPE = types.FunctionType(JACOBIANS_SIGNATURE)
 LINEARISATION_TYPE = types.FunctionType(LINEARISATION_SIGNATURE)
-_ADDRESS = types.int64
+ENTRY_POINTS = 6
+"""Length of ``Model.kernel_functions``."""
 
 
 @intrinsic
@@ -41,76 +46,27 @@ def _entry_points(typingctx, function):
 
     def codegen(context, builder, signature, args):
         value = cgutils.create_struct_proxy(function)(context, builder, value=args[0])
-        integer = context.get_value_type(_ADDRESS)
+        integer = context.get_value_type(types.int64)
         return context.make_tuple(builder, signature.return_type, (
             builder.ptrtoint(value.c_addr, integer), builder.ptrtoint(value.jit_addr, integer)))
 
-    return types.UniTuple(_ADDRESS, 2)(function), codegen
+    return types.UniTuple(types.int64, 2)(function), codegen
 
 
-def _function_from(function_type):
-    @intrinsic
-    def build(typingctx, c_address, jit_address):
-        """The first-class function value with these entry points (no Python object)."""
-        def codegen(context, builder, signature, args):
-            value = cgutils.create_struct_proxy(function_type)(context, builder)
-            pointer = context.get_value_type(types.voidptr)
-            value.c_addr = builder.inttoptr(args[0], pointer)
-            # calls go through the numba entry point, which is never null here, so the
-            # Python object (used only without one, or to box the value) is not needed
-            value.py_addr = cgutils.get_null_value(pointer)
-            value.jit_addr = builder.inttoptr(args[1], pointer)
-            return value._getvalue()
-
-        return function_type(_ADDRESS, _ADDRESS), codegen
-
-    return build
-
-
-_dynamics_from = _function_from(DYNAMICS_TYPE)
-_jacobians_from = _function_from(JACOBIANS_TYPE)
-_linearisation_from = _function_from(LINEARISATION_TYPE)
-
-
-@njit(cache=True, inline="always")
-def dynamics_of(functions):  # pragma: no cover - compiled
-    """The model's ``dynamics`` from its kernel functions array (see :func:`entry_points`)."""
-    return _dynamics_from(functions[0], functions[1])
-
-
-@njit(cache=True, inline="always")
-def jacobians_of(functions):  # pragma: no cover - compiled
-    """The model's ``jacobians`` from its kernel functions array (see :func:`entry_points`)."""
-    return _jacobians_from(functions[2], functions[3])
-
-
-@njit(cache=True, inline="always")
-def linearisation_of(functions):  # pragma: no cover - compiled
-    """The model's ``linearisation``: call it only where :func:`has_linearisation` says so."""
-    return _linearisation_from(functions[4], functions[5])
-
-
-@njit(cache=True, inline="always")
-def has_linearisation(functions):  # pragma: no cover - compiled
-    """Whether the model has a ``linearisation`` (else its entry points are zeros)."""
-    return functions[5] != 0
-
-
-@njit(types.int64[::1](types.ListType(DYNAMICS_TYPE), types.ListType(JACOBIANS_TYPE)),
-      cache=True)
+# numba casts an njit function passed for a FunctionType parameter to that type's value
+@njit(types.int64[::1](DYNAMICS_TYPE, JACOBIANS_TYPE), cache=True)
 def entry_points(dynamics, jacobians):  # pragma: no cover - compiled
-    """The entry points of both functions, int64 (6,): dynamics' two, then the Jacobians'.
+    """The entry points of a model's dynamics and Jacobians, int64 (ENTRY_POINTS,).
 
-    ``dynamics`` and ``jacobians`` are one-element typed lists of the model's functions.
-    The last two, a ``linearisation``'s (:func:`add_linearisation`), are zeros.
+    The linearisation's slots are zeros (:func:`add_linearisation` fills them).
     """
-    out = np.zeros(6, dtype=np.int64)
-    out[0], out[1] = _entry_points(dynamics[0])
-    out[2], out[3] = _entry_points(jacobians[0])
+    out = np.zeros(ENTRY_POINTS, dtype=np.int64)
+    out[0], out[1] = _entry_points(dynamics)
+    out[2], out[3] = _entry_points(jacobians)
     return out
 
 
-@njit(types.void(types.int64[::1], types.ListType(LINEARISATION_TYPE)), cache=True)
+@njit(types.void(types.int64[::1], LINEARISATION_TYPE), cache=True)
 def add_linearisation(points, linearisation):  # pragma: no cover - compiled
-    """Write the entry points of a one-element typed list's ``linearisation`` into ``points``."""
-    points[4], points[5] = _entry_points(linearisation[0])
+    """Write the entry points of a model's ``linearisation`` into ``points``."""
+    points[4], points[5] = _entry_points(linearisation)
