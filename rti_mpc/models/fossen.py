@@ -126,7 +126,7 @@ def _velocity_jacobian(p, y, f, S):  # pragma: no cover - compiled
     Writes d x'[3:] / d x[3:] into ``S[_V]`` (n - 3, n - 3) and d x'[3:] / d f into
     ``S[_U]`` (n - 3, nf). These rows do not depend on the pose (the hydrodynamics act
     on the body velocities, and the prediction model has no current), so the rest of
-    their row is zero; the pose rows are the rotation, which :func:`_rk4_chain`
+    their row is zero; the pose rows are the rotation, which :func:`_rk4_linearisation`
     writes out. ``S[_WORK]`` (3, 3 + nf) is scratch: d tau / d nu, then d tau / d
     f_effective.
     """
@@ -193,20 +193,10 @@ def _velocity_column(S, block, col, jblock, a, nd):  # pragma: no cover - compil
 
 @njit(cache=True, inline="always")
 def _rk4_linearisation(p, x, f, h, out, A, B):  # pragma: no cover - compiled
-    """:func:`_rk4` (no current) into ``out`` and its Jacobians into A and B, in one pass.
+    """:func:`_rk4` (no current) into ``out``, its exact Jacobians into A and B, in one pass.
 
-    The chain rule evaluates the four stages the step is made of: their slopes, summed
+    The chain rule evaluates the four stages the step is made of; their slopes, summed
     in :func:`_rk4`'s order, give its numbers to the bit.
-    """
-    S = _rk4_chain(p, x, f, h, A, B)
-    n = out.shape[0]
-    for i in range(n):
-        out[i] = x[i] + h / 6.0 * S[_STEP, 0, i]
-
-
-@njit(cache=True, inline="always")
-def _rk4_chain(p, x, f, h, A, B):  # pragma: no cover - compiled
-    """Exact Jacobians of :func:`_rk4` (no current): the chain rule through the four stages.
 
     With stage points y_1 = x, y_2 = x + h/2 k_1, y_3 = x + h/2 k_2, y_4 = x + h k_3 and
     k_i = F(y_i, f): dk_i/dx = J_i (I + a_i dk_{i-1}/dx), dk_i/df = Jf_i + a_i J_i dk_{i-1}/df.
@@ -219,9 +209,8 @@ def _rk4_chain(p, x, f, h, A, B):  # pragma: no cover - compiled
     entry is the same sum in the same order as the dense product's, less its exactly
     zero terms: the same numbers. The products are plain loops (a BLAS call costs more
     than the arithmetic at these sizes, n <= 6 + nf); one allocation holds every
-    scratch array, returned with the slopes summed as :func:`_rk4` sums them in
-    ``[_STEP, 0, :n]``. The sizes come from ``p`` (x has n = 6 + nf entries with lags,
-    else 6), which makes them constants of a preset's compiled code.
+    scratch array. The sizes come from ``p`` (x has n = 6 + nf entries with lags, else
+    6), which makes them constants of a preset's compiled code.
     """
     nf = int(p[0])
     n = 6 + (nf if p[1] > 0.5 else 0)
@@ -242,13 +231,13 @@ def _rk4_chain(p, x, f, h, A, B):  # pragma: no cover - compiled
         a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
         w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
         _rhs(p, y, f, 0.0, 0.0, k)
-        for i in range(n):  # k_1 + 2 k_2 + 2 k_3 + k_4, left to right as _rk4 adds them
-            if stage == 0:
+        if stage == 0:  # k_1 + 2 k_2 + 2 k_3 + k_4, left to right as _rk4 adds them
+            for i in range(n):
                 slopes[i] = k[i]
-            elif stage == 3:
-                slopes[i] = slopes[i] + k[i]
-            else:
-                slopes[i] = slopes[i] + 2.0 * k[i]
+        else:
+            twice = 1.0 if stage == 3 else 2.0
+            for i in range(n):
+                slopes[i] = slopes[i] + twice * k[i]
         _velocity_jacobian(p, y, f, S)
         c, s = math.cos(y[2]), math.sin(y[2])
         u, v = y[3], y[4]
@@ -303,7 +292,8 @@ def _rk4_chain(p, x, f, h, A, B):  # pragma: no cover - compiled
             a_next = h if stage == 2 else 0.5 * h
             for i in range(n):
                 y[i] = x[i] + a_next * k[i]
-    return S
+    for i in range(n):
+        out[i] = x[i] + h / 6.0 * slopes[i]
 
 
 @njit(cache=True, inline="always")
@@ -867,7 +857,7 @@ def fossen3dof_model(params: FossenParameters, lags: Any = None) -> Model:
     -------
     Model
         One explicit RK4 step per sample and its exact Jacobians. Compiling them takes
-        about 3 s per call (numba cannot cache a closure); the presets are cached.
+        12-15 s per call (measured; numba cannot cache a closure); the presets are cached.
     """
     if not isinstance(params, FossenParameters):
         raise ValueError(f"params: expected FossenParameters, got {type(params).__name__}")
@@ -897,9 +887,9 @@ def preset(name: str, lags: Any = None) -> Model:
 
     Notes
     -----
-    The functions load from numba's cache, but the first Model of each preset in a
-    process still costs about 2-3 s: :class:`Model` wraps them as first-class functions
-    in typed lists, and numba compiles that wrapping (linking the model's code) afresh.
+    The functions load from numba's cache: a preset's Model takes about 20 ms to build
+    in a new process (measured); the first use after an install compiles them, with
+    the kernels (otter-circle's first step then took 33 s).
     """
     if name not in _PRESET_PARAMETERS:
         raise ValueError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
