@@ -147,18 +147,22 @@ def test_a_given_model_gets_no_damping_by_default():
     assert rti_mpc.TrackerSettings(model=supply, damping=(0.0, 0.0, 1e-12)).damping[2] == 1e-12
 
 
-@pytest.mark.parametrize("unit_scaling", [True, False])
-def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling):
+@pytest.mark.parametrize("unit_scaling, stages", [(True, None), (False, None), (False, (30, 10))])
+def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
-    The whole run at the current towards +y, the tracker's QPs (measured with the file's
-    20-stage tracker: scaled, none capped and a median of 1 iteration; in SI units 5 capped
-    at 1000 iterations, each a fallback to the previous solution, and a median of 15; with
-    30 stages 135 capped and a median of 479, scaled again none and 1).
+    The whole run at the current towards +y, the tracker's QPs. Measured with the
+    file's 20-stage tracker: scaled, none capped and a median of 1 iteration; in SI
+    units 5 capped at 1000 iterations (each a fallback to the previous solution) and a
+    median of 15. With the 30 stages (and 10 free) it had before: 135 capped, a median
+    of 479.
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
     scenario = scenario.with_solver(("tracker",), unit_scaling=unit_scaling)
+    if stages is not None:
+        scenario = dataclasses.replace(scenario, tracker=dataclasses.replace(
+            scenario.tracker, horizon=stages[0], control_horizon=stages[1]))
     controller = rti_mpc.Controller.from_scenario(scenario)
     plant = DynamicPlant(scenario.vehicle_model, current=(0.2, math.pi / 2))
     x = np.array(scenario.initial_state)
@@ -172,8 +176,10 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
             x = plant.step(x, nu, scenario.dt)
     if unit_scaling:
         assert capped == 0 and np.median(iterations) <= 3
-    else:
+    elif stages is None:
         assert capped >= 1 and np.median(iterations) >= 10
+    else:
+        assert capped >= 20
 
 
 def test_simulate_drives_the_dynamic_plant_as_an_independent_loop_does():

@@ -52,7 +52,9 @@ def test_a_constant_current_leaves_no_steady_offset_with_the_estimate():
 def _supply_settings(tau):
     """The supply-circle file's tracker weights, asked to hold a pose.
 
-    With the 30 stages the file's tracker had when this was measured (it has 20 since).
+    With the 30 stages the file's tracker had when this was measured (it has 20 since:
+    the estimate does not depend on the horizon; station keeping with 20 stages measured
+    73 mm without it and 6.5 mm with it, against 71 and 4 mm below).
     """
     return rti_mpc.TrackerSettings(
         model=preset("supply"), dt=1.0, horizon=30, control_horizon=10, Q=(10.0, 10.0, 1000.0),
