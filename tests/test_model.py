@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba import njit
 
 from rti_mpc import _kernels as K
-from rti_mpc import model
-from rti_mpc.models import check_jacobians, kinematic_model
+from rti_mpc import load_scenario, model
+from rti_mpc.models import check_jacobians, kinematic_model, preset
 from rti_mpc.models.kinematic import kinematic_jacobians, kinematic_step
 
 FD_STEP = 1e-6
@@ -244,8 +248,6 @@ def test_model_wrap_angle_vectorised():
 
 
 def _models_for_entry_points():
-    from rti_mpc.models import preset
-
     return [KINEMATIC, preset("otter"), preset("supply")]
 
 
@@ -303,10 +305,6 @@ def test_linearisation_is_the_dynamics_and_jacobians_to_the_bit(name, lags):
     other), at random points and inside the kernel: the lag model's functions are
     compiled closures, the presets' cached module functions.
     """
-    import dataclasses
-
-    from rti_mpc.models import preset
-
     fused = preset(name, lags)
     pair = dataclasses.replace(fused, linearisation=None)
     assert fused.linearisation is not None and not pair.kernel_functions[5]
@@ -332,12 +330,6 @@ def test_linearisation_is_the_dynamics_and_jacobians_to_the_bit(name, lags):
 
 def test_check_jacobians_counts_a_linearisation_that_differs():
     """A model whose one-pass linearisation is off by 1e-3 in the step fails the check."""
-    import dataclasses
-
-    from numba import njit
-
-    from rti_mpc.models import preset
-
     otter = preset("otter")
     exact = otter.linearisation
 
@@ -358,12 +350,6 @@ def test_a_model_refuses_to_be_pickled_and_copies_as_itself():
     Refused with a TypeError that says what to do, also inside a scenario (which is
     what a process pool or Dask would send); a copy is the model itself (immutable).
     """
-    import copy
-    import pickle
-
-    from rti_mpc import load_scenario
-    from rti_mpc.models import preset
-
     otter = preset("otter")
     with pytest.raises(TypeError, match="kernel_functions are addresses"):
         pickle.dumps(otter)

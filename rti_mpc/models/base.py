@@ -90,11 +90,10 @@ class Model:
     linearisation : numba function, optional
         ``linearisation(x, u, dt, x_next, A, B)``: what ``dynamics`` and ``jacobians``
         write, in one call (the same numbers: :func:`check_jacobians` counts any
-        difference). For a
-        model whose Jacobians compute the step on the way, as an RK4 step's chain rule
-        does: the kernels then call it at every stage instead of the two (the built-in
-        Fossen models' saves a fifth of each stage's linearisation). Compiled for
-        :data:`LINEARISATION_SIGNATURE`.
+        difference). For a model whose Jacobians compute the step on the way, as an RK4
+        step's chain rule does: the kernels then call it at every stage instead of the
+        two (the built-in Fossen models' saves a fifth of each stage's linearisation).
+        Compiled for :data:`LINEARISATION_SIGNATURE`.
     position_indices : tuple of 2 int
         Which states are the inertial position (x, y) [m]: obstacles act on them.
     heading_index : int or None
