@@ -405,8 +405,8 @@ def _planner_model(limits: Limits, min_surge: float) -> Model:
 def _vehicle_model(name: str) -> Model:
     """The preset's Model, one per process.
 
-    The first costs 2-3 s of numba linking, and sharing it makes two loads of one file
-    equal scenarios (a Model compares by identity).
+    Sharing it makes two loads of one file equal scenarios (a Model compares by
+    identity); building one costs about 20 ms once numba's cache holds the preset.
     """
     if name not in _VEHICLE_MODELS:
         _VEHICLE_MODELS[name] = _preset_model(name)
@@ -417,7 +417,7 @@ def _parameters_model(params: FossenParameters) -> Model:
     """The Model of a file's ``[vehicle.parameters]``, one per parameter set and process.
 
     Keyed by the parameters (they compare and hash by content): numba cannot cache
-    these closures, so each new set costs about 3 s of JIT; two files with the same
+    these closures, so each new set costs 12-16 s of JIT; two files with the same
     numbers share one model, and so load as equal scenarios.
     """
     key = ("fossen3dof", params)

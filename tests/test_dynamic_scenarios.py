@@ -147,7 +147,8 @@ def test_a_given_model_gets_no_damping_by_default():
     assert rti_mpc.TrackerSettings(model=supply, damping=(0.0, 0.0, 1e-12)).damping[2] == 1e-12
 
 
-@pytest.mark.parametrize("unit_scaling, stages", [(True, None), (False, None), (False, (30, 10))])
+@pytest.mark.parametrize("unit_scaling, stages", [(True, None), (False, None), (True, (30, 10)),
+                                                   (False, (30, 10))])
 def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
@@ -155,7 +156,7 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     file's 20-stage tracker: scaled, none capped and a median of 1 iteration; in SI
     units 5 capped at 1000 iterations (each a fallback to the previous solution) and a
     median of 15. With the 30 stages (and 10 free) it had before: 135 capped, a median
-    of 479.
+    of 479; scaled, none and 1.
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
@@ -179,7 +180,7 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     elif stages is None:
         assert capped >= 1 and np.median(iterations) >= 10
     else:
-        assert capped >= 20
+        assert capped >= 20 and np.median(iterations) >= 100
 
 
 def test_simulate_drives_the_dynamic_plant_as_an_independent_loop_does():

@@ -516,7 +516,7 @@ def as_toml_values(params: FossenParameters) -> dict:
 
 @pytest.fixture(scope="module")
 def heavy_scenario():
-    """otter-circle with one parameter overridden in its file: one closure model (12-15 s JIT)."""
+    """otter-circle with one parameter overridden in its file: one closure model (12-16 s JIT)."""
     return scenario_from_dict(vehicle_file({"damping_linear": HEAVY.damping_linear.tolist()}),
                               "heavy.toml")
 

@@ -319,13 +319,14 @@ def test_linearisation_is_the_dynamics_and_jacobians_to_the_bit(name, lags):
         K.linearise_dynamics(m.kernel_functions, x_lin, w_lin, h, *out, np.zeros(m.nx))
         results.append(out)
     for a, b in zip(*results):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a.view(np.uint64), b.view(np.uint64))
     x_next, A, B = np.zeros(fused.nx), np.zeros((fused.nx, fused.nx)), np.zeros((fused.nx, fused.nu))
     fused.linearisation(x_lin[3], np.ascontiguousarray(w_lin[1]), h, x_next, A, B)
-    np.testing.assert_array_equal(x_next, fused.step(x_lin[3], w_lin[1], h))
-    A_pair, B_pair = fused.linearise(x_lin[3], w_lin[1], h)
-    np.testing.assert_array_equal(A, A_pair)
-    np.testing.assert_array_equal(B, B_pair)
+    # the step against the separate RK4 step (its own code), bit for bit
+    np.testing.assert_array_equal(x_next.view(np.uint64),
+                                  fused.step(x_lin[3], w_lin[1], h).view(np.uint64))
+    # the Jacobians call the linearisation too: the independent check is finite differences
+    assert check_jacobians(fused, x_lin[3], w_lin[1], h) < 1e-6
 
 
 def test_check_jacobians_counts_a_linearisation_that_differs():
@@ -342,6 +343,37 @@ def test_check_jacobians_counts_a_linearisation_that_differs():
     x, u = np.array([0.0, 0.0, 0.3, 1.0, 0.1, 0.05]), np.array([30.0, 20.0])
     assert check_jacobians(otter, x, u, 0.1) < 1e-6
     assert check_jacobians(wrong, x, u, 0.1) == pytest.approx(1e-3, rel=1e-6)
+    # and the kernels call it (not the dynamics): the affine term moves by the offset
+    N, h = 5, 0.1
+    x_lin = np.tile(x, (N + 1, 1))
+    w_lin = np.tile(u, (2, 1))
+    offsets = []
+    for m in (otter, wrong):
+        A, B, c = np.zeros((N, 6, 6)), np.zeros((N, 6, 2)), np.zeros((N, 6))
+        K.linearise_dynamics(m.kernel_functions, x_lin, w_lin, h, A, B, c, np.zeros(6))
+        offsets.append(c)
+    np.testing.assert_allclose(offsets[1][:, 0] - offsets[0][:, 0], 1e-3, rtol=1e-9)
+    np.testing.assert_array_equal(offsets[1][:, 1:], offsets[0][:, 1:])
+
+
+@pytest.mark.parametrize("field, function, message", [
+    ("dynamics", lambda x, u, dt, out: None, "expected a numba.njit function"),
+    ("jacobians", "returns", "expected a function that returns nothing"),
+    ("linearisation", "wrong arity", "Model.linearisation: cannot compile for the signature"),
+])
+def test_a_model_names_the_function_it_cannot_use(field, function, message):
+    if function == "returns":
+        @njit
+        def function(x, u, dt, A, B):
+            A[:, :] = 0.0
+            B[:, :] = 0.0
+            return 0
+    elif function == "wrong arity":
+        @njit
+        def function(x, u, dt, A, B):
+            A[:, :] = 0.0
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(KINEMATIC, **{field: function})
 
 
 def test_a_model_refuses_to_be_pickled_and_copies_as_itself():

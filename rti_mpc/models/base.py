@@ -32,11 +32,19 @@ def _compiled(function: Any, signature: Any, name: str) -> Any:
     try:
         if tuple(signature.args) not in function.overloads:
             function.compile(signature.args)
-        return function.overloads[tuple(signature.args)]
+        result = function.overloads[tuple(signature.args)]
     except Exception as error:  # numba raises many types; report which function failed
         raise ValueError(
-            f"Model.{name}: cannot compile for the signature {signature} ({error})"
+            f"Model.{name}: cannot compile for the signature {signature} ({error}); "
+            "write it without a signature, or with exactly this one"
         ) from error
+    if result.signature.return_type != signature.return_type:
+        # the kernels call it as returning nothing: it must write its outputs in place
+        raise ValueError(
+            f"Model.{name}: expected a function that returns nothing (it writes into its "
+            f"output arrays), got one returning {result.signature.return_type}"
+        )
+    return result
 
 
 def _names(owner: str, value: Any, count: int) -> tuple[str, ...]:
@@ -67,7 +75,7 @@ def _pattern(owner: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Model:
-    """A discrete-time vehicle model: sizes, names, bounds and two numba functions.
+    """A discrete-time vehicle model: sizes, names, bounds and two (or three) numba functions.
 
     Parameters
     ----------
@@ -110,8 +118,10 @@ class Model:
 
     Notes
     -----
-    Write the two functions with ``@numba.njit(cache=True)``; ``examples/custom_model.py``
-    is a complete example. Check them with :func:`check_jacobians` before use.
+    Write the functions with ``@numba.njit(cache=True)`` and no signature (the Model
+    compiles them for theirs); ``examples/custom_model.py`` is a complete example. Check
+    them with :func:`check_jacobians` before use. A Model cannot be pickled (its
+    ``kernel_functions`` are addresses in this process) and copies as itself.
     """
 
     name: str
@@ -129,7 +139,6 @@ class Model:
     a_pattern: Any = None
     b_pattern: Any = None
     linearisation: Any = None
-    _compiled: tuple = field(init=False, repr=False)
     _kernel_functions: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -170,7 +179,8 @@ class Model:
                     _compiled(self.jacobians, JACOBIANS_SIGNATURE, "jacobians")]
         if self.linearisation is not None:
             compiled.append(_compiled(self.linearisation, LINEARISATION_SIGNATURE, "linearisation"))
-        # the kernels call into this code by address: the model keeps it
+        # the kernels call into this code by address: the model keeps it (an attribute,
+        # not a field: dataclasses.asdict would try to copy it)
         set_(self, "_compiled", tuple(compiled))
         points = entry_points(self.dynamics, self.jacobians)
         if self.linearisation is not None:

@@ -26,14 +26,15 @@ Discretisation: one explicit RK4 step per sample (Euler's error at dt 0.1-0.5 s 
 too large for a craft that turns with its sway), with the exact Jacobians of that
 step by the chain rule through its four stages, from the analytic continuous-time
 Jacobians. All equations are written once, in numba helpers taking a flat parameter
-array ``p``; each preset has two small cached wrappers that pass its module-level
-constant array (numba freezes a global array into the compiled code, so they cache).
-The step and its Jacobians are inlined into those wrappers, so their parameters are
+array ``p``; each preset has three small cached wrappers (the step, the Jacobians, and
+both in one pass, which the kernels call) that pass its module-level constant array
+(numba freezes a global array into the compiled code, so they cache). The step and the
+one-pass linearisation are inlined into those wrappers, so their parameters are
 constants of the compiled code: the sizes (``nf``, the lag flag) fix every loop's trip
 count, and the terms of zero coefficients drop out at compile time (the helpers test
 each coefficient against zero for that; a dropped term only ever added an exact zero).
-User parameters (:func:`fossen3dof_model`) get wrappers from a closure factory:
-not cached, about 3 s of JIT per process and model (measured: 3.4 s for the lagged Otter).
+User parameters (:func:`fossen3dof_model`) get wrappers from a closure factory: not
+cached, 12-16 s of JIT per process and model (measured on the 2-core VM).
 """
 
 from __future__ import annotations
@@ -701,8 +702,8 @@ _P_SUPPLY = pack_parameters(_PRESET_PARAMETERS["supply"])
 
 # Repeated on purpose, three per preset: numba caches only a module-level function, and
 # only one whose constant array is named in its body (a factory's closures are not cached).
-# The Jacobians call the one-pass linearisation (the step they discard costs a fifth of
-# them), so the chain rule, most of a model's compile time, is compiled once.
+# The Jacobians call the one-pass linearisation (the step costs next to nothing inside the
+# chain rule), so the chain rule, most of a model's compile time, is compiled once.
 # A new preset adds its array, its three and its row in _PRESET_FUNCTIONS.
 
 
@@ -857,7 +858,7 @@ def fossen3dof_model(params: FossenParameters, lags: Any = None) -> Model:
     -------
     Model
         One explicit RK4 step per sample and its exact Jacobians. Compiling them takes
-        12-15 s per call (measured; numba cannot cache a closure); the presets are cached.
+        12-16 s per call (measured; numba cannot cache a closure); the presets are cached.
     """
     if not isinstance(params, FossenParameters):
         raise ValueError(f"params: expected FossenParameters, got {type(params).__name__}")

@@ -10,8 +10,9 @@ kernels rebuild the very same function values from it (``rti_mpc._kernels.dynami
 The array, ``Model.kernel_functions`` (6,): slots 0 and 1 hold the dynamics' C wrapper
 and numba entry point, 2 and 3 the Jacobians', 4 and 5 the optional linearisation's
 (zeros without one). Its decoding lives in the kernels' own file on purpose: numba's
-cache checks a kernel against its own source file only, so a change of this layout
-must edit both files, which renews both caches. The addresses belong to this process
+cache checks a kernel against its own source file only, so a change of this layout, or
+of the signatures below (the kernels' function types), must edit both files, which
+renews both caches. The addresses belong to this process
 and to the compiled code the Model holds (``Model`` refuses to be pickled); they are
 read at run time, never written into numba's cache.
 """
