@@ -118,8 +118,9 @@ class Model:
 
     Notes
     -----
-    Write the functions with ``@numba.njit(cache=True)`` and no signature (the Model
-    compiles them for theirs); ``examples/custom_model.py`` is a complete example. Check
+    Write the functions with ``@numba.njit(cache=True)``, with their signature
+    (:data:`DYNAMICS_SIGNATURE` ...) or none (the Model compiles them for it);
+    ``examples/custom_model.py`` is a complete example. Check
     them with :func:`check_jacobians` before use. A Model cannot be pickled (its
     ``kernel_functions`` are addresses in this process) and copies as itself.
     """
