@@ -890,7 +890,8 @@ def preset(name: str, lags: Any = None) -> Model:
     -----
     The functions load from numba's cache: a preset's Model takes about 20 ms to build
     in a new process (measured); the first use after an install compiles them, with
-    the kernels (otter-circle's first step then took 33 s).
+    the kernels (otter-circle's first step then took 33-56 s on the 2-core VM, the
+    built-in circle's 12-20 s).
     """
     if name not in _PRESET_PARAMETERS:
         raise ValueError(f"preset: expected one of {', '.join(PRESETS)}, got {name!r}")
