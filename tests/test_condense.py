@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from rti_mpc._kernels.condense import (
     condense,
     condensed_gradient,
+    condensing_kernels,
     scale_condensed,
     scale_measurement,
 )
@@ -122,7 +123,8 @@ def _reference(qp, slack_quadratic, slack_linear, explicit_slacks):
                 row_lower=np.array(lower))
 
 
-def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks, has_rates=True):
+def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks, has_rates=True,
+               unrolled=False):
     N, nx, nu = qp["dyn_B"].shape
     Nc = qp["w_lin"].shape[0]
     nh = qp["rhs"].shape[1]
@@ -139,15 +141,20 @@ def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks, has_rates=Tru
         lower0=np.full(n_var + n_general, np.nan), upper0=np.full(n_var + n_general, np.nan),
         Bx=np.full((N * nh, nx), np.nan),
     )
-    condense(
-        qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["dyn_c"], qp["stage_hessian"],
-        qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], slack_quadratic,
-        slack_linear, qp["normals"], qp["rhs"], 0, 1, has_rates, qp["rate_step"], qp["u_lower"],
-        qp["u_upper"], out["M"], out["G"], out["e"], out["W"], out["Y"], out["WB"], out["D"],
-        out["lam"], out["lin"], out["H"], out["f0"], out["F"], out["A"], out["lower0"], out["upper0"],
-        out["Bx"], True,
-    )
+    kernel = condensing_kernels(nx, nu)[0] if unrolled else condense
+    kernel(*_tuples(qp, out, slack_quadratic, slack_linear, has_rates), True)
     return out
+
+
+def _tuples(qp, out, slack_quadratic=1e4, slack_linear=10.0, has_rates=True):
+    """The kernels' (stage, scratch, out) tuples of these arrays."""
+    stage = (qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["dyn_c"], qp["stage_hessian"],
+             qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], slack_quadratic,
+             slack_linear, qp["normals"], qp["rhs"], 0, 1, has_rates, qp["rate_step"],
+             qp["u_lower"], qp["u_upper"])
+    scratch = tuple(out[k] for k in ("M", "G", "e", "W", "Y", "WB", "D", "lam", "lin"))
+    outputs = tuple(out[k] for k in ("H", "f0", "F", "A", "lower0", "upper0", "Bx"))
+    return stage, scratch, outputs
 
 
 def _close(got, expected):
@@ -155,6 +162,7 @@ def _close(got, expected):
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-10 * scale)
 
 
+@pytest.mark.parametrize("unrolled", [False, True], ids=["generic", "unrolled"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("N, Nc, nx, nu, nh, explicit", [
     (30, 10, 6, 2, 0, False),   # a dynamic tracker: no soft rows
@@ -163,11 +171,14 @@ def _close(got, expected):
     (9, 1, 3, 3, 4, True),      # one free input, explicit slacks
     (5, 3, 4, 1, 1, True),
 ])
-def test_condensed_qp_equals_the_states_eliminated_by_hand(seed, N, Nc, nx, nu, nh, explicit):
+def test_condensed_qp_equals_the_states_eliminated_by_hand(seed, N, Nc, nx, nu, nh, explicit,
+                                                           unrolled):
+    """Both kernels a backend may be given: the generic one and, for the built-in models'
+    sizes (6x2, 6x3, 3x3 here; 4x1 has none and gets the generic one), the unrolled copy."""
     rng = np.random.default_rng(seed)
     qp = _random_qp(rng, N, Nc, nx, nu, nh)
     slack_quadratic, slack_linear = (0.0, 50.0) if explicit else (1e4, 10.0)
-    got = _condensed(qp, slack_quadratic, slack_linear, explicit)
+    got = _condensed(qp, slack_quadratic, slack_linear, explicit, unrolled=unrolled)
     ref = _reference(qp, slack_quadratic, slack_linear, explicit)
     n_w = Nc * nu
     n_var = got["H"].shape[0]
@@ -192,17 +203,35 @@ def test_condensed_qp_equals_the_states_eliminated_by_hand(seed, N, Nc, nx, nu, 
     np.testing.assert_array_equal(got["upper0"][n_var + n_w:], INF)
 
 
+@pytest.mark.parametrize("unrolled", [False, True], ids=["generic", "unrolled"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_the_gradient_refresh_alone_gives_the_same_linear_term(seed):
+def test_the_gradient_refresh_alone_gives_the_same_linear_term(seed, unrolled):
     """A new stage gradient after the condensing: ``condensed_gradient`` on the kept free response."""
     rng = np.random.default_rng(seed)
     qp = _random_qp(rng, 30, 10, 6, 2, 0)
-    got = _condensed(qp, 1e4, 10.0, False)
+    got = _condensed(qp, 1e4, 10.0, False, unrolled=unrolled)
     qp["stage_gradient"] = rng.normal(size=qp["stage_gradient"].shape)
-    condensed_gradient(qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["stage_hessian"],
-                       qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], 10.0,
-                       got["e"], got["lam"], got["lin"], got["f0"])
+    refresh = condensing_kernels(6, 2)[1] if unrolled else condensed_gradient
+    refresh(*_tuples(qp, got))
     _close(got["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
+
+
+@pytest.mark.parametrize("nx, nu, nh", [(3, 3, 2), (6, 2, 0), (6, 3, 1)])
+def test_the_unrolled_kernels_are_the_generic_ones_to_the_bit(nx, nu, nh):
+    """The built-in models' sizes get copies compiled with the sizes as constants: the same
+    sums in the same order, so every number written is the generic kernel's, bit for bit."""
+    condense_sized, gradient_sized = condensing_kernels(nx, nu)
+    assert condense_sized is not condense and gradient_sized is not condensed_gradient
+    qp = _random_qp(np.random.default_rng(7), 25, 8, nx, nu, nh)
+    generic = _condensed(qp, 1e4, 10.0, False, unrolled=False)
+    sized = _condensed(qp, 1e4, 10.0, False, unrolled=True)
+    for name, value in generic.items():
+        np.testing.assert_array_equal(sized[name], value, err_msg=name)
+    qp["stage_gradient"] = np.random.default_rng(8).normal(size=qp["stage_gradient"].shape)
+    condensed_gradient(*_tuples(qp, generic))
+    gradient_sized(*_tuples(qp, sized))
+    np.testing.assert_array_equal(sized["f0"], generic["f0"])
+    assert condensing_kernels(4, 1) == (condense, condensed_gradient)  # no copy: the generic one
 
 
 def test_the_scaled_copies_are_the_qp_in_scaled_variables():

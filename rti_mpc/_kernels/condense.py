@@ -4,12 +4,15 @@ The states are eliminated through the linearised dynamics,
 ``x_k = M_k x0 + G_k w + e_k``, so the QP keeps ``v = [w, s]`` (Nc nu + N nh
 numbers). Everything that does not need the measurement ``x0`` is computed in
 :func:`condense`; :func:`condensed_feedback` adds the ``x0`` terms (two small
-matrix-vector products), and :func:`expand_condensed` rebuilds the states.
+matrix-vector products), and :func:`expand_condensed` rebuilds the states. A backend
+takes :func:`condense` and :func:`condensed_gradient` from :func:`condensing_kernels`,
+which has copies for the built-in models' sizes.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from numba import njit
 
@@ -61,40 +64,15 @@ def _next_w(W, W_tmp, A_k, Hk, nx):
     _add_product(W, A_k, W_tmp, nx, True)
 
 
-@njit(cache=True)
-def condense(
-    x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient,
-    r_delta, lm_weight, u_prev, slack_quadratic, slack_linear, normals, rhs,
-    position_x, position_y, has_rates, rate_step, u_lower, u_upper,
-    M, G, e, W, Y, WB, D, lam, lin, H, f0, F, A, lower0, upper0, Bx, gradient=True,
-):
-    """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
-
-    ``v = [w, s]`` when H has room for the slacks (n = Nc nu + N nh): then each soft
-    row carries its slack explicitly; with ``v = w`` (n = Nc nu) the soft rows are
-    written without slacks, for a solver that prices their violation itself.
-    ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
-    (rate rows, then soft position rows); the position rows' lower bound still lacks
-    ``- Bx x0`` (Bx (N nh, nx)). Scratch: ``e`` (N+1, nx), the free response of the
-    linearised dynamics; ``M`` (N+1, nx, nx) and ``G`` (N+1, nx, n_w), the states'
-    sensitivities to x0 and w (written only where soft rows read them); ``W`` (2, nx,
-    nx), ``Y`` (2, nx, n_w), ``WB`` (nx, nu), ``D`` (Nc, nu, nu), ``lam`` (2, nx) and
-    ``lin`` (nz,). See :mod:`rti_mpc.stage_qp` for the QP. ``gradient`` false leaves
-    ``f0`` unwritten, for a caller that writes it with :func:`condensed_gradient` once
-    the stage gradients are final. The stage Hessians must be symmetric (Gauss-Newton
-    Hessians are).
-
-    The Hessian comes from a backward recursion over the stages instead of summing
-    ``G_k' Q_k G_k``: with ``W_k = Q_k + A_k' W_{k+1} A_k`` and ``Y_k = Sx_k S_{k-1} +
-    A_k' (W_{k+1} B_k S_k + Y_{k+1})`` (``Q``, ``Sx`` the stage Hessian's state and
-    state-input blocks, ``S_k`` the selection of the input applied at stage k), the
-    cost's Hessian in w collects ``S_{k-1}' R_k S_{k-1} + S_k' B_k' W_{k+1} B_k S_k +
-    S_k' B_k' Y_{k+1} + Y_{k+1}' B_k S_k`` and ``F = Y_0'``. That is N nx^2 (nx + n_w)
-    operations, not N nx n_w^2; past the control horizon ``Y`` has one input's columns.
-    """
+@njit(cache=True, inline="always")
+def _condense(stage, scratch, out, gradient, nx, nu):
+    """:func:`condense` with the state and input sizes ``nx`` and ``nu`` given."""
+    (x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient, r_delta, lm_weight,
+     u_prev, slack_quadratic, slack_linear, normals, rhs, position_x, position_y, has_rates,
+     rate_step, u_lower, u_upper) = stage
+    M, G, e, W, Y, WB, D, lam, lin = scratch
+    H, f0, F, A, lower0, upper0, Bx = out
     n_stages = x_lin.shape[0] - 1
-    nx = x_lin.shape[1]
-    nu = w_lin.shape[1]
     n_free = w_lin.shape[0]
     last = n_free - 1
     n_w = n_free * nu
@@ -171,16 +149,9 @@ def condense(
             for p in range(nx):
                 for i in range(nu):
                     Y_now[p, col + i] += Hk[p, nx + i]
-            # W_k = Q_k + A_k' W_{k+1} A_k (W_N = Q_N); the built-in models' state sizes
-            # as constants, whose fixed-length loops the compiler unrolls (the rest of the
-            # recursion gains less from it than it costs to compile)
+            # W_k = Q_k + A_k' W_{k+1} A_k (W_N = Q_N)
             if k < n_stages:
-                if nx == 3:
-                    _next_w(W_now, W_tmp, dyn_A[k], Hk, 3)
-                elif nx == 6:
-                    _next_w(W_now, W_tmp, dyn_A[k], Hk, 6)
-                else:
-                    _next_w(W_now, W_tmp, dyn_A[k], Hk, nx)
+                _next_w(W_now, W_tmp, dyn_A[k], Hk, nx)
             else:
                 for a in range(nx):
                     for p in range(nx):
@@ -215,8 +186,7 @@ def condense(
     for m in range(n_w, n_var):
         H[m, m] += 2.0 * slack_quadratic
     if gradient:
-        condensed_gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta,
-                           lm_weight, u_prev, slack_linear, e, lam, lin, f0)
+        _condensed_gradient(stage, scratch, out, nx, nu)
     # simple bounds
     for j in range(n_free):
         for i in range(nu):
@@ -290,40 +260,20 @@ def _sensitivities(dyn_A, dyn_B, n_free, M, G):
                 G[k + 1, i, col + j] += dyn_B[k, i, j]
 
 
-@njit(cache=True)
-def condensed_gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta,
-                       lm_weight, u_prev, slack_linear, e, lam, lin, f0):
-    """The condensed linear term ``f0`` from the stage terms and the free response ``e`` of :func:`condense`.
-
-    Apart from :func:`condense` (which calls it) so that a cost whose gradient changed
-    after the preparation, and not its Hessian (a tracker's new reference), refreshes
-    ``f0`` (n,) alone: ``e`` is still the one :func:`condense` wrote. The stage terms
-    ``l_k`` reach the inputs through the adjoint ``lambda_k = l_k + A_k' lambda_{k+1}``:
-    ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
-    ``lam`` (2, nx) and ``lin`` (nz,) are scratch.
-    """
-    nx = x_lin.shape[1]
-    nu = w_lin.shape[1]
-    # the built-in models' sizes as constants, whose short loops the compiler unrolls
-    # (2-2.7x faster, and a small function to compile four times)
-    if nx == 3 and nu == 3:
-        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
-                  u_prev, slack_linear, e, lam, lin, f0, 3, 3)
-    elif nx == 6 and nu == 2:
-        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
-                  u_prev, slack_linear, e, lam, lin, f0, 6, 2)
-    elif nx == 6 and nu == 3:
-        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
-                  u_prev, slack_linear, e, lam, lin, f0, 6, 3)
-    else:
-        _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
-                  u_prev, slack_linear, e, lam, lin, f0, nx, nu)
+@njit(cache=True, inline="always")
+def _condensed_gradient(stage, scratch, out, nx, nu):
+    """:func:`condensed_gradient` with the sizes ``nx`` and ``nu`` given."""
+    (x_lin, w_lin, dyn_A, dyn_B, _, stage_hessian, stage_gradient, r_delta, lm_weight, u_prev,
+     _, slack_linear) = stage[:12]
+    e, lam, lin = scratch[2], scratch[7], scratch[8]
+    _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
+              u_prev, slack_linear, e, lam, lin, out[1], nx, nu)
 
 
 @njit(cache=True, inline="always")
 def _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta, lm_weight,
               u_prev, slack_linear, e, lam, lin, f0, nx, nu):
-    """:func:`condensed_gradient` with the sizes ``nx`` and ``nu`` given."""
+    """:func:`condensed_gradient` on the arrays it reads and writes, the sizes given."""
     n_stages = x_lin.shape[0] - 1
     n_free = w_lin.shape[0]
     nz = nx + nu
@@ -373,6 +323,112 @@ def _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta
         f0[i] -= 2.0 * r_delta[i] * u_prev[i]
     for m in range(n_free * nu, f0.shape[0]):
         f0[m] += slack_linear
+
+
+# The entry points. ``stage`` is the tuple (x_lin, w_lin, dyn_A, dyn_B, dyn_c,
+# stage_hessian, stage_gradient, r_delta, lm_weight, u_prev, slack_quadratic, slack_linear,
+# normals, rhs, position_x, position_y, has_rates, rate_step, u_lower, u_upper) of the stage
+# QP, ``scratch`` (M, G, e, W, Y, WB, D, lam, lin), ``out`` (H, f0, F, A, lower0, upper0,
+# Bx): tuples, which a backend builds once (its buffers are fixed), so that each entry
+# point below is one call of an inlined body (Python passes a call of more than 30
+# arguments as one tuple, which numba cannot inline).
+
+
+@njit(cache=True)
+def condense(stage, scratch, out, gradient=True):
+    """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
+
+    ``stage``, ``scratch`` and ``out`` are the tuples above (sizes below). ``v = [w, s]``
+    when H has room for the slacks (n = Nc nu + N nh): then each soft row carries its
+    slack explicitly; with ``v = w`` (n = Nc nu) the soft rows are written without
+    slacks, for a solver that prices their violation itself.
+    ``lower0``/``upper0`` (n + m,) hold the simple bounds on v, then the general rows
+    (rate rows, then soft position rows); the position rows' lower bound still lacks
+    ``- Bx x0`` (Bx (N nh, nx)). Scratch: ``e`` (N+1, nx), the free response of the
+    linearised dynamics; ``M`` (N+1, nx, nx) and ``G`` (N+1, nx, n_w), the states'
+    sensitivities to x0 and w (written only where soft rows read them); ``W`` (2, nx,
+    nx), ``Y`` (2, nx, n_w), ``WB`` (nx, nu), ``D`` (Nc, nu, nu), ``lam`` (2, nx) and
+    ``lin`` (nz,). See :mod:`rti_mpc.stage_qp` for the QP. ``gradient`` false leaves
+    ``f0`` unwritten, for a caller that writes it with :func:`condensed_gradient` once
+    the stage gradients are final. The stage Hessians must be symmetric (Gauss-Newton
+    Hessians are).
+
+    The Hessian comes from a backward recursion over the stages instead of summing
+    ``G_k' Q_k G_k``: with ``W_k = Q_k + A_k' W_{k+1} A_k`` and ``Y_k = Sx_k S_{k-1} +
+    A_k' (W_{k+1} B_k S_k + Y_{k+1})`` (``Q``, ``Sx`` the stage Hessian's state and
+    state-input blocks, ``S_k`` the selection of the input applied at stage k), the
+    cost's Hessian in w collects ``S_{k-1}' R_k S_{k-1} + S_k' B_k' W_{k+1} B_k S_k +
+    S_k' B_k' Y_{k+1} + Y_{k+1}' B_k S_k`` and ``F = Y_0'``. That is N nx^2 (nx + n_w)
+    operations, not N nx n_w^2; past the control horizon ``Y`` has one input's columns.
+    """
+    _condense(stage, scratch, out, gradient, stage[0].shape[1], stage[1].shape[1])
+
+
+@njit(cache=True)
+def condensed_gradient(stage, scratch, out):
+    """The condensed linear term ``f0`` from the stage terms and the free response ``e`` of :func:`condense`.
+
+    Apart from :func:`condense` (which calls it) so that a cost whose gradient changed
+    after the preparation, and not its Hessian (a tracker's new reference), refreshes
+    ``f0`` (n,) alone: ``e`` is still the one :func:`condense` wrote. The stage terms
+    ``l_k`` reach the inputs through the adjoint ``lambda_k = l_k + A_k' lambda_{k+1}``:
+    ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
+    It reads ``e`` and writes ``lam`` (2, nx) and ``lin`` (nz,) of ``scratch`` and ``f0``
+    of ``out`` (the tuples of :func:`condense`).
+    """
+    _condensed_gradient(stage, scratch, out, stage[0].shape[1], stage[1].shape[1])
+
+
+# The built-in models' sizes (the kinematic model's; the Otter's and the REMUS'; the
+# supply vessel's) as constants, whose short loops the compiler unrolls: condensing runs
+# 1.15-1.25x faster. One entry point per size, so that a process compiles only those
+# of the models it uses (each unrolled copy takes seconds to compile).
+
+
+@njit(cache=True)
+def _condense_3x3(stage, scratch, out, gradient=True):
+    _condense(stage, scratch, out, gradient, 3, 3)
+
+
+@njit(cache=True)
+def _condense_6x2(stage, scratch, out, gradient=True):
+    _condense(stage, scratch, out, gradient, 6, 2)
+
+
+@njit(cache=True)
+def _condense_6x3(stage, scratch, out, gradient=True):
+    _condense(stage, scratch, out, gradient, 6, 3)
+
+
+@njit(cache=True)
+def _gradient_3x3(stage, scratch, out):
+    _condensed_gradient(stage, scratch, out, 3, 3)
+
+
+@njit(cache=True)
+def _gradient_6x2(stage, scratch, out):
+    _condensed_gradient(stage, scratch, out, 6, 2)
+
+
+@njit(cache=True)
+def _gradient_6x3(stage, scratch, out):
+    _condensed_gradient(stage, scratch, out, 6, 3)
+
+
+_UNROLLED = {
+    (3, 3): (_condense_3x3, _gradient_3x3),
+    (6, 2): (_condense_6x2, _gradient_6x2),
+    (6, 3): (_condense_6x3, _gradient_6x3),
+}
+
+
+def condensing_kernels(nx: int, nu: int) -> tuple[Any, Any]:
+    """:func:`condense` and :func:`condensed_gradient` for a model of ``nx`` states and ``nu`` inputs.
+
+    The same numbers to the bit; for the built-in models' sizes, copies compiled with the
+    sizes as constants (faster), otherwise the generic kernels.
+    """
+    return _UNROLLED.get((int(nx), int(nu)), (condense, condensed_gradient))
 
 
 @njit(cache=True)

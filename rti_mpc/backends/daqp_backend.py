@@ -18,9 +18,8 @@ import daqp
 import numpy as np
 
 from .._kernels.condense import (
-    condense,
-    condensed_gradient,
     condensed_measurement,
+    condensing_kernels,
     expand_finite,
     scale_condensed,
     scale_measurement,
@@ -100,6 +99,16 @@ class DaqpBackend:
         self.lower = self.lower0.copy()
         self.Bx = np.zeros((N * nh, nx))
         self.sense = np.zeros(self.n_var + n_general, dtype=np.int32)
+        # what the condensing kernels read and write, gathered once (the buffers are fixed)
+        px, py = qp.position_indices
+        self._stage = (qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
+                       qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
+                       qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step,
+                       qp.u_lower, qp.u_upper)
+        self._scratch = (self._M, self._G, self._e, self._W, self._Y, self._WB, self._D,
+                         self._lam, self._lin)
+        self._out = (self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx)
+        self._condense, self._condensed_gradient = condensing_kernels(nx, nu)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
@@ -151,16 +160,7 @@ class DaqpBackend:
 
         ``gradient`` false leaves the condensed linear term to :meth:`refresh_gradient`.
         """
-        qp = self.qp
-        px, py = qp.position_indices
-        condense(
-            qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
-            qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
-            qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step, qp.u_lower,
-            qp.u_upper, self._M, self._G, self._e, self._W, self._Y, self._WB, self._D,
-            self._lam, self._lin,
-            self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx, gradient,
-        )
+        self._condense(self._stage, self._scratch, self._out, gradient)
         H, A = self.H, self.A
         if self._unit:
             # D H D and A D: the QP in v / d (A's columns are v's)
@@ -173,10 +173,7 @@ class DaqpBackend:
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
-        qp = self.qp
-        condensed_gradient(qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.cost_H, qp.cost_g, qp.r_delta,
-                           qp.lm_weight, qp.u_prev, qp.slack_linear, self._e, self._lam, self._lin,
-                           self.f0)
+        self._condensed_gradient(self._stage, self._scratch, self._out)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
