@@ -99,8 +99,18 @@ def _rhs(p, x, f, cx, cy, out):  # pragma: no cover - compiled
     on the velocity over ground (Fossen's ``nu_r = nu - nu_c``). A lag time constant
     ``<= 0`` makes that input act at once (its actuator state is then held).
     """
+    _rhs_rotated(p, x, f, math.cos(x[2]), math.sin(x[2]), cx, cy, out)
+
+
+@njit(cache=True, inline="always")
+def _rhs_rotated(p, x, f, c, s, cx, cy, out):  # pragma: no cover - compiled
+    """:func:`_rhs` with the heading's cosine ``c`` and sine ``s`` given.
+
+    The chain rule needs them too and computes them once: the compiler cannot tell that
+    ``x[2]`` is unchanged in between, and the second pair cost an eighth of a
+    linearisation.
+    """
     nf = int(p[0])
-    c, s = math.cos(x[2]), math.sin(x[2])
     u, v, r = x[3], x[4], x[5]
     if p[1] > 0.5:
         for j in range(nf):
@@ -231,7 +241,8 @@ def _rk4_linearisation(p, x, f, h, out, A, B):  # pragma: no cover - compiled
     for stage in range(4):
         a = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
         w = (h / 6.0) if (stage == 0 or stage == 3) else (h / 3.0)
-        _rhs(p, y, f, 0.0, 0.0, k)
+        c, s = math.cos(y[2]), math.sin(y[2])
+        _rhs_rotated(p, y, f, c, s, 0.0, 0.0, k)
         if stage == 0:  # k_1 + 2 k_2 + 2 k_3 + k_4, left to right as _rk4 adds them
             for i in range(n):
                 slopes[i] = k[i]
@@ -240,7 +251,6 @@ def _rk4_linearisation(p, x, f, h, out, A, B):  # pragma: no cover - compiled
             for i in range(n):
                 slopes[i] = slopes[i] + twice * k[i]
         _velocity_jacobian(p, y, f, S)
-        c, s = math.cos(y[2]), math.sin(y[2])
         u, v = y[3], y[4]
         j02 = -s * u - c * v  # d x'/d psi and d y'/d psi
         j12 = c * u - s * v
