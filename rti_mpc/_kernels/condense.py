@@ -89,7 +89,7 @@ def _condense(stage, scratch, out, gradient, nx, nu):
                 value += dyn_A[k, i, j] * e[k, j]
             e[k + 1, i] = value
     if n_rows > 0:
-        _sensitivities(dyn_A, dyn_B, n_free, M, G)
+        _sensitivities(dyn_A, dyn_B, n_free, M, G, nx, nu)
     # backward, from W_{N+1} = 0 and Y_{N+1} = 0. Every inner loop runs along a row
     # (independent multiply-adds, which the compiler vectorises; dot products would
     # chain their additions). H first collects the upper block triangle U of the
@@ -227,14 +227,15 @@ def _condense(stage, scratch, out, gradient, nx, nu):
             upper0[n_var + r] = INF
 
 
-@njit(cache=True)
-def _sensitivities(dyn_A, dyn_B, n_free, M, G):
+@njit(cache=True, inline="always")
+def _sensitivities(dyn_A, dyn_B, n_free, M, G, nx, nu):
     """``M_{k+1} = A_k M_k`` and ``G_{k+1} = A_k G_k + B_k S_k`` from ``M_0 = I``, ``G_0 = 0``.
 
     x_k depends on the inputs applied before stage k only: columns of G_k from
-    ``nu min(k, Nc)`` on are zero, and their products are not formed.
+    ``nu min(k, Nc)`` on are zero, and their products are not formed. ``nx``, ``nu``:
+    the sizes (constants in the sized copies of :func:`condense`).
     """
-    n_stages, nx, nu = dyn_B.shape
+    n_stages = dyn_B.shape[0]
     last = n_free - 1
     M[0, :, :] = 0.0
     G[0, :, :] = 0.0
