@@ -149,14 +149,17 @@ def test_a_given_model_gets_no_damping_by_default():
 
 @pytest.mark.parametrize("unit_scaling, stages", [(True, None), (False, None), (True, (30, 10)),
                                                    (False, (30, 10))])
-def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages):
+@pytest.mark.parametrize("solver", ["daqp", "box kernel"])
+def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages, solver):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
     The whole run at the current towards +y, the tracker's QPs. Measured with the
     file's 20-stage tracker: scaled, none capped and a median of 1 iteration; in SI
     units 5 capped at 1000 iterations (each a fallback to the previous solution) and a
     median of 15. With the 30 stages (and 10 free) it had before: 135 capped, a median
-    of 479; scaled, none and 1.
+    of 479; scaled, none and 1. The backend solves this QP (only bounds) with its box
+    kernel, whose multiplier test is relative to the size of its terms: in either unit
+    none capped, a median of at most 3 iterations.
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
@@ -165,6 +168,8 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
         scenario = dataclasses.replace(scenario, tracker=dataclasses.replace(
             scenario.tracker, horizon=stages[0], control_horizon=stages[1]))
     controller = rti_mpc.Controller.from_scenario(scenario)
+    assert controller.tracker.core.backend.box
+    controller.tracker.core.backend.box = solver == "box kernel"
     plant = DynamicPlant(scenario.vehicle_model, current=(0.2, math.pi / 2))
     x = np.array(scenario.initial_state)
     capped, iterations = 0, []
@@ -175,7 +180,7 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
             capped += controller.tracker.info.status is rti_mpc.SolverStatus.MAX_ITER_REACHED
             iterations.append(controller.tracker.info.iterations)
             x = plant.step(x, nu, scenario.dt)
-    if unit_scaling:
+    if unit_scaling or solver == "box kernel":
         assert capped == 0 and np.median(iterations) <= 3
     elif stages is None:
         assert capped >= 1 and np.median(iterations) >= 10

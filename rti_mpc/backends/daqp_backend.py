@@ -17,6 +17,7 @@ import time
 import daqp
 import numpy as np
 
+from .._kernels import box_qp
 from .._kernels.condense import (
     condensed_measurement,
     condensing_kernels,
@@ -33,6 +34,9 @@ __all__ = ["DaqpBackend"]
 
 _SOFT = 8  # DAQP's sense flag of a soft constraint
 _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
+# a QP with only bounds and at most this many variables is solved by the box kernel: its
+# Cholesky factorisations (n^3 / 6 each) stay below DAQP's fixed cost up to about here
+BOX_KERNEL_LIMIT = 60
 
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
 _STATUS = {
@@ -40,6 +44,11 @@ _STATUS = {
     -1: SolverStatus.PRIMAL_INFEASIBLE, -3: SolverStatus.DUAL_INFEASIBLE,
     -4: SolverStatus.MAX_ITER_REACHED, -5: SolverStatus.NON_CONVEX,
     -7: SolverStatus.TIME_LIMIT_REACHED,
+}
+_BOX_STATUS = {
+    box_qp.SOLVED: SolverStatus.SOLVED, box_qp.INFEASIBLE: SolverStatus.PRIMAL_INFEASIBLE,
+    box_qp.MAX_ITER: SolverStatus.MAX_ITER_REACHED, box_qp.NOT_CONVEX: SolverStatus.NON_CONVEX,
+    box_qp.NON_FINITE: SolverStatus.NON_FINITE_SOLUTION,
 }
 
 
@@ -52,6 +61,14 @@ class DaqpBackend:
     solution is the stage QP's (each slack at the optimum equals its row's
     violation). With ``slack_quadratic = 0`` the slacks are explicit variables.
 
+    A QP with only simple bounds (a layer without rate limits and clearance rows, as
+    every built-in tracker) of at most ``BOX_KERNEL_LIMIT`` variables is not handed to
+    DAQP: :func:`rti_mpc._kernels.box_qp.box_feedback` solves it exactly (a primal
+    active-set method on the same condensed QP, warm-started the same way) in the
+    feedback's one kernel call, which costs less than DAQP's Python interface alone.
+    Should it stop without a solution (more than ``5 n + 10`` iterations: cycling; or a
+    Hessian that is not positive definite), DAQP solves the same QP in the same call.
+
     Parameters
     ----------
     qp : StageQp
@@ -59,6 +76,8 @@ class DaqpBackend:
     settings : SolverSettings
         ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
         DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
+        The box kernel stops after ``min(max_iter, 5 n + 10)`` active-set iterations (no
+        time limit: each costs a factorisation of at most ``BOX_KERNEL_LIMIT`` variables).
         With ``unit_scaling`` DAQP solves for each free input divided by its larger bound
         magnitude (``StageQp.input_scales``) if any of those lies outside [0.01, 100]
         (forces in newtons; not the kinematic model's speeds and rates, whose QP is then
@@ -109,6 +128,18 @@ class DaqpBackend:
                          self._lam, self._lin)
         self._out = (self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx)
         self._condense, self._condensed_gradient = condensing_kernels(nx, nu)
+        self.box = n_general == 0 and self.n_var <= BOX_KERNEL_LIMIT
+        """Whether the QP (only simple bounds) is solved by the box kernel, not by DAQP."""
+        if self.box:
+            n = self.n_var
+            self._box_work = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
+                              np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
+                              np.zeros((n, n)))
+            self._box_scales = np.ones(n)
+            # each iteration frees or holds one bound: a warm start needs a few, a cold one
+            # about n; more means cycling, and DAQP takes the QP over
+            self._box_iterations = min(settings.max_iter, 5 * n + 10)
+        self._H_solved = self.H  # the QP's H as solved (D H D with unit scaling)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
@@ -120,6 +151,8 @@ class DaqpBackend:
             np.any((scales < _UNIT_RANGE[0]) | (scales > _UNIT_RANGE[1])))
         if self._unit:
             self._scales()
+            if self.box:
+                self._box_scales = self._d
         self._setup()
 
     def _scales(self) -> None:
@@ -166,6 +199,9 @@ class DaqpBackend:
             # D H D and A D: the QP in v / d (A's columns are v's)
             scale_condensed(self.H, self.A, self._d, self._Hs, self._As)
             H, A = self._Hs, self._As
+        self._H_solved = H
+        if self.box:
+            return  # the feedback's kernel factorises H itself
         if A.shape[0]:
             self._model.update(H=H, A=A)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
@@ -177,6 +213,21 @@ class DaqpBackend:
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
+        if self.box:
+            status = self._box_feedback(warm_start)
+            if status in (SolverStatus.SOLVED, SolverStatus.NON_FINITE_SOLUTION):
+                return status
+            # it cycled (or H is not positive definite): the same QP to DAQP
+            box_iterations, box_time = self.iterations, self.solve_time
+            self._model.update(H=self._H_solved)
+            status = self._daqp_feedback(warm_start)
+            self.iterations += box_iterations
+            self.solve_time += box_time
+            return status
+        return self._daqp_feedback(warm_start)
+
+    def _daqp_feedback(self, warm_start: bool) -> SolverStatus:
+        """:meth:`feedback` by DAQP."""
         qp = self.qp
         condensed_measurement(self.f0, self.F, self.lower0, self.Bx, qp.x0,
                               self.first_position_row, self.f, self.lower, warm_start, qp.w,
@@ -202,6 +253,18 @@ class DaqpBackend:
                              self.first_position_row, qp.w, qp.slack, qp.x):
             return SolverStatus.NON_FINITE_SOLUTION
         return status
+
+    def _box_feedback(self, warm_start: bool) -> SolverStatus:
+        """:meth:`feedback` by the box kernel (``box``): one call, DAQP not involved."""
+        qp = self.qp
+        t0 = time.perf_counter_ns()
+        status, self.iterations = box_qp.box_feedback(
+            self.f0, self.F, self._H_solved, self.lower0, self.upper0, self._box_scales, qp.x0,
+            warm_start, 1e-9, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.x, *self._box_work,
+            self._box_iterations,
+        )
+        self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
+        return _BOX_STATUS.get(status, SolverStatus.UNSOLVED)
 
     def shift_duals(self) -> None:
         """Nothing to shift: the active set is guessed from the shifted primal iterate."""

@@ -1,0 +1,196 @@
+"""An exact solver for the condensed QP of a layer with only simple bounds, inside one kernel.
+
+A layer without rate limits and clearance rows (every tracker of the built-in
+scenarios) condenses to ``min 1/2 v'Hv + f'v`` over a box: no general rows. For
+that QP a primal active-set method needs nothing but Cholesky factorisations of
+``H``'s free block, a few per sample when warm-started from the shifted solution.
+Run in the same kernel as the measurement's terms and the expansion of the solution,
+it replaces three calls into DAQP's Python interface (its update of H alone cost
+8.5 us for the REMUS tracker's 20 variables), and it is exact in the same sense as
+DAQP: the solution of the equality-constrained QP on the final active set, whose
+multipliers have the right signs.
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .dynamics import linear_rollout
+from .geometry import INF
+
+SOLVED, INFEASIBLE, MAX_ITER, NOT_CONVEX, NON_FINITE = 1, -1, -4, -5, -9
+_AT_LOWER, _FREE, _AT_UPPER = -1, 0, 1
+_ROUNDING = 1e-12  # multipliers this small against their terms' size count as zero
+
+
+@njit(cache=True)
+def _cholesky_free(H, state, index, L):
+    """Factor ``H[F, F] = L L'`` for the free set F (``state == 0``), listed into ``index``.
+
+    Returns the number of free variables, or -1 if the block is not positive definite.
+    """
+    n_free = 0
+    for i in range(H.shape[0]):
+        if state[i] == _FREE:
+            index[n_free] = i
+            n_free += 1
+    for a in range(n_free):
+        for b in range(a + 1):
+            value = H[index[a], index[b]]
+            for c in range(b):
+                value -= L[a, c] * L[b, c]
+            if a == b:
+                if not value > 0.0:  # NaN too
+                    return -1
+                L[a, a] = math.sqrt(value)
+            else:
+                L[a, b] = value / L[b, b]
+    return n_free
+
+
+@njit(cache=True)
+def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_iter):
+    """``min 1/2 v'Hv + f'v`` subject to ``lower <= v <= upper``, H positive definite.
+
+    A primal active-set method. ``v`` (n,) holds the start on entry (clipped into the
+    box here) and the solution on return; ``state`` (n,) the working set on entry
+    (-1: held at its lower bound, 1: at its upper bound, 0: free; a bound that is
+    infinite is never held) and the final active set on return. Each iteration
+    minimises over the free variables with the others held (a Cholesky factorisation
+    of their block of H), then either stops at the first bound in the way (which joins
+    the working set) or, at the minimum, frees the held variable whose multiplier has
+    the wrong sign (the most negative, relative to the size of the terms it sums),
+    until none has. ``gradient``, ``step`` (n,), ``index`` (n,) int64 and ``L`` (n, n)
+    are scratch.
+
+    Returns
+    -------
+    status, iterations : int, int
+        ``SOLVED``; ``INFEASIBLE`` if a lower bound exceeds its upper one;
+        ``NOT_CONVEX`` if a free block of H is not positive definite; ``MAX_ITER``
+        after ``max_iter`` iterations.
+    """
+    n = v.shape[0]
+    for i in range(n):
+        if lower[i] > upper[i]:
+            return INFEASIBLE, 0
+        if state[i] == _AT_LOWER and lower[i] <= -INF or state[i] == _AT_UPPER and upper[i] >= INF:
+            state[i] = _FREE
+        if state[i] == _AT_LOWER:
+            v[i] = lower[i]
+        elif state[i] == _AT_UPPER:
+            v[i] = upper[i]
+        else:
+            v[i] = min(max(v[i], lower[i]), upper[i])
+    for iteration in range(1, max_iter + 1):
+        for i in range(n):
+            value = f[i]
+            for j in range(n):
+                value += H[i, j] * v[j]
+            gradient[i] = value
+        n_free = _cholesky_free(H, state, index, L)
+        if n_free < 0:
+            return NOT_CONVEX, iteration
+        # the step to the minimum over the free variables: L L' p = -g (on F)
+        for a in range(n_free):
+            value = -gradient[index[a]]
+            for c in range(a):
+                value -= L[a, c] * step[c]
+            step[a] = value / L[a, a]
+        for a in range(n_free - 1, -1, -1):
+            value = step[a]
+            for c in range(a + 1, n_free):
+                value -= L[c, a] * step[c]
+            step[a] = value / L[a, a]
+        # the first bound in the way, if any
+        length = 1.0
+        blocking = -1
+        for a in range(n_free):
+            i, p = index[a], step[a]
+            if p < 0.0 and lower[i] > -INF:
+                reach = (lower[i] - v[i]) / p
+                if reach < length:
+                    length, blocking = reach, a
+            elif p > 0.0 and upper[i] < INF:
+                reach = (upper[i] - v[i]) / p
+                if reach < length:
+                    length, blocking = reach, a
+        length = max(length, 0.0)
+        for a in range(n_free):
+            i = index[a]
+            # in the box up to rounding already: the clip keeps it there to the last bit
+            v[i] = min(max(v[i] + length * step[a], lower[i]), upper[i])
+        if blocking >= 0:
+            i = index[blocking]
+            state[i] = _AT_LOWER if step[blocking] < 0.0 else _AT_UPPER
+            v[i] = lower[i] if state[i] == _AT_LOWER else upper[i]
+            continue
+        # at the minimum on this working set: the held variables' multipliers
+        worst = -1
+        worst_value = 0.0
+        for i in range(n):
+            if state[i] == _FREE:
+                continue
+            value = f[i]
+            size = abs(f[i])
+            for j in range(n):
+                term = H[i, j] * v[j]
+                value += term
+                size += abs(term)
+            # held at the lower bound, the cost must not fall with v_i (g_i >= 0); at
+            # the upper bound it must not fall as v_i shrinks (g_i <= 0)
+            signed = value if state[i] == _AT_LOWER else -value
+            relative = signed / (size + 1e-300)
+            if relative < -_ROUNDING and relative < worst_value:
+                worst, worst_value = i, relative
+        if worst < 0:
+            return SOLVED, iteration
+        state[worst] = _FREE
+    return MAX_ITER, max_iter
+
+
+@njit(cache=True)
+def box_feedback(f0, F, H, lower0, upper0, d, x0, warm, tolerance, w, dyn_A, dyn_B, dyn_c,
+                 x_out, f, lower, upper, state, v, gradient, step, index, L, max_iter):
+    """The dense backend's feedback for a QP with only simple bounds, in one call.
+
+    The measurement's term ``f = f0 + F x0``; the QP in ``v / d`` (``H`` is already
+    ``D H D``: ``d`` (n,) holds the variables' scales, ones for none), warm-started
+    from the shifted inputs ``w`` (Nc, nu) with the bounds they touch (within
+    ``tolerance``) held, or cold with none held (``warm`` false); solved by
+    :func:`solve_box_qp`; then ``w`` becomes the solution and ``x_out`` (N+1, nx) its
+    states under the linearised dynamics from ``x0``. ``f``, ``lower``, ``upper``,
+    ``state``, ``v``, ``gradient``, ``step``, ``index``, ``L``: scratch of the QP's
+    size. Returns the status (``NON_FINITE`` if the solution is not finite, and then
+    nothing is written) and the iterations.
+    """
+    n, nx = F.shape
+    nu = w.shape[1]
+    for i in range(n):
+        value = f0[i]
+        for p in range(nx):
+            value += F[i, p] * x0[p]
+        f[i] = value * d[i]
+        lower[i] = lower0[i] / d[i] if lower0[i] > -INF else -INF
+        upper[i] = upper0[i] / d[i] if upper0[i] < INF else INF
+        v[i] = w[i // nu, i % nu] / d[i]
+        state[i] = _FREE
+        if warm:
+            if lower[i] > -INF and v[i] <= lower[i] + tolerance:
+                state[i] = _AT_LOWER
+            elif upper[i] < INF and v[i] >= upper[i] - tolerance:
+                state[i] = _AT_UPPER
+    status, iterations = solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L,
+                                      max_iter)
+    if status != SOLVED:
+        return status, iterations
+    for i in range(n):
+        v[i] *= d[i]
+        if not math.isfinite(v[i]):
+            return NON_FINITE, iterations
+    for i in range(n):
+        w[i // nu, i % nu] = v[i]
+    linear_rollout(x0, w, dyn_A, dyn_B, dyn_c, x_out)
+    return SOLVED, iterations
