@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_backends import TOLERANCE, _dense_solution, _random_point
+from test_backends import TOLERANCE, _backend_solution, _dense_solution, _random_point
 
 import rti_mpc
 import rti_mpc.backends.daqp_backend as daqp_backend
@@ -146,15 +146,7 @@ def test_the_box_kernel_solves_the_trackers_qp_as_the_dense_reference(seed):
     w_lin *= 3.0  # far outside the box: the solution has active bounds
     dense = dense_qp.tracker_qp(settings, ref, x_lin, w_lin, x0, nu_prev)
     expected = _dense_solution(dense)
-    core = tracker.core
-    tracker.cost.reference[:] = ref
-    core.x_lin[:] = x_lin
-    core.w_lin[:] = w_lin
-    core.qp.u_prev[:] = nu_prev
-    core._linearise(tracker.cost)
-    core.qp.x0[:] = x0
-    assert core.backend.feedback(False) is SolverStatus.SOLVED
-    got = core.qp.z.copy()
+    got = _backend_solution(tracker, ref, x_lin, w_lin, x0, nu_prev)
     w = got[3 * (settings.horizon + 1):].reshape(settings.control_horizon, 3)
     assert np.isclose(np.abs(w), settings.limits.upper, rtol=0.0, atol=1e-9).any()  # bounds active
     assert np.max(np.abs(got - expected)) <= TOLERANCE["daqp"] * max(1.0, np.abs(expected).max())
