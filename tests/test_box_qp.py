@@ -105,6 +105,44 @@ def test_a_hessian_that_is_not_positive_definite_is_reported():
     assert status == box_qp.NOT_CONVEX
 
 
+def test_numbers_that_are_not_finite_are_reported_not_solved():
+    """A NaN in f, or in a row of H that only a held variable's multiplier reads, has no
+    sign to trust: reported, never "solved" (the backend then hands the QP to DAQP)."""
+    held = np.full(3, -1, dtype=np.int64)
+    f = np.array([np.nan, 1.0, 1.0])
+    status, *_ = _solve(np.eye(3), f, -np.ones(3), np.ones(3), np.zeros(3), held)
+    assert status == box_qp.NON_FINITE
+    H = np.eye(3)
+    H[0, 1] = H[1, 0] = np.nan
+    status, *_ = _solve(H, np.ones(3), -np.ones(3), np.ones(3), np.zeros(3), held)
+    assert status == box_qp.NON_FINITE
+    lower = -np.ones(3)
+    lower[1] = np.nan
+    status, *_ = _solve(np.eye(3), np.ones(3), lower, np.ones(3), np.zeros(3), held)
+    assert status == box_qp.INFEASIBLE
+
+
+def test_a_start_that_is_not_finite_starts_inside_the_box():
+    H, f, lower, upper = _random_box_qp(np.random.default_rng(3), 5, 0.0)
+    start = np.array([np.nan, np.inf, -np.inf, 0.5, np.nan])
+    status, _, v, _ = _solve(H, f, lower, upper, start, np.zeros(5, dtype=np.int64))
+    assert status == box_qp.SOLVED
+    np.testing.assert_allclose(v, _daqp(H, f, lower, upper), rtol=0.0, atol=1e-9)
+
+
+def test_a_variable_with_equal_bounds_stays_held():
+    """Freeing it could only hold it again: two iterations lost each time."""
+    H, f, lower, upper = _random_box_qp(np.random.default_rng(5), 6, 0.0)
+    lower[2] = upper[2] = 0.25
+    f[2] = 1e3  # its multiplier has the wrong sign at either bound it could be held at
+    state = np.zeros(6, dtype=np.int64)
+    state[2] = 1
+    _, _, solved, solved_state = _solve(H, f, lower, upper, np.zeros(6), np.zeros(6, dtype=np.int64))
+    status, iterations, v, _ = _solve(H, f, lower, upper, solved, solved_state)
+    assert status == box_qp.SOLVED and iterations == 1 and v[2] == 0.25
+    np.testing.assert_allclose(v, _daqp(H, f, lower, upper), rtol=0.0, atol=1e-9)
+
+
 def test_the_iteration_cap_is_reported():
     """From a cold start each bound that becomes active costs one iteration."""
     n = 6
@@ -118,6 +156,22 @@ def test_the_iteration_cap_is_reported():
 
 
 # ------------------------------------------------------------------- inside the backend
+
+
+@pytest.fixture()
+def kernel_statuses(monkeypatch):
+    """The box kernel's own statuses, call by call (a pass-through spy): a backend test
+    that passes with DAQP taking every QP over would prove nothing about the kernel."""
+    statuses = []
+    kernel = box_qp.box_feedback
+
+    def spy(*args):
+        status, iterations = kernel(*args)
+        statuses.append(status)
+        return status, iterations
+
+    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", spy)
+    return statuses
 
 
 def _box_tracker(**solver):
@@ -140,7 +194,7 @@ def test_the_backend_takes_the_box_kernel_exactly_for_bounds_only_qps():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_the_box_kernel_solves_the_trackers_qp_as_the_dense_reference(seed):
+def test_the_box_kernel_solves_the_trackers_qp_as_the_dense_reference(seed, kernel_statuses):
     settings, tracker = _box_tracker()
     ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, tracker, seed)
     w_lin *= 3.0  # far outside the box: the solution has active bounds
@@ -150,10 +204,11 @@ def test_the_box_kernel_solves_the_trackers_qp_as_the_dense_reference(seed):
     w = got[3 * (settings.horizon + 1):].reshape(settings.control_horizon, 3)
     assert np.isclose(np.abs(w), settings.limits.upper, rtol=0.0, atol=1e-9).any()  # bounds active
     assert np.max(np.abs(got - expected)) <= TOLERANCE["daqp"] * max(1.0, np.abs(expected).max())
+    assert kernel_statuses == [box_qp.SOLVED]
 
 
 @pytest.mark.parametrize("name", ["circle", "otter-circle"])
-def test_a_closed_loop_through_the_box_kernel_is_the_loop_through_daqp(name):
+def test_a_closed_loop_through_the_box_kernel_is_the_loop_through_daqp(name, kernel_statuses):
     """The trackers' QPs by the kernel or by DAQP: the same loop up to the solvers' rounding."""
     runs = []
     for box in (True, False):
@@ -170,17 +225,32 @@ def test_a_closed_loop_through_the_box_kernel_is_the_loop_through_daqp(name):
             states.append(x.copy())
         runs.append(np.array(states))
     np.testing.assert_allclose(runs[0], runs[1], rtol=0.0, atol=1e-8)
+    # every QP of the first run solved by the kernel itself (the cold start's several)
+    assert len(kernel_statuses) >= 120 and set(kernel_statuses) == {box_qp.SOLVED}
 
 
-def test_daqp_takes_over_a_qp_the_kernel_did_not_solve(monkeypatch):
-    settings, tracker = _box_tracker()
-    plan = np.zeros((settings.horizon + 1, 3))
-    plan[:, 0] = np.linspace(0.0, 0.45, settings.horizon + 1)
-    expected = tracker.step(np.zeros(3), plan).copy()
-    tracker.reset()
-    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback",
-                        lambda *args: (box_qp.MAX_ITER, 7))
-    got = tracker.step(np.zeros(3), plan)
-    assert tracker.info.status is SolverStatus.SOLVED and not tracker.info.fallback
-    assert tracker.info.iterations >= 7  # the kernel's count, then DAQP's
-    np.testing.assert_allclose(got, expected, rtol=0.0, atol=1e-9)
+@pytest.mark.parametrize("failure", [box_qp.MAX_ITER, box_qp.NOT_CONVEX, box_qp.NON_FINITE])
+@pytest.mark.parametrize("name", ["circle", "supply-circle"])  # the supply vessel: unit scaling
+def test_daqp_takes_over_a_qp_the_kernel_did_not_solve(name, failure, monkeypatch):
+    """Whatever the kernel's failure, DAQP solves the same QP in the same call: the run is
+    DAQP's own, and each QP's iterations are the kernel's 7 plus DAQP's."""
+    scenario = rti_mpc.load_scenario(name).with_solver(backend="daqp")
+    runs = {}
+    for kernel in ("off", "failing"):
+        if kernel == "failing":
+            monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", lambda *args: (failure, 7))
+        controller = rti_mpc.Controller.from_scenario(scenario)
+        backend = controller.tracker.core.backend
+        assert backend.box and backend._unit == (name == "supply-circle")
+        backend.box = kernel == "failing"
+        model, info = controller.tracker.model, controller.tracker.info
+        x = np.array(scenario.initial_state, dtype=float)
+        commands, iterations = [], []
+        for n in range(40):
+            commands.append(controller.step(x, n * scenario.dt).copy())
+            assert info.status is SolverStatus.SOLVED and not info.fallback
+            iterations.append(info.iterations - (7 * info.qp_count if kernel == "failing" else 0))
+            x = model.step(x, commands[-1], scenario.dt)
+        runs[kernel] = np.array(commands), iterations
+    np.testing.assert_array_equal(runs["failing"][0], runs["off"][0])
+    assert runs["failing"][1] == runs["off"][1]

@@ -22,6 +22,7 @@ import pytest
 import velocity_loop
 
 import rti_mpc
+import rti_mpc.backends.daqp_backend as daqp_backend
 import rti_mpc.metrics
 from rti_mpc.errors import ScenarioError
 from rti_mpc.models import preset
@@ -150,7 +151,8 @@ def test_a_given_model_gets_no_damping_by_default():
 @pytest.mark.parametrize("unit_scaling, stages", [(True, None), (False, None), (True, (30, 10)),
                                                    (False, (30, 10))])
 @pytest.mark.parametrize("solver", ["daqp", "box kernel"])
-def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages, solver):
+def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages, solver,
+                                                                   monkeypatch):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
     The whole run at the current towards +y, the tracker's QPs. Measured with the
@@ -159,7 +161,8 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     median of 15. With the 30 stages (and 10 free) it had before: 135 capped, a median
     of 479; scaled, none and 1. The backend solves this QP (only bounds) with its box
     kernel, whose multiplier test is relative to the size of its terms: in either unit
-    none capped, a median of at most 3 iterations.
+    none capped, a median of at most 3 iterations (the kernel's own statuses: DAQP
+    takes over any QP the kernel does not solve, and that must not hide here).
     """
     scenario = load_scenario(FIXTURES / "supply-circle.toml")
     assert scenario.tracker.solver.unit_scaling
@@ -170,6 +173,14 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     controller = rti_mpc.Controller.from_scenario(scenario)
     assert controller.tracker.core.backend.box
     controller.tracker.core.backend.box = solver == "box kernel"
+    kernel, statuses = daqp_backend.box_qp.box_feedback, []
+
+    def spy(*args):
+        status, count = kernel(*args)
+        statuses.append(status)
+        return status, count
+
+    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", spy)
     plant = DynamicPlant(scenario.vehicle_model, current=(0.2, math.pi / 2))
     x = np.array(scenario.initial_state)
     capped, iterations = 0, []
@@ -180,6 +191,8 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
             capped += controller.tracker.info.status is rti_mpc.SolverStatus.MAX_ITER_REACHED
             iterations.append(controller.tracker.info.iterations)
             x = plant.step(x, nu, scenario.dt)
+    if solver == "box kernel":
+        assert len(statuses) >= scenario.steps and set(statuses) == {daqp_backend.box_qp.SOLVED}
     if unit_scaling or solver == "box kernel":
         assert capped == 0 and np.median(iterations) <= 3
     elif stages is None:

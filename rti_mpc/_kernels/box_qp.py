@@ -65,25 +65,34 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
     until none has. ``gradient``, ``step`` (n,), ``index`` (n,) int64 and ``L`` (n, n)
     are scratch.
 
+    A variable whose bounds are equal is held throughout; a start that is not finite
+    starts from the box's point nearest zero.
+
     Returns
     -------
     status, iterations : int, int
-        ``SOLVED``; ``INFEASIBLE`` if a lower bound exceeds its upper one;
-        ``NOT_CONVEX`` if a free block of H is not positive definite; ``MAX_ITER``
-        after ``max_iter`` iterations.
+        ``SOLVED``; ``INFEASIBLE`` if a lower bound exceeds its upper one (or one is
+        NaN); ``NOT_CONVEX`` if a free block of H is not positive definite;
+        ``NON_FINITE`` if ``f`` or a multiplier is not finite; ``MAX_ITER`` after
+        ``max_iter`` iterations.
     """
     n = v.shape[0]
     for i in range(n):
-        if lower[i] > upper[i]:
+        if not lower[i] <= upper[i]:
             return INFEASIBLE, 0
+        if not math.isfinite(f[i]):
+            return NON_FINITE, 0
         if state[i] == _AT_LOWER and lower[i] <= -INF or state[i] == _AT_UPPER and upper[i] >= INF:
             state[i] = _FREE
+        if lower[i] == upper[i]:
+            state[i] = _AT_LOWER
         if state[i] == _AT_LOWER:
             v[i] = lower[i]
         elif state[i] == _AT_UPPER:
             v[i] = upper[i]
         else:
-            v[i] = min(max(v[i], lower[i]), upper[i])
+            start = v[i] if math.isfinite(v[i]) else 0.0
+            v[i] = min(max(start, lower[i]), upper[i])
     for iteration in range(1, max_iter + 1):
         for i in range(n):
             value = f[i]
@@ -131,7 +140,7 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
         worst = -1
         worst_value = 0.0
         for i in range(n):
-            if state[i] == _FREE:
+            if state[i] == _FREE or lower[i] == upper[i]:
                 continue
             value = f[i]
             size = abs(f[i])
@@ -143,6 +152,8 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
             # the upper bound it must not fall as v_i shrinks (g_i <= 0)
             signed = value if state[i] == _AT_LOWER else -value
             relative = signed / (size + 1e-300)
+            if not math.isfinite(relative):  # NaN or inf in H: no sign to trust
+                return NON_FINITE, iteration
             if relative < -_ROUNDING and relative < worst_value:
                 worst, worst_value = i, relative
         if worst < 0:

@@ -34,9 +34,11 @@ __all__ = ["DaqpBackend"]
 
 _SOFT = 8  # DAQP's sense flag of a soft constraint
 _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
-# a QP with only bounds and at most this many variables is solved by the box kernel: its
-# Cholesky factorisations (n^3 / 6 each) stay below DAQP's fixed cost up to about here
-BOX_KERNEL_LIMIT = 60
+# a QP with only bounds and at most this many variables is solved by the box kernel. It
+# factorises anew at each iteration (n^3 / 6), and a cold start takes about n iterations:
+# measured cold, 27 us against DAQP's 28 at 20 variables, 165-205 against 74-101 at 40;
+# warm (one iteration), 3 us at 20 and 6-8 us at 60, where DAQP's interface alone costs more
+BOX_KERNEL_LIMIT = 30
 
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
 _STATUS = {
@@ -62,12 +64,14 @@ class DaqpBackend:
     violation). With ``slack_quadratic = 0`` the slacks are explicit variables.
 
     A QP with only simple bounds (a layer without rate limits and clearance rows, as
-    every built-in tracker) of at most ``BOX_KERNEL_LIMIT`` variables is not handed to
-    DAQP: :func:`rti_mpc._kernels.box_qp.box_feedback` solves it exactly (a primal
-    active-set method on the same condensed QP, warm-started the same way) in the
-    feedback's one kernel call, which costs less than DAQP's Python interface alone.
-    Should it stop without a solution (more than ``5 n + 10`` iterations: cycling; or a
-    Hessian that is not positive definite), DAQP solves the same QP in the same call.
+    every built-in tracker) of at most ``BOX_KERNEL_LIMIT`` variables, and no
+    ``time_limit``, is not handed to DAQP: :func:`rti_mpc._kernels.box_qp.box_feedback`
+    solves it exactly (a primal active-set method on the same condensed QP, warm-started
+    from the same shifted solution) in the feedback's one kernel call, which costs less
+    than DAQP's Python interface alone. Should it stop without a solution (its budget of
+    ``min(max_iter, 5 n + 10)`` iterations spent, a Hessian that is not positive
+    definite, bounds that admit nothing, numbers that are not finite), DAQP solves the
+    same QP in the same call.
 
     Parameters
     ----------
@@ -76,8 +80,9 @@ class DaqpBackend:
     settings : SolverSettings
         ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
         DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
-        The box kernel stops after ``min(max_iter, 5 n + 10)`` active-set iterations (no
-        time limit: each costs a factorisation of at most ``BOX_KERNEL_LIMIT`` variables).
+        The box kernel stops after ``min(max_iter, 5 n + 10)`` active-set iterations, and
+        DAQP may then take up to ``max_iter`` more; it cannot keep a time limit, so a
+        ``time_limit`` leaves every QP to DAQP.
         With ``unit_scaling`` DAQP solves for each free input divided by its larger bound
         magnitude (``StageQp.input_scales``) if any of those lies outside [0.01, 100]
         (forces in newtons; not the kinematic model's speeds and rates, whose QP is then
@@ -128,16 +133,19 @@ class DaqpBackend:
                          self._lam, self._lin)
         self._out = (self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx)
         self._condense, self._condensed_gradient = condensing_kernels(nx, nu)
-        self.box = n_general == 0 and self.n_var <= BOX_KERNEL_LIMIT
-        """Whether the QP (only simple bounds) is solved by the box kernel, not by DAQP."""
+        self.box = (n_general == 0 and self.n_var <= BOX_KERNEL_LIMIT
+                    and settings.time_limit is None)
+        """Whether the QP (only simple bounds) is solved by the box kernel, not by DAQP
+        (fixed at construction; tests switch it off to compare with DAQP)."""
         if self.box:
             n = self.n_var
             self._box_work = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
                               np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
                               np.zeros((n, n)))
             self._box_scales = np.ones(n)
-            # each iteration frees or holds one bound: a warm start needs a few, a cold one
-            # about n; more means cycling, and DAQP takes the QP over
+            # a budget: each iteration frees or holds one bound, so a warm start needs a
+            # few and a cold one about n (an ill-conditioned QP may need more: DAQP then
+            # takes it over)
             self._box_iterations = min(settings.max_iter, 5 * n + 10)
         self._H_solved = self.H  # the QP's H as solved (D H D with unit scaling)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
@@ -215,9 +223,10 @@ class DaqpBackend:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
         if self.box:
             status = self._box_feedback(warm_start)
-            if status in (SolverStatus.SOLVED, SolverStatus.NON_FINITE_SOLUTION):
+            if status is SolverStatus.SOLVED:
                 return status
-            # it cycled (or H is not positive definite): the same QP to DAQP
+            # the budget spent, H not positive definite, or numbers not finite: the same
+            # QP to DAQP
             box_iterations, box_time = self.iterations, self.solve_time
             self._model.update(H=self._H_solved)
             status = self._daqp_feedback(warm_start)
@@ -255,7 +264,11 @@ class DaqpBackend:
         return status
 
     def _box_feedback(self, warm_start: bool) -> SolverStatus:
-        """:meth:`feedback` by the box kernel (``box``): one call, DAQP not involved."""
+        """:meth:`feedback` by the box kernel (``box``): one call, DAQP not involved.
+
+        ``solve_time`` is that whole call's (the measurement's terms and the states'
+        rollout included).
+        """
         qp = self.qp
         t0 = time.perf_counter_ns()
         status, self.iterations = box_qp.box_feedback(
