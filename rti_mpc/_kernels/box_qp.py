@@ -84,7 +84,7 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
             return NON_FINITE, 0
         if state[i] == _AT_LOWER and lower[i] <= -INF or state[i] == _AT_UPPER and upper[i] >= INF:
             state[i] = _FREE
-        if lower[i] == upper[i]:
+        if lower[i] == upper[i] and -INF < lower[i] < INF:
             state[i] = _AT_LOWER
         if state[i] == _AT_LOWER:
             v[i] = lower[i]
@@ -140,7 +140,7 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
         worst = -1
         worst_value = 0.0
         for i in range(n):
-            if state[i] == _FREE or lower[i] == upper[i]:
+            if state[i] == _FREE or lower[i] == upper[i]:  # held for good (finite: above)
                 continue
             value = f[i]
             size = abs(f[i])

@@ -36,8 +36,9 @@ _SOFT = 8  # DAQP's sense flag of a soft constraint
 _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
 # a QP with only bounds and at most this many variables is solved by the box kernel. It
 # factorises anew at each iteration (n^3 / 6), and a cold start takes about n iterations:
-# measured cold, 27 us against DAQP's 28 at 20 variables, 165-205 against 74-101 at 40;
-# warm (one iteration), 3 us at 20 and 6-8 us at 60, where DAQP's interface alone costs more
+# measured (a banded QP, nearly every bound active at its solution) cold, 27 us against
+# DAQP's 28 at 20 variables, 165-205 against 74-101 at 40; warm (one iteration), 3 us at 20
+# and 6-8 us at 60, where DAQP's interface alone costs more
 BOX_KERNEL_LIMIT = 30
 
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
