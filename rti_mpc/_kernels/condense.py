@@ -383,7 +383,7 @@ def condensed_gradient(stage, scratch, out):
 # The built-in models' sizes (the kinematic model's; the Otter's and the REMUS'; the
 # supply vessel's) as constants, whose short loops the compiler unrolls: condensing runs
 # 1.15-1.25x faster. One entry point per size, so that a process compiles only those
-# of the models it uses (each unrolled copy takes seconds to compile).
+# of the models it uses (each unrolled copy takes about 10 s to compile).
 
 
 @njit(cache=True)
