@@ -158,21 +158,6 @@ def test_the_iteration_cap_is_reported():
 # ------------------------------------------------------------------- inside the backend
 
 
-@pytest.fixture()
-def kernel_statuses(monkeypatch):
-    """The box kernel's own statuses, call by call (a pass-through spy): a backend test
-    that passes with DAQP taking every QP over would prove nothing about the kernel."""
-    statuses = []
-    kernel = box_qp.box_feedback
-
-    def spy(*args):
-        status, iterations = kernel(*args)
-        statuses.append(status)
-        return status, iterations
-
-    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", spy)
-    return statuses
-
 
 def _box_tracker(**solver):
     """A tracker without rate limits: its condensed QP has only simple bounds."""

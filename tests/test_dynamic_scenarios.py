@@ -152,7 +152,7 @@ def test_a_given_model_gets_no_damping_by_default():
                                                    (False, (30, 10))])
 @pytest.mark.parametrize("solver", ["daqp", "box kernel"])
 def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling, stages, solver,
-                                                                   monkeypatch):
+                                                                   kernel_statuses):
     """The supply-circle file's ``unit_scaling``: in newtons, DAQP cycles on the tracker's QP.
 
     The whole run at the current towards +y, the tracker's QPs. Measured with the
@@ -173,14 +173,6 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
     controller = rti_mpc.Controller.from_scenario(scenario)
     assert controller.tracker.core.backend.box
     controller.tracker.core.backend.box = solver == "box kernel"
-    kernel, statuses = daqp_backend.box_qp.box_feedback, []
-
-    def spy(*args):
-        status, count = kernel(*args)
-        statuses.append(status)
-        return status, count
-
-    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", spy)
     plant = DynamicPlant(scenario.vehicle_model, current=(0.2, math.pi / 2))
     x = np.array(scenario.initial_state)
     capped, iterations = 0, []
@@ -192,7 +184,8 @@ def test_daqp_needs_the_inputs_in_their_bounds_on_the_supply_vessel(unit_scaling
             iterations.append(controller.tracker.info.iterations)
             x = plant.step(x, nu, scenario.dt)
     if solver == "box kernel":
-        assert len(statuses) >= scenario.steps and set(statuses) == {daqp_backend.box_qp.SOLVED}
+        assert (len(kernel_statuses) >= scenario.steps
+                and set(kernel_statuses) == {daqp_backend.box_qp.SOLVED})
     if unit_scaling or solver == "box kernel":
         assert capped == 0 and np.median(iterations) <= 3
     elif stages is None:

@@ -17,7 +17,7 @@ import math
 
 from numba import njit
 
-from .dynamics import linear_rollout
+from .condense import condensed_measurement, expand_finite, scale_measurement
 from .geometry import INF
 
 SOLVED, INFEASIBLE, MAX_ITER, NOT_CONVEX, NON_FINITE = 1, -1, -4, -5, -9
@@ -163,45 +163,38 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
 
 
 @njit(cache=True)
-def box_feedback(f0, F, H, lower0, upper0, d, x0, warm, tolerance, w, dyn_A, dyn_B, dyn_c,
-                 x_out, f, lower, upper, state, v, gradient, step, index, L, max_iter):
+def box_feedback(f0, F, H, lower0, upper0, Bx, A, d, x0, warm, first_position_row, w, slack,
+                 dyn_A, dyn_B, dyn_c, x_out, f, lower, sense, f_s, lower_s, upper_s, state, v,
+                 gradient, step, index, L, max_iter):
     """The dense backend's feedback for a QP with only simple bounds, in one call.
 
-    The measurement's term ``f = f0 + F x0``; the QP in ``v / d`` (``H`` is already
-    ``D H D``: ``d`` (n,) holds the variables' scales, ones for none), warm-started
-    from the shifted inputs ``w`` (Nc, nu) with the bounds they touch (within
-    ``tolerance``) held, or cold with none held (``warm`` false); solved by
-    :func:`solve_box_qp`; then ``w`` becomes the solution and ``x_out`` (N+1, nx) its
-    states under the linearised dynamics from ``x0``. ``f``, ``lower``, ``upper``,
-    ``state``, ``v``, ``gradient``, ``step``, ``index``, ``L``: scratch of the QP's
-    size. Returns the status (``NON_FINITE`` if the solution is not finite, and then
-    nothing is written) and the iterations.
+    What the DAQP path does, through the same kernels: the measurement's terms and the
+    warm start's active set from the shifted inputs ``w`` (:func:`condensed_measurement`
+    into ``f``, ``lower``, ``sense``; none held with ``warm`` false); the QP in ``v / d``
+    (:func:`scale_measurement` into ``f_s``, ``lower_s``, ``upper_s``; ``H`` is already
+    ``D H D``, ``d`` (n,) the variables' scales, ones for none); then
+    :func:`solve_box_qp` and the solution expanded into ``w``, ``slack`` and ``x_out``
+    (:func:`expand_finite`). ``A`` and ``Bx`` have no rows (no general rows: that is
+    what makes the QP a box). ``state``, ``v``, ``gradient``, ``step``, ``index``, ``L``
+    are the solver's scratch. Returns the status (``NON_FINITE`` if the solution is not
+    finite, and then nothing is written) and the iterations.
     """
-    n, nx = F.shape
-    nu = w.shape[1]
+    n = f0.shape[0]
+    condensed_measurement(f0, F, lower0, Bx, x0, first_position_row, f, lower, warm, w, slack,
+                          A, upper0, n, 0, sense)
+    scale_measurement(f, lower, upper0, d, d, f_s, lower_s, upper_s)
     for i in range(n):
-        value = f0[i]
-        for p in range(nx):
-            value += F[i, p] * x0[p]
-        f[i] = value * d[i]
-        lower[i] = lower0[i] / d[i] if lower0[i] > -INF else -INF
-        upper[i] = upper0[i] / d[i] if upper0[i] < INF else INF
-        v[i] = w[i // nu, i % nu] / d[i]
-        state[i] = _FREE
-        if warm:
-            if lower[i] > -INF and v[i] <= lower[i] + tolerance:
-                state[i] = _AT_LOWER
-            elif upper[i] < INF and v[i] >= upper[i] - tolerance:
-                state[i] = _AT_UPPER
-    status, iterations = solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L,
-                                      max_iter)
+        # DAQP's flags: bit 0 active, bit 1 at the lower bound
+        active, at_lower = (sense[i] & 1) != 0, (sense[i] & 2) != 0
+        state[i] = (_AT_LOWER if at_lower else _AT_UPPER) if active else _FREE
+        v[i] = w[i // w.shape[1], i % w.shape[1]] / d[i]
+    status, iterations = solve_box_qp(H, f_s, lower_s, upper_s, state, v, gradient, step,
+                                      index, L, max_iter)
     if status != SOLVED:
         return status, iterations
     for i in range(n):
         v[i] *= d[i]
-        if not math.isfinite(v[i]):
-            return NON_FINITE, iterations
-    for i in range(n):
-        w[i // nu, i % nu] = v[i]
-    linear_rollout(x0, w, dyn_A, dyn_B, dyn_c, x_out)
+    if not expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w, slack,
+                         x_out):
+        return NON_FINITE, iterations
     return SOLVED, iterations

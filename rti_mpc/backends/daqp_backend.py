@@ -140,6 +140,8 @@ class DaqpBackend:
         (fixed at construction; tests switch it off to compare with DAQP)."""
         if self.box:
             n = self.n_var
+            # the scaled measurement's terms, then the solver's state, v, gradient, step,
+            # index and factor
             self._box_work = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
                               np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.int64),
                               np.zeros((n, n)))
@@ -148,7 +150,6 @@ class DaqpBackend:
             # few and a cold one about n (an ill-conditioned QP may need more: DAQP then
             # takes it over)
             self._box_iterations = min(settings.max_iter, 5 * n + 10)
-        self._H_solved = self.H  # the QP's H as solved (D H D with unit scaling)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
@@ -162,6 +163,7 @@ class DaqpBackend:
             self._scales()
             if self.box:
                 self._box_scales = self._d
+        self._H_solved = self._Hs if self._unit else self.H  # the H the solvers are given
         self._setup()
 
     def _scales(self) -> None:
@@ -208,7 +210,6 @@ class DaqpBackend:
             # D H D and A D: the QP in v / d (A's columns are v's)
             scale_condensed(self.H, self.A, self._d, self._Hs, self._As)
             H, A = self._Hs, self._As
-        self._H_solved = H
         if self.box:
             return  # the feedback's kernel factorises H itself
         if A.shape[0]:
@@ -273,8 +274,9 @@ class DaqpBackend:
         qp = self.qp
         t0 = time.perf_counter_ns()
         status, self.iterations = box_qp.box_feedback(
-            self.f0, self.F, self._H_solved, self.lower0, self.upper0, self._box_scales, qp.x0,
-            warm_start, 1e-9, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.x, *self._box_work,
+            self.f0, self.F, self._H_solved, self.lower0, self.upper0, self.Bx, self.A,
+            self._box_scales, qp.x0, warm_start, self.first_position_row, qp.w, qp.slack,
+            qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.x, self.f, self.lower, self.sense, *self._box_work,
             self._box_iterations,
         )
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
