@@ -168,6 +168,7 @@ class ReplanningCost:
         self._px, self._py = model.position_indices
         self._speed_u, self._speed_v = model.speed_indices
         self._kinematic_layout = model.nx == 3 and tuple(self._pose_cols) == (0, 1, 2)
+        self._bound_core: RtiCore | None = None  # the core the buffer tables are of
 
     def seed_sides(self) -> None:
         """Give every obstacle with no side chosen the preferred passing side."""
@@ -313,6 +314,8 @@ class ReplanningCost:
     def linearise(self, core: RtiCore) -> float:
         """Fill the core's Gauss-Newton stage terms and clearance rows; return the cost."""
         s, obs = self.settings, self.obstacles
+        if self._bound_core is not core:
+            self._bind(core)
         if self.hard_clearance:
             if self.encounter_side.shape[0]:
                 K.encounter_sides(
@@ -321,18 +324,29 @@ class ReplanningCost:
                     self.preferred_side, self._cos_head_on, self.encounter_side,
                     self._encounter_next,
                 )
-            K.clearance_halfspaces(
-                core.x_lin, self.reference, self._px, self._py, self._heading, self.stage_a,
-                self.stage_b, obs.radius, self.obstacle_active, s.clearance_margin, self.sin_tilt,
-                self.side_memory, self.side_chosen, self._encounter_next, core.hs_normals,
-                core.hs_rhs,
+            K.clearance_halfspaces_bound(
+                self._clearance_buffers.addresses, self._px, self._py, self._heading,
+                s.clearance_margin, self.sin_tilt,
             )
-        return K.stage_gauss_newton(
-            core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
-            self._heading, self._px, self._py, self._speed_u, self._speed_v,
-            self.stage_a, self.stage_b, obs.radius, self.obstacle_active, s.S_obs, s.zeta, s.obstacle_range,
-            core.stage_hessian, core.stage_gradient,
+        return K.stage_gauss_newton_bound(
+            self._stage_buffers.addresses, self._heading, self._px, self._py, self._speed_u,
+            self._speed_v, s.S_obs, s.zeta, s.obstacle_range,
         )
+
+    def _bind(self, core: RtiCore) -> None:
+        """The kernels' buffer tables for the core this cost linearises for."""
+        obs = self.obstacles
+        self._stage_buffers = K.BufferTable(
+            K.STAGE_GAUSS_NEWTON_BUFFERS, core.x_lin, core.w_lin, self.reference,
+            self.state_weight, self.input_weight, self.stage_a, self.stage_b, obs.radius,
+            self.obstacle_active, core.stage_hessian, core.stage_gradient,
+        )
+        self._clearance_buffers = K.BufferTable(
+            K.CLEARANCE_HALFSPACES_BUFFERS, core.x_lin, self.reference, self.stage_a,
+            self.stage_b, obs.radius, self.obstacle_active, self.side_memory, self.side_chosen,
+            self._encounter_next, core.hs_normals, core.hs_rhs,
+        )
+        self._bound_core = core
 
 
 class Replanner:
@@ -387,6 +401,12 @@ class Replanner:
         self._plan_view.flags.writeable = False
         self._reference_view = self.cost.reference.view()
         self._reference_view.flags.writeable = False
+        cost = self.cost
+        self._publish_buffers = K.BufferTable(
+            K.PUBLISH_PLAN_BUFFERS, self.core.x_solution, self._plan, cost.side_memory,
+            cost.side_chosen, cost.encounter_side, cost._encounter_next, cost._now_a,
+            cost._now_b, cost.obstacles.radius, cost.obstacle_active,
+        )
 
     @property
     def info(self) -> StepInfo:
@@ -556,10 +576,8 @@ class Replanner:
         # the sides chosen this sample (and the encounter sides) are remembered once per
         # sample (see the kernels); the clearance is of stage 0 of the prediction: where
         # the obstacles are now
-        self.clearance = K.publish_plan(
-            core.x_solution, self._heading_index, core.heading_offset, x, self._plan,
-            cost.side_memory, cost.side_chosen, cost.preferred_side, cost.encounter_side,
-            cost._encounter_next, px, py, cost._now_a, cost._now_b, cost.obstacles.radius,
-            cost.obstacle_active,
+        self.clearance = K.publish_plan_bound(
+            self._publish_buffers.addresses, x, self._heading_index, core.heading_offset,
+            cost.preferred_side, px, py,
         )
         return self._plan_view

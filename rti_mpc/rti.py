@@ -243,6 +243,16 @@ class RtiCore:
         before :meth:`prepare`)."""
         # what the model's own rollouts add to f(x, u): d where the QP predicts with it
         self._model_offset = self.disturbance if self._disturbed else np.zeros(model.nx)
+        self._shift_buffers = K.BufferTable(
+            K.SHIFT_AND_LINEARISE_BUFFERS, self._functions, qp.z, qp.x, qp.w, qp.dyn_A,
+            qp.dyn_B, qp.dyn_c, self._x_next, self._z_lin,
+        )
+        self._accept_buffers = K.BufferTable(
+            K.ACCEPT_SOLUTION_BUFFERS, qp.x, qp.w, qp.slack, qp.x0, self._x_lin_saved,
+            self._w_lin_saved, qp.cost_H, qp.cost_g, qp.r_delta, qp.u_prev, qp.lm_weight,
+            self._last_first_input, self._last_change, self._chatter_threshold, self._damping,
+            self._lm_base, qp.u_lower, qp.u_upper, qp.rate_step, self._bound_slack,
+        )
         self.info = StepInfo()
         self._nominal()
         self.backend = make_backend(qp, solver)
@@ -400,10 +410,9 @@ class RtiCore:
             # shift, keep the prediction on the heading branch nearest zero (the backends'
             # tolerances are absolute, so the numbers must not grow with every turn) and
             # linearise the model, in one kernel call
-            turns = K.shift_and_linearise(
-                self._functions, qp.z, qp.x, qp.w, qp.slack_offset,
-                qp.n_stages, qp.n_rows, self.dt, self._heading, qp.dyn_A, qp.dyn_B, qp.dyn_c,
-                self._x_next, self._z_lin,
+            turns = K.shift_and_linearise_bound(
+                self._shift_buffers.addresses, qp.slack_offset, qp.n_stages, qp.n_rows,
+                self.dt, self._heading,
             )
             self.heading_offset += turns * _TWO_PI
             if self._disturbed:
@@ -688,13 +697,8 @@ class RtiCore:
         the fallback then starts from.
         """
         qp = self.qp
-        objective = K.accept_solution(
-            qp.x, qp.w, qp.slack, qp.x0, self._x_lin_saved, self._w_lin_saved, qp.cost_H,
-            qp.cost_g, qp.stage_cost, qp.r_delta, qp.u_prev, qp.lm_weight,
-            qp.slack_quadratic, qp.slack_linear, adapt, self._last_first_input,
-            self._last_change, self._chatter_threshold, self._damping, self._lm_base,
-            qp.u_lower, qp.u_upper, qp.rate_step, self._bound_slack,
-        )
+        objective = K.accept_solution_bound(self._accept_buffers.addresses, qp.stage_cost,
+                                            qp.slack_quadratic, qp.slack_linear, adapt)
         if math.isnan(objective):
             qp.z[:] = self._z_lin
             return False

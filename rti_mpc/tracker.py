@@ -58,13 +58,20 @@ class TrackingCost:
         self._heading = -1 if model.heading_index is None else model.heading_index
         self._px, self._py = model.position_indices
         self._speed_u, self._speed_v = model.speed_indices
+        self._bound_core: RtiCore | None = None  # the core the buffer table is of
 
     def linearise(self, core: RtiCore) -> float:
         """Fill the core's Gauss-Newton stage terms; return the cost at the linearisation."""
-        return K.stage_gauss_newton(
-            core.x_lin, core.w_lin, self.reference, self.state_weight, self.input_weight,
-            self._heading, self._px, self._py, self._speed_u, self._speed_v,
-            *_NO_OBSTACLES, 0.0, 1.0, math.inf, core.stage_hessian, core.stage_gradient,
+        if self._bound_core is not core:
+            self._buffers = K.BufferTable(
+                K.STAGE_GAUSS_NEWTON_BUFFERS, core.x_lin, core.w_lin, self.reference,
+                self.state_weight, self.input_weight, *_NO_OBSTACLES, core.stage_hessian,
+                core.stage_gradient,
+            )
+            self._bound_core = core
+        return K.stage_gauss_newton_bound(
+            self._buffers.addresses, self._heading, self._px, self._py, self._speed_u,
+            self._speed_v, 0.0, 1.0, math.inf,
         )
 
 

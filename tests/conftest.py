@@ -19,12 +19,12 @@ def kernel_statuses(monkeypatch):
     """The box kernel's own statuses, call by call (a pass-through spy): a backend test
     that passes with DAQP taking every QP over would prove nothing about the kernel."""
     statuses = []
-    kernel = daqp_backend.box_qp.box_feedback
+    kernel = daqp_backend.box_qp.box_feedback_bound
 
     def spy(*args):
         status, iterations = kernel(*args)
         statuses.append(status)
         return status, iterations
 
-    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", spy)
+    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback_bound", spy)
     return statuses

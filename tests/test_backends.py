@@ -219,20 +219,29 @@ def test_circle_is_the_first_release_closed_loop_up_to_the_affine_term_rounding(
         c[:, 2] = 0.0
 
     original = StageQp.linearise_dynamics
-    fused = rti_mpc._kernels.shift_and_linearise
+    fused = rti_mpc._kernels.shift_and_linearise_bound
+    tables = {}  # the buffer tables the cores build, by their address arrays
+
+    class RecordedTable(rti_mpc._kernels.BufferTable):
+        __slots__ = ()
+
+        def __init__(self, layout, *arrays):
+            super().__init__(layout, *arrays)
+            tables[id(self.addresses)] = self
 
     def linearise_with_closed_form(self):
         original(self)
         closed_form(self.x, self.w, self.dt, self.dyn_c)
 
-    def fused_with_closed_form(functions, z, x, w, *rest):
-        turns = fused(functions, z, x, w, *rest)
-        h, c = rest[3], rest[7]
-        closed_form(x, w, h, c)
+    def fused_with_closed_form(buffers, slack_offset, n_stages, n_rows, h, heading):
+        turns = fused(buffers, slack_offset, n_stages, n_rows, h, heading)
+        arrays = tables[id(buffers)].arrays  # functions, z, x, w, A, B, c, ...
+        closed_form(arrays[2], arrays[3], h, arrays[6])
         return turns
 
     monkeypatch.setattr(StageQp, "linearise_dynamics", linearise_with_closed_form)
-    monkeypatch.setattr(rti_mpc._kernels, "shift_and_linearise", fused_with_closed_form)
+    monkeypatch.setattr(rti_mpc._kernels, "BufferTable", RecordedTable)
+    monkeypatch.setattr(rti_mpc._kernels, "shift_and_linearise_bound", fused_with_closed_form)
     exact = simulate(_first_release("circle"))
     np.testing.assert_array_equal(exact["states"], RELEASE1["circle_states"])
 

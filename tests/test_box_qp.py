@@ -223,7 +223,8 @@ def test_daqp_takes_over_a_qp_the_kernel_did_not_solve(name, failure, monkeypatc
     runs = {}
     for kernel in ("off", "failing"):
         if kernel == "failing":
-            monkeypatch.setattr(daqp_backend.box_qp, "box_feedback", lambda *args: (failure, 7))
+            monkeypatch.setattr(daqp_backend.box_qp, "box_feedback_bound",
+                                lambda *args: (failure, 7))
         controller = rti_mpc.Controller.from_scenario(scenario)
         backend = controller.tracker.core.backend
         assert backend.box and backend._unit == (name == "supply-circle")

@@ -15,7 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rti_mpc._kernels.buffers import BufferTable
 from rti_mpc._kernels.condense import (
+    CONDENSE_BUFFERS,
     condense,
     condensed_gradient,
     condensing_kernels,
@@ -142,19 +144,18 @@ def _condensed(qp, slack_quadratic, slack_linear, explicit_slacks, has_rates=Tru
         Bx=np.full((N * nh, nx), np.nan),
     )
     kernel = condensing_kernels(nx, nu)[0] if unrolled else condense
-    kernel(*_tuples(qp, out, slack_quadratic, slack_linear, has_rates), True)
+    kernel(_buffers(qp, out), slack_quadratic, slack_linear, 0, 1, has_rates, True)
     return out
 
 
-def _tuples(qp, out, slack_quadratic=1e4, slack_linear=10.0, has_rates=True):
-    """The kernels' (stage, scratch, out) tuples of these arrays."""
-    stage = (qp["x_lin"], qp["w_lin"], qp["dyn_A"], qp["dyn_B"], qp["dyn_c"], qp["stage_hessian"],
-             qp["stage_gradient"], qp["r_delta"], qp["lm_weight"], qp["u_prev"], slack_quadratic,
-             slack_linear, qp["normals"], qp["rhs"], 0, 1, has_rates, qp["rate_step"],
-             qp["u_lower"], qp["u_upper"])
+def _buffers(qp, out):
+    """The kernels' buffer table of these arrays (which the dicts keep alive)."""
+    stage = tuple(qp[k] for k in ("x_lin", "w_lin", "dyn_A", "dyn_B", "dyn_c", "stage_hessian",
+                                  "stage_gradient", "r_delta", "lm_weight", "u_prev", "normals",
+                                  "rhs", "rate_step", "u_lower", "u_upper"))
     scratch = tuple(out[k] for k in ("M", "G", "e", "W", "Y", "WB", "D", "lam", "lin"))
     outputs = tuple(out[k] for k in ("H", "f0", "F", "A", "lower0", "upper0", "Bx"))
-    return stage, scratch, outputs
+    return BufferTable(CONDENSE_BUFFERS, *stage, *scratch, *outputs).addresses
 
 
 def _close(got, expected):
@@ -212,7 +213,7 @@ def test_the_gradient_refresh_alone_gives_the_same_linear_term(seed, unrolled):
     got = _condensed(qp, 1e4, 10.0, False, unrolled=unrolled)
     qp["stage_gradient"] = rng.normal(size=qp["stage_gradient"].shape)
     refresh = condensing_kernels(6, 2)[1] if unrolled else condensed_gradient
-    refresh(*_tuples(qp, got))
+    refresh(_buffers(qp, got), 10.0)
     _close(got["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
 
 
@@ -228,8 +229,8 @@ def test_the_unrolled_kernels_are_the_generic_ones_to_the_bit(nx, nu, nh):
     for name, value in generic.items():
         np.testing.assert_array_equal(sized[name], value, err_msg=name)
     qp["stage_gradient"] = np.random.default_rng(8).normal(size=qp["stage_gradient"].shape)
-    condensed_gradient(*_tuples(qp, generic))
-    gradient_sized(*_tuples(qp, sized))
+    condensed_gradient(_buffers(qp, generic), 10.0)
+    gradient_sized(_buffers(qp, sized), 10.0)
     np.testing.assert_array_equal(sized["f0"], generic["f0"])
     assert condensing_kernels(4, 1) == (condense, condensed_gradient)  # no copy: the generic one
 

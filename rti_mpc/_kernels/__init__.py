@@ -6,11 +6,25 @@ preallocated buffers, so the hot path allocates nothing. All are compiled with
 references and obstacles; ``costs`` the Gauss-Newton stage terms; ``encounters``
 the passing-side rule; ``dynamics`` the model over the horizon and the iterate's
 shift; ``sparse`` and ``condense`` write the stage QP into each backend's form.
+The hot path calls the kernels of many buffers through their bound entry points
+(``*_bound``): the buffers cross as one table of addresses (``buffers``), which
+costs a fraction of unboxing each array.
 """
 
+from .buffers import BufferTable
 from .condense import condense, condensed_feedback, expand_condensed, guess_active_set
-from .costs import adapt_damping, clearance_halfspaces, gauss_newton_value, stage_gauss_newton
+from .costs import (
+    CLEARANCE_HALFSPACES_BUFFERS,
+    STAGE_GAUSS_NEWTON_BUFFERS,
+    adapt_damping,
+    clearance_halfspaces,
+    clearance_halfspaces_bound,
+    gauss_newton_value,
+    stage_gauss_newton,
+    stage_gauss_newton_bound,
+)
 from .dynamics import (
+    SHIFT_AND_LINEARISE_BUFFERS,
     add_disturbance,
     all_finite,
     clip_inputs,
@@ -20,6 +34,7 @@ from .dynamics import (
     position_defect,
     rollout,
     shift_and_linearise,
+    shift_and_linearise_bound,
     shift_duals,
 )
 from .encounters import encounter_sides
@@ -36,17 +51,25 @@ from .geometry import (
     wrap_angle,
 )
 from .phases import (
+    ACCEPT_SOLUTION_BUFFERS,
+    PUBLISH_PLAN_BUFFERS,
     accept_solution,
+    accept_solution_bound,
     first_input,
     pin_measurement,
     place_rows,
     publish_plan,
+    publish_plan_bound,
     record_progress,
     sample_plan,
 )
 from .sparse import fill_sparse
 
 __all__ = [
+    "BufferTable", "CLEARANCE_HALFSPACES_BUFFERS", "STAGE_GAUSS_NEWTON_BUFFERS",
+    "clearance_halfspaces_bound", "stage_gauss_newton_bound", "ACCEPT_SOLUTION_BUFFERS",
+    "accept_solution_bound", "SHIFT_AND_LINEARISE_BUFFERS", "shift_and_linearise_bound",
+    "PUBLISH_PLAN_BUFFERS", "publish_plan_bound",
     "INF", "accept_solution", "adapt_damping", "add_disturbance", "all_finite",
     "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
     "encounter_sides", "estimate_disturbance",

@@ -17,6 +17,7 @@ import math
 
 from numba import njit
 
+from .buffers import floats1, floats2, floats3, int32s1, integers1
 from .condense import condensed_measurement, expand_finite, scale_measurement
 from .geometry import INF
 
@@ -198,3 +199,24 @@ def box_feedback(f0, F, H, lower0, upper0, Bx, A, d, x0, warm, first_position_ro
                          x_out):
         return NON_FINITE, iterations
     return SOLVED, iterations
+
+
+BOX_FEEDBACK_BUFFERS = ("f1 f2 f2 f1 f1 f2 f2 f1 f1 f2 f2 f3 f3 f2 f2 f1 f1 j1"
+                        " f1 f1 f1 i1 f1 f1 f1 i1 f2")
+"""The buffers of :func:`box_feedback_bound`: f0, F, H, lower0, upper0, Bx, A, d, x0, w,
+slack, dyn_A, dyn_B, dyn_c, x_out, f, lower, sense, then the scratch f_s, lower_s,
+upper_s, state, v, gradient, step, index, L."""
+
+
+@njit(cache=True)
+def box_feedback_bound(buffers, warm, first_position_row, max_iter):
+    """:func:`box_feedback` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    b = buffers
+    return box_feedback(
+        floats1(b, 0), floats2(b, 1), floats2(b, 2), floats1(b, 3), floats1(b, 4),
+        floats2(b, 5), floats2(b, 6), floats1(b, 7), floats1(b, 8), warm, first_position_row,
+        floats2(b, 9), floats2(b, 10), floats3(b, 11), floats3(b, 12), floats2(b, 13),
+        floats2(b, 14), floats1(b, 15), floats1(b, 16), int32s1(b, 17), floats1(b, 18),
+        floats1(b, 19), floats1(b, 20), integers1(b, 21), floats1(b, 22), floats1(b, 23),
+        floats1(b, 24), integers1(b, 25), floats2(b, 26), max_iter,
+    )

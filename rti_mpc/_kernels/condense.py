@@ -16,6 +16,7 @@ from typing import Any
 
 from numba import njit
 
+from .buffers import floats1, floats2, floats3, int32s1
 from .dynamics import linear_rollout
 from .geometry import INF
 from .sparse import scale_bounds, scale_gradient
@@ -326,20 +327,40 @@ def _gradient(x_lin, w_lin, dyn_A, dyn_B, stage_hessian, stage_gradient, r_delta
         f0[m] += slack_linear
 
 
-# The entry points. ``stage`` is the tuple (x_lin, w_lin, dyn_A, dyn_B, dyn_c,
-# stage_hessian, stage_gradient, r_delta, lm_weight, u_prev, slack_quadratic, slack_linear,
-# normals, rhs, position_x, position_y, has_rates, rate_step, u_lower, u_upper) of the stage
-# QP, ``scratch`` (M, G, e, W, Y, WB, D, lam, lin), ``out`` (H, f0, F, A, lower0, upper0,
-# Bx): tuples, which a backend builds once (its buffers are fixed), so that each entry
-# point below is one call of an inlined body (Python passes a call of more than 30
-# arguments as one tuple, which numba cannot inline).
+CONDENSE_BUFFERS = ("f2 f2 f3 f3 f2 f3 f2 f1 f1 f1 f3 f2 f1 f1 f1"  # the stage QP's
+                    " f3 f3 f2 f3 f3 f2 f3 f2 f1"  # scratch
+                    " f2 f1 f2 f2 f1 f1 f2")  # the condensed QP
+"""The buffers of the condensing entry points, for a ``BufferTable``: the stage QP's
+x_lin, w_lin, dyn_A, dyn_B, dyn_c, stage_hessian, stage_gradient, r_delta, lm_weight,
+u_prev, normals, rhs, rate_step, u_lower, u_upper; the scratch M, G, e, W, Y, WB, D,
+lam, lin; the condensed QP's H, f0, F, A, lower0, upper0, Bx."""
+
+
+@njit(cache=True, inline="always")
+def _tuples(b, slack_quadratic, slack_linear, position_x, position_y, has_rates):
+    """The (stage, scratch, out) tuples the inlined bodies read, rebuilt from ``b``."""
+    stage = (floats2(b, 0), floats2(b, 1), floats3(b, 2), floats3(b, 3), floats2(b, 4),
+             floats3(b, 5), floats2(b, 6), floats1(b, 7), floats1(b, 8), floats1(b, 9),
+             slack_quadratic, slack_linear, floats3(b, 10), floats2(b, 11), position_x,
+             position_y, has_rates, floats1(b, 12), floats1(b, 13), floats1(b, 14))
+    scratch = (floats3(b, 15), floats3(b, 16), floats2(b, 17), floats3(b, 18), floats3(b, 19),
+               floats2(b, 20), floats3(b, 21), floats2(b, 22), floats1(b, 23))
+    out = (floats2(b, 24), floats1(b, 25), floats2(b, 26), floats2(b, 27), floats1(b, 28),
+           floats1(b, 29), floats2(b, 30))
+    return stage, scratch, out
+
+
+# The entry points take the buffers as one table (a backend builds it once: its buffers are
+# fixed) and the stage QP's scalars: slack_quadratic, slack_linear, position_x, position_y
+# and has_rates. Each is one call of an inlined body.
 
 
 @njit(cache=True)
-def condense(stage, scratch, out, gradient=True):
+def condense(buffers, slack_quadratic, slack_linear, position_x, position_y, has_rates,
+             gradient=True):
     """Write the condensed QP ``min 1/2 v'Hv + (f0 + F x0)'v, lower <= [v; A v] <= upper``.
 
-    ``stage``, ``scratch`` and ``out`` are the tuples above (sizes below). ``v = [w, s]``
+    ``buffers`` holds the arrays of :data:`CONDENSE_BUFFERS` (sizes below). ``v = [w, s]``
     when H has room for the slacks (n = Nc nu + N nh): then each soft row carries its
     slack explicitly; with ``v = w`` (n = Nc nu) the soft rows are written without
     slacks, for a solver that prices their violation itself.
@@ -362,11 +383,13 @@ def condense(stage, scratch, out, gradient=True):
     S_k' B_k' Y_{k+1} + Y_{k+1}' B_k S_k`` and ``F = Y_0'``. That is N nx^2 (nx + n_w)
     operations, not N nx n_w^2; past the control horizon ``Y`` has one input's columns.
     """
+    stage, scratch, out = _tuples(buffers, slack_quadratic, slack_linear, position_x,
+                                  position_y, has_rates)
     _condense(stage, scratch, out, gradient, stage[0].shape[1], stage[1].shape[1])
 
 
 @njit(cache=True)
-def condensed_gradient(stage, scratch, out):
+def condensed_gradient(buffers, slack_linear):
     """The condensed linear term ``f0`` from the stage terms and the free response ``e`` of :func:`condense`.
 
     Apart from :func:`condense` (which calls it) so that a cost whose gradient changed
@@ -375,8 +398,9 @@ def condensed_gradient(stage, scratch, out):
     ``l_k`` reach the inputs through the adjoint ``lambda_k = l_k + A_k' lambda_{k+1}``:
     ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
     It reads ``e`` and writes ``lam`` (2, nx) and ``lin`` (nz,) of ``scratch`` and ``f0``
-    of ``out`` (the tuples of :func:`condense`).
+    (the buffers of :func:`condense`).
     """
+    stage, scratch, out = _tuples(buffers, 0.0, slack_linear, 0, 1, False)
     _condensed_gradient(stage, scratch, out, stage[0].shape[1], stage[1].shape[1])
 
 
@@ -387,32 +411,44 @@ def condensed_gradient(stage, scratch, out):
 
 
 @njit(cache=True)
-def _condense_3x3(stage, scratch, out, gradient=True):
+def _condense_3x3(buffers, slack_quadratic, slack_linear, position_x, position_y, has_rates,
+                  gradient=True):
+    stage, scratch, out = _tuples(buffers, slack_quadratic, slack_linear, position_x,
+                                  position_y, has_rates)
     _condense(stage, scratch, out, gradient, 3, 3)
 
 
 @njit(cache=True)
-def _condense_6x2(stage, scratch, out, gradient=True):
-    _condense(stage, scratch, out, gradient, 6, 2)
-
-
-@njit(cache=True)
-def _condense_6x3(stage, scratch, out, gradient=True):
-    _condense(stage, scratch, out, gradient, 6, 3)
-
-
-@njit(cache=True)
-def _gradient_3x3(stage, scratch, out):
+def _gradient_3x3(buffers, slack_linear):
+    stage, scratch, out = _tuples(buffers, 0.0, slack_linear, 0, 1, False)
     _condensed_gradient(stage, scratch, out, 3, 3)
 
 
 @njit(cache=True)
-def _gradient_6x2(stage, scratch, out):
+def _condense_6x2(buffers, slack_quadratic, slack_linear, position_x, position_y, has_rates,
+                  gradient=True):
+    stage, scratch, out = _tuples(buffers, slack_quadratic, slack_linear, position_x,
+                                  position_y, has_rates)
+    _condense(stage, scratch, out, gradient, 6, 2)
+
+
+@njit(cache=True)
+def _gradient_6x2(buffers, slack_linear):
+    stage, scratch, out = _tuples(buffers, 0.0, slack_linear, 0, 1, False)
     _condensed_gradient(stage, scratch, out, 6, 2)
 
 
 @njit(cache=True)
-def _gradient_6x3(stage, scratch, out):
+def _condense_6x3(buffers, slack_quadratic, slack_linear, position_x, position_y, has_rates,
+                  gradient=True):
+    stage, scratch, out = _tuples(buffers, slack_quadratic, slack_linear, position_x,
+                                  position_y, has_rates)
+    _condense(stage, scratch, out, gradient, 6, 3)
+
+
+@njit(cache=True)
+def _gradient_6x3(buffers, slack_linear):
+    stage, scratch, out = _tuples(buffers, 0.0, slack_linear, 0, 1, False)
     _condensed_gradient(stage, scratch, out, 6, 3)
 
 
@@ -547,6 +583,38 @@ def expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_ou
     expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_out, slack_out,
                      x_out)
     return True
+
+
+CONDENSED_MEASUREMENT_BUFFERS = "f1 f2 f1 f2 f1 f1 f1 f2 f2 f2 f1 j1"
+"""The buffers of :func:`condensed_measurement_bound`: f0, F, lower0, Bx, x0, f, lower, w,
+slack, A, upper, sense."""
+
+
+@njit(cache=True)
+def condensed_measurement_bound(buffers, first_position_row, warm, first_soft, soft_flag):
+    """:func:`condensed_measurement` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    b = buffers
+    condensed_measurement(floats1(b, 0), floats2(b, 1), floats1(b, 2), floats2(b, 3),
+                          floats1(b, 4), first_position_row, floats1(b, 5), floats1(b, 6), warm,
+                          floats2(b, 7), floats2(b, 8), floats2(b, 9), floats1(b, 10),
+                          first_soft, soft_flag, int32s1(b, 11))
+
+
+EXPAND_FINITE_BUFFERS = "f1 f3 f3 f2 f2 f1 f2 f2 f2"
+"""The buffers of :func:`expand_finite_bound`: x0, dyn_A, dyn_B, dyn_c, A, lower, w_out,
+slack_out, x_out."""
+
+
+@njit(cache=True)
+def expand_finite_bound(v, buffers, first_position_row):
+    """:func:`expand_finite` of the solution ``v`` on the buffers of a ``BufferTable``.
+
+    ``v`` is an argument of its own: a solver's solution may be a new array each solve.
+    """
+    b = buffers
+    return expand_finite(v, floats1(b, 0), floats3(b, 1), floats3(b, 2), floats2(b, 3),
+                         floats2(b, 4), floats1(b, 5), first_position_row, floats2(b, 6),
+                         floats2(b, 7), floats2(b, 8))
 
 
 @njit(cache=True)

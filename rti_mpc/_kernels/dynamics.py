@@ -15,6 +15,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..models.functions import DYNAMICS_TYPE, JACOBIANS_TYPE, LINEARISATION_TYPE
+from .buffers import floats1, floats2, floats3, integers1
 from .geometry import wrap_angle
 
 _TWO_PI = 2.0 * math.pi
@@ -130,6 +131,23 @@ def shift_and_linearise(functions, z, x_view, w_view, slack_offset, n_slack_stag
     _linearise(functions, x_view, w_view, h, A, B, c, x_next)
     z_lin[:] = z
     return turns
+
+
+SHIFT_AND_LINEARISE_BUFFERS = "i1 f1 f2 f2 f3 f3 f2 f1 f1"
+"""The buffers of :func:`shift_and_linearise_bound`: functions, z, x_view, w_view, A, B,
+c, x_next, z_lin."""
+
+
+@njit(cache=True)
+def shift_and_linearise_bound(buffers, slack_offset, n_slack_stages, slack_per_stage, h,
+                              heading):
+    """:func:`shift_and_linearise` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    b = buffers
+    return shift_and_linearise(
+        integers1(b, 0), floats1(b, 1), floats2(b, 2), floats2(b, 3), slack_offset,
+        n_slack_stages, slack_per_stage, h, heading, floats3(b, 4), floats3(b, 5),
+        floats2(b, 6), floats1(b, 7), floats1(b, 8),
+    )
 
 
 @njit(cache=True)

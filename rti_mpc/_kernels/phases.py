@@ -14,6 +14,7 @@ import math
 
 from numba import njit
 
+from .buffers import flags1, floats1, floats2, floats3
 from .costs import adapt_damping, gauss_newton_value
 from .dynamics import clip_inputs
 from .geometry import min_active_clearance
@@ -79,6 +80,25 @@ def accept_solution(
     return value
 
 
+ACCEPT_SOLUTION_BUFFERS = "f2 f2 f2 f1 f2 f2 f3 f2 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1"
+"""The buffers of :func:`accept_solution_bound`: x, w, slack, x0, x_lin, w_lin,
+stage_hessian, stage_gradient, r_delta, u_prev, lm_weight, last_input, last_change,
+threshold, damping, lm_base, u_lower, u_upper, rate_step, bound_slack."""
+
+
+@njit(cache=True)
+def accept_solution_bound(buffers, stage_cost, slack_quadratic, slack_linear, adapt):
+    """:func:`accept_solution` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    b = buffers
+    return accept_solution(
+        floats2(b, 0), floats2(b, 1), floats2(b, 2), floats1(b, 3), floats2(b, 4),
+        floats2(b, 5), floats3(b, 6), floats2(b, 7), stage_cost, floats1(b, 8),
+        floats1(b, 9), floats1(b, 10), slack_quadratic, slack_linear, adapt, floats1(b, 11),
+        floats1(b, 12), floats1(b, 13), floats1(b, 14), floats1(b, 15), floats1(b, 16),
+        floats1(b, 17), floats1(b, 18), floats1(b, 19),
+    )
+
+
 @njit(cache=True)
 def publish_plan(
     x_solution, heading, offset, measured, plan, side_memory, side_chosen, preferred_side,
@@ -125,6 +145,23 @@ def place_rows(source, rows, cols, out):
     for k in range(out.shape[0]):
         for i in range(cols.shape[0]):
             out[k, cols[i]] = source[rows[k], i]
+
+
+PUBLISH_PLAN_BUFFERS = "f2 f2 f1 f1 f1 f1 f2 f2 f1 b1"
+"""The buffers of :func:`publish_plan_bound`: x_solution, plan, side_memory, side_chosen,
+encounter_side, encounter_next, obs_a, obs_b, obs_radius, obs_active."""
+
+
+@njit(cache=True)
+def publish_plan_bound(buffers, measured, heading, offset, preferred_side, position_x,
+                       position_y):
+    """:func:`publish_plan` on the buffers of a ``BufferTable`` and the measurement."""
+    b = buffers
+    return publish_plan(
+        floats2(b, 0), heading, offset, measured, floats2(b, 1), floats1(b, 2), floats1(b, 3),
+        preferred_side, floats1(b, 4), floats1(b, 5), position_x, position_y, floats2(b, 6),
+        floats2(b, 7), floats1(b, 8), flags1(b, 9),
+    )
 
 
 @njit(cache=True)

@@ -10,6 +10,7 @@ import math
 
 from numba import njit
 
+from .buffers import floats1, floats2, floats3, integers1, integers2, integers3
 from .geometry import INF
 
 
@@ -82,6 +83,29 @@ def fill_sparse(
             lower[row] = rhs[k, o]
             upper[row] = INF
     return constant
+
+
+FILL_SPARSE_BUFFERS = ("f2 f2 f3 f2 f1 i2 i1 f1 f1 f1 f1 f3 f3 f2 i1 i1 i1 i1 i2 f1 f3 f2 i3"
+                       " f1 f1 f1 f1 f1")
+"""The buffers of :func:`fill_sparse_bound`: x_lin, w_lin, stage_hessian, stage_gradient,
+p_const, p_stage_map, w_diag_map, q_const, r_delta, lm_weight, u_prev, dyn_A, dyn_B,
+dyn_c, a_rows, a_cols, b_rows, b_cols, dyn_map, rate_step, normals, rhs, hs_map, a_data,
+p_data, q, lower, upper."""
+
+
+@njit(cache=True)
+def fill_sparse_bound(buffers, stage_cost, dyn_row, has_rates, rate_row, hs_row, w_offset):
+    """:func:`fill_sparse` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    b = buffers
+    return fill_sparse(
+        floats2(b, 0), floats2(b, 1), floats3(b, 2), floats2(b, 3), stage_cost, floats1(b, 4),
+        integers2(b, 5), integers1(b, 6), floats1(b, 7), floats1(b, 8), floats1(b, 9),
+        floats1(b, 10), floats3(b, 11), floats3(b, 12), floats2(b, 13), integers1(b, 14),
+        integers1(b, 15), integers1(b, 16), integers1(b, 17), integers2(b, 18), dyn_row,
+        has_rates, rate_row, floats1(b, 19), floats3(b, 20), floats2(b, 21), integers3(b, 22),
+        hs_row, w_offset, floats1(b, 23), floats1(b, 24), floats1(b, 25), floats1(b, 26),
+        floats1(b, 27),
+    )
 
 
 @njit(cache=True)

@@ -18,10 +18,14 @@ import daqp
 import numpy as np
 
 from .._kernels import box_qp
+from .._kernels.buffers import BufferTable
 from .._kernels.condense import (
-    condensed_measurement,
+    CONDENSE_BUFFERS,
+    CONDENSED_MEASUREMENT_BUFFERS,
+    EXPAND_FINITE_BUFFERS,
+    condensed_measurement_bound,
     condensing_kernels,
-    expand_finite,
+    expand_finite_bound,
     scale_condensed,
     scale_measurement,
 )
@@ -125,14 +129,15 @@ class DaqpBackend:
         self.Bx = np.zeros((N * nh, nx))
         self.sense = np.zeros(self.n_var + n_general, dtype=np.int32)
         # what the condensing kernels read and write, gathered once (the buffers are fixed)
+        self._buffers = BufferTable(
+            CONDENSE_BUFFERS, qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
+            qp.r_delta, qp.lm_weight, qp.u_prev, qp.row_normals, qp.row_rhs, qp.rate_step,
+            qp.u_lower, qp.u_upper, self._M, self._G, self._e, self._W, self._Y, self._WB,
+            self._D, self._lam, self._lin, self.H, self.f0, self.F, self.A, self.lower0,
+            self.upper0, self.Bx,
+        )
         px, py = qp.position_indices
-        self._stage = (qp.x, qp.w, qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.cost_H, qp.cost_g,
-                       qp.r_delta, qp.lm_weight, qp.u_prev, qp.slack_quadratic, qp.slack_linear,
-                       qp.row_normals, qp.row_rhs, px, py, qp.has_rates, qp.rate_step,
-                       qp.u_lower, qp.u_upper)
-        self._scratch = (self._M, self._G, self._e, self._W, self._Y, self._WB, self._D,
-                         self._lam, self._lin)
-        self._out = (self.H, self.f0, self.F, self.A, self.lower0, self.upper0, self.Bx)
+        self._scalars = (qp.slack_quadratic, qp.slack_linear, px, py, qp.has_rates)
         self._condense, self._condensed_gradient = condensing_kernels(nx, nu)
         self.box = (n_general == 0 and self.n_var <= BOX_KERNEL_LIMIT
                     and settings.time_limit is None)
@@ -164,6 +169,20 @@ class DaqpBackend:
             if self.box:
                 self._box_scales = self._d
         self._H_solved = self._Hs if self._unit else self.H  # the H the solvers are given
+        self._measurement_buffers = BufferTable(
+            CONDENSED_MEASUREMENT_BUFFERS, self.f0, self.F, self.lower0, self.Bx, qp.x0, self.f,
+            self.lower, qp.w, qp.slack, self.A, self.upper0, self.sense,
+        )
+        self._expand_buffers = BufferTable(
+            EXPAND_FINITE_BUFFERS, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower, qp.w,
+            qp.slack, qp.x,
+        )
+        if self.box:
+            self._box_buffers = BufferTable(
+                box_qp.BOX_FEEDBACK_BUFFERS, self.f0, self.F, self._H_solved, self.lower0,
+                self.upper0, self.Bx, self.A, self._box_scales, qp.x0, qp.w, qp.slack, qp.dyn_A,
+                qp.dyn_B, qp.dyn_c, qp.x, self.f, self.lower, self.sense, *self._box_work,
+            )
         self._setup()
 
     def _scales(self) -> None:
@@ -204,7 +223,7 @@ class DaqpBackend:
 
         ``gradient`` false leaves the condensed linear term to :meth:`refresh_gradient`.
         """
-        self._condense(self._stage, self._scratch, self._out, gradient)
+        self._condense(self._buffers.addresses, *self._scalars, gradient)
         H, A = self.H, self.A
         if self._unit:
             # D H D and A D: the QP in v / d (A's columns are v's)
@@ -219,7 +238,7 @@ class DaqpBackend:
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
-        self._condensed_gradient(self._stage, self._scratch, self._out)
+        self._condensed_gradient(self._buffers.addresses, self.qp.slack_linear)
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
@@ -239,10 +258,8 @@ class DaqpBackend:
 
     def _daqp_feedback(self, warm_start: bool) -> SolverStatus:
         """:meth:`feedback` by DAQP."""
-        qp = self.qp
-        condensed_measurement(self.f0, self.F, self.lower0, self.Bx, qp.x0,
-                              self.first_position_row, self.f, self.lower, warm_start, qp.w,
-                              qp.slack, self.A, self.upper0, self.first_soft, _SOFT, self.sense)
+        condensed_measurement_bound(self._measurement_buffers.addresses,
+                                    self.first_position_row, warm_start, self.first_soft, _SOFT)
         t0 = time.perf_counter_ns()
         model = self._model
         f, lower, upper = self.f, self.lower, self.upper0
@@ -260,8 +277,7 @@ class DaqpBackend:
             return status
         if self._unit:
             x = np.multiply(x, self._d, out=self._v)
-        if not expand_finite(x, qp.x0, qp.dyn_A, qp.dyn_B, qp.dyn_c, self.A, self.lower,
-                             self.first_position_row, qp.w, qp.slack, qp.x):
+        if not expand_finite_bound(x, self._expand_buffers.addresses, self.first_position_row):
             return SolverStatus.NON_FINITE_SOLUTION
         return status
 
@@ -271,12 +287,9 @@ class DaqpBackend:
         ``solve_time`` is that whole call's (the measurement's terms and the states'
         rollout included).
         """
-        qp = self.qp
         t0 = time.perf_counter_ns()
-        status, self.iterations = box_qp.box_feedback(
-            self.f0, self.F, self._H_solved, self.lower0, self.upper0, self.Bx, self.A,
-            self._box_scales, qp.x0, warm_start, self.first_position_row, qp.w, qp.slack,
-            qp.dyn_A, qp.dyn_B, qp.dyn_c, qp.x, self.f, self.lower, self.sense, *self._box_work,
+        status, self.iterations = box_qp.box_feedback_bound(
+            self._box_buffers.addresses, warm_start, self.first_position_row,
             self._box_iterations,
         )
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from .._kernels.buffers import BufferTable
 from .._kernels.geometry import INF
-from .._kernels.sparse import fill_sparse, sparse_gradient
+from .._kernels.sparse import FILL_SPARSE_BUFFERS, fill_sparse_bound, sparse_gradient
 from ..stage_qp import StageQp
 from .sparse_layout import SparseLayout, build_sparse_layout
 
@@ -36,18 +37,19 @@ class SparseForm:
         self.upper[lay.input_row : lay.rate_row] = np.tile(qp.u_upper, Nc)
         self.lower[lay.slack_row :] = 0.0
         self.upper[lay.slack_row :] = INF
+        self._fill_buffers = BufferTable(
+            FILL_SPARSE_BUFFERS, qp.x, qp.w, qp.cost_H, qp.cost_g, lay.p_const, lay.p_stage_map,
+            lay.w_diag_map, lay.q_const, qp.r_delta, qp.lm_weight, qp.u_prev, qp.dyn_A, qp.dyn_B,
+            qp.dyn_c, lay.a_rows, lay.a_cols, lay.b_rows, lay.b_cols, lay.dyn_map, qp.rate_step,
+            qp.row_normals, qp.row_rhs, lay.hs_map, self.a_data, self.p_data, self.q, self.lower,
+            self.upper,
+        )
 
     def fill(self) -> float:
         """Write every number but the initial-state rows; return the objective's constant."""
         qp, lay = self.qp, self.layout
-        return fill_sparse(
-            qp.x, qp.w, qp.cost_H, qp.cost_g, qp.stage_cost,
-            lay.p_const, lay.p_stage_map, lay.w_diag_map, lay.q_const, qp.r_delta, qp.lm_weight, qp.u_prev,
-            qp.dyn_A, qp.dyn_B, qp.dyn_c, lay.a_rows, lay.a_cols, lay.b_rows, lay.b_cols,
-            lay.dyn_map, lay.dyn_row, qp.has_rates, lay.rate_row, qp.rate_step,
-            qp.row_normals, qp.row_rhs, lay.hs_map, lay.hs_row, qp.w_offset,
-            self.a_data, self.p_data, self.q, self.lower, self.upper,
-        )
+        return fill_sparse_bound(self._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
+                                 qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset)
 
     def refresh_gradient(self) -> None:
         """Rewrite ``q`` alone: the stage gradients changed since :meth:`fill`, the Hessians not."""

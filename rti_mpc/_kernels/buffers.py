@@ -1,0 +1,120 @@
+"""A call site's fixed buffers as one int64 table: a kernel call unboxes one array, not thirty.
+
+Numba unboxes every array argument of a call from Python on its own (40-190 ns each,
+depending on the machine's sitting): a kernel of 20-36 buffers spends most of its call
+there, far more than it computes on the kinematic model's horizon. The buffers of the
+hot path are preallocated and never replaced, so their addresses and shapes are fixed:
+a :class:`BufferTable` writes them once into an int64 array, and the kernels' bound
+entry points (``*_bound`` beside each kernel) rebuild the very same arrays from it
+(:func:`floats1` .. :func:`flags1`: no copy, writes land in the caller's buffers).
+
+What keeps this safe: the table holds a reference to every array (none can be freed
+while a kernel may read it), accepts only C-contiguous arrays of the declared dtype and
+dimension (the views are rebuilt C-ordered), and checks each against the layout its
+kernel declares beside it (a string such as ``"f2 f2 f3 b1"``). Rebinding an attribute
+that a table holds (``obj.buffer = np.zeros(...)``) would leave the kernel writing to
+the old array: the hot path's buffers are written in place only (``buffer[:] = ...``).
+
+The decoding below is inlined into each bound entry point; numba's cache checks a
+function against its own source file only, so a change here must also touch the files
+of the bound entry points (``costs``, ``condense``, ``dynamics``, ``phases``,
+``box_qp``, ``sparse``) to renew their caches.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import carray, njit, types
+from numba.extending import intrinsic
+
+__all__ = ["BufferTable", "floats1", "floats2", "floats3", "flags1", "integers1", "integers2",
+           "integers3", "int32s1"]
+
+# kind code -> (dtype, ndim)
+_KINDS = {
+    "f1": (np.float64, 1), "f2": (np.float64, 2), "f3": (np.float64, 3),
+    "b1": (np.bool_, 1), "i1": (np.int64, 1), "i2": (np.int64, 2), "i3": (np.int64, 3),
+    "j1": (np.int32, 1),
+}
+
+
+class BufferTable:
+    """Addresses and shapes of a kernel's buffers, checked against the kernel's layout.
+
+    Parameters
+    ----------
+    layout : str
+        One kind per buffer, separated by spaces: ``f1``/``f2``/``f3`` float64 of 1-3
+        dimensions, ``b1`` bool vectors, ``i1``/``i2``/``i3`` int64 of 1-3 dimensions,
+        ``j1`` int32 vectors (the kernel's ``*_BUFFERS`` constant).
+    *arrays : ndarray
+        The buffers, in the layout's order; each C-contiguous, of its kind's dtype and
+        dimension, and kept alive by the table.
+
+    Attributes
+    ----------
+    addresses : ndarray, int64 (n, 4)
+        Per buffer: its data address and its shape (unused dimensions 1). What the
+        bound entry points take.
+
+    Raises
+    ------
+    ValueError
+        If the count, a dtype, a dimension or the memory order does not match the layout.
+    """
+
+    __slots__ = ("addresses", "arrays")
+
+    def __init__(self, layout: str, *arrays: np.ndarray) -> None:
+        kinds = layout.split()
+        if len(kinds) != len(arrays):
+            raise ValueError(f"BufferTable: the layout names {len(kinds)} buffers, "
+                             f"got {len(arrays)}")
+        table = np.ones((len(arrays), 4), dtype=np.int64)
+        for i, (kind, array) in enumerate(zip(kinds, arrays)):
+            if kind not in _KINDS:
+                raise ValueError(f"BufferTable: unknown kind {kind!r} (slot {i})")
+            dtype, ndim = _KINDS[kind]
+            if not isinstance(array, np.ndarray) or array.dtype != dtype or array.ndim != ndim:
+                described = (f"{array.dtype} of {array.ndim} dimensions"
+                             if isinstance(array, np.ndarray) else type(array).__name__)
+                raise ValueError(f"BufferTable: slot {i} expected {np.dtype(dtype)} of {ndim} "
+                                 f"dimensions ({kind}), got {described}")
+            if not array.flags.c_contiguous:
+                raise ValueError(f"BufferTable: slot {i} is not C-contiguous")
+            table[i, 0] = array.ctypes.data
+            table[i, 1 : 1 + ndim] = array.shape
+        self.addresses = table
+        self.arrays = arrays
+
+
+@intrinsic
+def _pointer(typingctx, address):
+    """The address (int64) as a pointer numba's ``carray`` takes."""
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
+
+    return types.voidptr(types.int64), codegen
+
+
+def _view(dtype, ndim):
+    """An inlined kernel ``view(table, i)``: buffer ``i`` of ``table``, C-ordered, ``ndim``-D.
+
+    Not cached by itself: it is inlined into each bound entry point, which is.
+    """
+    if ndim == 1:
+        def view(table, i):  # pragma: no cover - compiled
+            return carray(_pointer(table[i, 0]), (table[i, 1],), dtype)
+    elif ndim == 2:
+        def view(table, i):  # pragma: no cover - compiled
+            return carray(_pointer(table[i, 0]), (table[i, 1], table[i, 2]), dtype)
+    else:
+        def view(table, i):  # pragma: no cover - compiled
+            return carray(_pointer(table[i, 0]), (table[i, 1], table[i, 2], table[i, 3]), dtype)
+    return njit(inline="always")(view)
+
+
+floats1, floats2, floats3 = (_view(np.float64, ndim) for ndim in (1, 2, 3))
+flags1 = _view(np.bool_, 1)
+integers1, integers2, integers3 = (_view(np.int64, ndim) for ndim in (1, 2, 3))
+int32s1 = _view(np.int32, 1)

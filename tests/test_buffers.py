@@ -1,0 +1,217 @@
+"""The kernels' buffer tables: what they accept, and bound entry points that write what the kernels write.
+
+A bound entry point (``*_bound``) rebuilds its kernel's arrays from a
+``BufferTable`` of addresses. Each is checked here against its kernel called with the
+arrays themselves, from the same state of a warmed-up closed loop (a re-planner
+with clearance rows, a box-bounded tracker; DAQP and OSQP): every buffer either
+writes must hold the same numbers, bit for bit, and the returned values must agree.
+The plain kernels have their own references elsewhere (finite differences, numpy
+QPs).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import rti_mpc
+from rti_mpc import _kernels as K
+from rti_mpc._kernels import box_qp
+from rti_mpc._kernels.buffers import BufferTable
+from rti_mpc._kernels.condense import (
+    condensed_measurement,
+    condensed_measurement_bound,
+    expand_finite,
+    expand_finite_bound,
+)
+from rti_mpc._kernels.sparse import fill_sparse, fill_sparse_bound
+from rti_mpc.model import euler_step
+
+
+@pytest.mark.parametrize("layout, arrays, message", [
+    ("f1 f1", (np.zeros(3),), "names 2 buffers, got 1"),
+    ("f2", (np.zeros(3),), "slot 0 expected float64 of 2 dimensions"),
+    ("f1", (np.zeros(3, dtype=np.int64),), "slot 0 expected float64"),
+    ("f1 b1", (np.zeros(3), np.zeros(3)), "slot 1 expected bool"),
+    ("i2", ([[1, 2]],), "got list"),
+    ("f1", (np.zeros(6)[::2],), "slot 0 is not C-contiguous"),
+    ("f2", (np.zeros((3, 4)).T,), "slot 0 is not C-contiguous"),
+    ("x1", (np.zeros(3),), "unknown kind 'x1'"),
+])
+def test_a_table_refuses_what_its_layout_does_not_declare(layout, arrays, message):
+    with pytest.raises(ValueError, match=message):
+        BufferTable(layout, *arrays)
+
+
+def test_a_table_holds_the_addresses_and_shapes_and_keeps_its_arrays():
+    a, b, c = np.zeros((2, 3, 4)), np.zeros(5, dtype=np.bool_), np.zeros((0, 3))
+    table = BufferTable("f3 b1 f2", a, b, c)
+    np.testing.assert_array_equal(table.addresses[:, 1:], [[2, 3, 4], [5, 1, 1], [0, 3, 1]])
+    assert table.addresses[0, 0] == a.ctypes.data and table.addresses[1, 0] == b.ctypes.data
+    assert table.arrays[0] is a and table.arrays[2] is c
+
+
+def _controller(backend):
+    """A closed loop on the built-in circle, 40 samples in (its buffers as a step leaves them)."""
+    scenario = rti_mpc.load_scenario("circle").with_solver(backend=backend)
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    x = np.array(scenario.initial_state, float)
+    for n in range(40):  # past the first obstacle's approach: clearance rows are active
+        x = euler_step(x, controller.step(x, n * scenario.dt), scenario.dt)
+    return controller, x
+
+
+@pytest.fixture(scope="module")
+def loops():
+    return {backend: _controller(backend) for backend in ("daqp", "osqp")}
+
+
+def _same_writes(arrays, plain, bound):
+    """Run ``plain`` and ``bound`` from the same state of ``arrays``; both must write the same.
+
+    The loop's state is perturbed first (by 1e-6 relative, 1e-9 absolute, in every float
+    buffer), so that a buffer a kernel writes never holds its result already: each
+    comparison sees the writes.
+    """
+    rng = np.random.default_rng(1)
+    writable = [a for a in arrays if a.flags.writeable]
+    for array in writable:
+        if array.dtype == np.float64:
+            noise = rng.normal(size=array.shape)
+            with np.errstate(invalid="ignore"):
+                array *= 1.0 + 1e-6 * noise
+                array += 1e-9 * noise
+    start = [a.copy() for a in writable]
+    expected = plain()
+    after = [a.copy() for a in writable]
+    assert any(not np.array_equal(a, b, equal_nan=True) for a, b in zip(after, start))
+    for array, value in zip(writable, start):
+        array[...] = value
+    got = bound()
+    for array, value in zip(writable, after):
+        np.testing.assert_array_equal(array, value)
+    if isinstance(expected, float) and math.isnan(expected):
+        assert math.isnan(got)
+    else:
+        assert got == expected
+
+
+def test_stage_terms_and_clearance_rows(loops):
+    controller, _ = loops["daqp"]
+    for layer in (controller.replanner, controller.tracker):
+        cost = layer.cost
+        s = getattr(cost, "settings", None)
+        table = cost._stage_buffers if hasattr(cost, "_stage_buffers") else cost._buffers
+        arrays = table.arrays
+        scalars = ((cost._heading, cost._px, cost._py, cost._speed_u, cost._speed_v)
+                   + ((s.S_obs, s.zeta, s.obstacle_range) if hasattr(s, "S_obs")
+                      else (0.0, 1.0, math.inf)))
+        _same_writes(
+            arrays,
+            lambda: K.stage_gauss_newton(*arrays[:5], *scalars[:5], *arrays[5:9], *scalars[5:],
+                                         *arrays[9:]),
+            lambda: K.stage_gauss_newton_bound(table.addresses, *scalars),
+        )
+    cost = controller.replanner.cost
+    s = cost.settings
+    arrays = cost._clearance_buffers.arrays
+    assert cost.hard_clearance and arrays[-1].shape[1] > 0
+    _same_writes(
+        arrays,
+        lambda: K.clearance_halfspaces(arrays[0], arrays[1], cost._px, cost._py, cost._heading,
+                                       *arrays[2:6], s.clearance_margin, cost.sin_tilt,
+                                       *arrays[6:]),
+        lambda: K.clearance_halfspaces_bound(cost._clearance_buffers.addresses, cost._px,
+                                             cost._py, cost._heading, s.clearance_margin,
+                                             cost.sin_tilt),
+    )
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_shift_acceptance_and_the_published_plan(loops, backend):
+    controller, x = loops[backend]
+    for layer in (controller.replanner, controller.tracker):
+        core, qp = layer.core, layer.core.qp
+        table = core._shift_buffers
+        a = table.arrays
+        _same_writes(
+            a,
+            lambda: K.shift_and_linearise(a[0], a[1], a[2], a[3], qp.slack_offset, qp.n_stages,
+                                          qp.n_rows, core.dt, core._heading, *a[4:]),
+            lambda: K.shift_and_linearise_bound(table.addresses, qp.slack_offset, qp.n_stages,
+                                                qp.n_rows, core.dt, core._heading),
+        )
+        table = core._accept_buffers
+        a = table.arrays
+        for adapt in (False, True):
+            _same_writes(
+                a,
+                lambda: K.accept_solution(*a[:8], qp.stage_cost, *a[8:11], qp.slack_quadratic,
+                                          qp.slack_linear, adapt, *a[11:]),
+                lambda: K.accept_solution_bound(table.addresses, qp.stage_cost,
+                                                qp.slack_quadratic, qp.slack_linear, adapt),
+            )
+    replanner = controller.replanner
+    cost, core = replanner.cost, replanner.core
+    table = replanner._publish_buffers
+    a = table.arrays
+    px, py = replanner.model.position_indices
+    scalars = (replanner._heading_index, core.heading_offset)
+    _same_writes(
+        a + (x,),
+        lambda: K.publish_plan(a[0], *scalars, x, a[1], a[2], a[3], cost.preferred_side, a[4],
+                               a[5], px, py, *a[6:]),
+        lambda: K.publish_plan_bound(table.addresses, x, *scalars, cost.preferred_side, px, py),
+    )
+
+
+def test_the_dense_backend_feedback_kernels(loops):
+    controller, _ = loops["daqp"]
+    backend = controller.replanner.core.backend
+    a = backend._measurement_buffers.arrays
+    for warm in (False, True):
+        _same_writes(
+            a,
+            lambda: condensed_measurement(*a[:5], backend.first_position_row, a[5], a[6], warm,
+                                          *a[7:11], backend.first_soft, 8, a[11]),
+            lambda: condensed_measurement_bound(backend._measurement_buffers.addresses,
+                                                backend.first_position_row, warm,
+                                                backend.first_soft, 8),
+        )
+    a = backend._expand_buffers.arrays
+    v = np.random.default_rng(0).normal(size=backend.n_var)
+    _same_writes(
+        a,
+        lambda: expand_finite(v, *a[:6], backend.first_position_row, *a[6:]),
+        lambda: expand_finite_bound(v, backend._expand_buffers.addresses,
+                                    backend.first_position_row),
+    )
+    box = controller.tracker.core.backend
+    assert box.box
+    a = box._box_buffers.arrays
+    for warm in (False, True):
+        _same_writes(
+            a,
+            lambda: box_qp.box_feedback(*a[:9], warm, box.first_position_row, *a[9:],
+                                        box._box_iterations),
+            lambda: box_qp.box_feedback_bound(box._box_buffers.addresses, warm,
+                                              box.first_position_row, box._box_iterations),
+        )
+
+
+def test_the_sparse_form(loops):
+    controller, _ = loops["osqp"]
+    for layer in (controller.replanner, controller.tracker):
+        form, qp = layer.core.backend.form, layer.core.qp
+        lay = form.layout
+        a = form._fill_buffers.arrays
+        _same_writes(
+            a,
+            lambda: fill_sparse(*a[:4], qp.stage_cost, *a[4:18], a[18], lay.dyn_row,
+                                qp.has_rates, lay.rate_row, a[19], a[20], a[21], a[22],
+                                lay.hs_row, qp.w_offset, *a[23:]),
+            lambda: fill_sparse_bound(form._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
+                                      qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset),
+        )
