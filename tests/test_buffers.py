@@ -11,7 +11,9 @@ QPs).
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -51,6 +53,13 @@ def test_a_table_holds_the_addresses_and_shapes_and_keeps_its_arrays():
     np.testing.assert_array_equal(table.addresses[:, 1:], [[2, 3, 4], [5, 1, 1], [0, 3, 1]])
     assert table.addresses[0, 0] == a.ctypes.data and table.addresses[1, 0] == b.ctypes.data
     assert table.arrays[0] is a and table.arrays[2] is c
+
+
+@pytest.mark.parametrize("duplicate", [copy.copy, copy.deepcopy, pickle.dumps])
+def test_a_table_refuses_to_be_copied(duplicate):
+    """A copy's addresses would be the original arrays': its kernels would write there."""
+    with pytest.raises(TypeError, match="cannot be copied or pickled"):
+        duplicate(BufferTable("f1", np.zeros(3)))
 
 
 def _controller(backend):
@@ -103,7 +112,7 @@ def test_stage_terms_and_clearance_rows(loops):
     for layer in (controller.replanner, controller.tracker):
         cost = layer.cost
         s = getattr(cost, "settings", None)
-        table = cost._stage_buffers if hasattr(cost, "_stage_buffers") else cost._buffers
+        table = cost._stage_buffers
         arrays = table.arrays
         scalars = ((cost._heading, cost._px, cost._py, cost._speed_u, cost._speed_v)
                    + ((s.S_obs, s.zeta, s.obstacle_range) if hasattr(s, "S_obs")

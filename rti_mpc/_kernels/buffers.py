@@ -23,6 +23,8 @@ of the bound entry points (``costs``, ``condense``, ``dynamics``, ``phases``,
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import carray, njit, types
 from numba.extending import intrinsic
@@ -61,6 +63,11 @@ class BufferTable:
     ------
     ValueError
         If the count, a dtype, a dimension or the memory order does not match the layout.
+
+    Notes
+    -----
+    A table cannot be copied or pickled (``TypeError``): a copy's addresses would still
+    be the original arrays'.
     """
 
     __slots__ = ("addresses", "arrays")
@@ -86,6 +93,11 @@ class BufferTable:
             table[i, 1 : 1 + ndim] = array.shape
         self.addresses = table
         self.arrays = arrays
+
+    def __reduce__(self) -> Any:
+        # a copy's addresses would be the original arrays': its kernels would write there
+        raise TypeError("BufferTable cannot be copied or pickled: its addresses are those "
+                        "of its arrays in this process; build one for the copies instead")
 
 
 @intrinsic
