@@ -26,8 +26,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import carray, njit, types
+from numba import types
+from numba.core import cgutils
 from numba.extending import intrinsic
+from numba.np.arrayobj import populate_array
 
 __all__ = ["BufferTable", "floats1", "floats2", "floats3", "flags1", "integers1", "integers2",
            "integers3", "int32s1"]
@@ -100,33 +102,53 @@ class BufferTable:
                         "of its arrays in this process; build one for the copies instead")
 
 
-@intrinsic
-def _pointer(typingctx, address):
-    """The address (int64) as a pointer numba's ``carray`` takes."""
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
-
-    return types.voidptr(types.int64), codegen
-
-
 def _view(dtype, ndim):
-    """An inlined kernel ``view(table, i)``: buffer ``i`` of ``table``, C-ordered, ``ndim``-D.
+    """An intrinsic ``view(table, i)``: buffer ``i`` of ``table`` as a C-ordered ``ndim``-D array.
 
-    Not cached by itself: it is inlined into each bound entry point, which is.
+    Lowered straight to the array's structure (data pointer, shape, strides, no memory
+    manager: the table's arrays own the memory), which compiles in a fraction of the time
+    of ``numba.carray`` through an inlined helper at each of the many call sites.
     """
-    if ndim == 1:
-        def view(table, i):  # pragma: no cover - compiled
-            return carray(_pointer(table[i, 0]), (table[i, 1],), dtype)
-    elif ndim == 2:
-        def view(table, i):  # pragma: no cover - compiled
-            return carray(_pointer(table[i, 0]), (table[i, 1], table[i, 2]), dtype)
-    else:
-        def view(table, i):  # pragma: no cover - compiled
-            return carray(_pointer(table[i, 0]), (table[i, 1], table[i, 2], table[i, 3]), dtype)
-    return njit(inline="always")(view)
+    array_type = types.Array(dtype, ndim, "C")
+
+    @intrinsic
+    def view(typingctx, table, index):
+        if not (isinstance(table, types.Array) and table.dtype == types.int64
+                and table.ndim == 2 and isinstance(index, types.Integer)):
+            return None
+
+        def codegen(context, builder, signature, args):
+            table_type, index_type = signature.args
+            rows = context.make_array(table_type)(context, builder, args[0])
+            row = context.cast(builder, args[1], index_type, types.intp)
+            shape = cgutils.unpack_tuple(builder, rows.shape)
+            strides = cgutils.unpack_tuple(builder, rows.strides)
+
+            def entry(column):
+                pointer = cgutils.get_item_pointer2(
+                    context, builder, data=rows.data, shape=shape, strides=strides,
+                    layout=table_type.layout, inds=[row, context.get_constant(types.intp, column)])
+                return builder.load(pointer)
+
+            element = context.get_data_type(array_type.dtype)
+            itemsize = context.get_constant(types.intp, context.get_abi_sizeof(element))
+            dims = [entry(1 + k) for k in range(ndim)]
+            steps, step = [], itemsize
+            for dim in reversed(dims):  # C order
+                steps.append(step)
+                step = builder.mul(step, dim)
+            steps.reverse()
+            out = context.make_array(array_type)(context, builder)
+            populate_array(out, data=builder.inttoptr(entry(0), element.as_pointer()), shape=dims,
+                           strides=steps, itemsize=itemsize, meminfo=None)
+            return out._getvalue()
+
+        return array_type(table, index), codegen
+
+    return view
 
 
-floats1, floats2, floats3 = (_view(np.float64, ndim) for ndim in (1, 2, 3))
-flags1 = _view(np.bool_, 1)
-integers1, integers2, integers3 = (_view(np.int64, ndim) for ndim in (1, 2, 3))
-int32s1 = _view(np.int32, 1)
+floats1, floats2, floats3 = (_view(types.float64, ndim) for ndim in (1, 2, 3))
+flags1 = _view(types.boolean, 1)
+integers1, integers2, integers3 = (_view(types.int64, ndim) for ndim in (1, 2, 3))
+int32s1 = _view(types.int32, 1)
