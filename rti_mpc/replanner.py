@@ -403,7 +403,7 @@ class Replanner:
         self._reference_view.flags.writeable = False
         cost = self.cost
         self._publish_buffers = K.BufferTable(
-            K.PUBLISH_PLAN_BUFFERS, self.core.x_solution, self._plan, cost.side_memory,
+            K.PUBLISH_PLAN_BUFFERS, self.core.qp.x, self._plan, cost.side_memory,
             cost.side_chosen, cost.encounter_side, cost._encounter_next, cost._now_a,
             cost._now_b, cost.obstacles.radius, cost.obstacle_active,
         )

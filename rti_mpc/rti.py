@@ -244,7 +244,8 @@ class RtiCore:
         # what the model's own rollouts add to f(x, u): d where the QP predicts with it
         self._model_offset = self.disturbance if self._disturbed else np.zeros(model.nx)
         self._shift_buffers = K.BufferTable(
-            K.SHIFT_AND_LINEARISE_BUFFERS, self._functions, qp.z, qp.x, qp.w, qp.dyn_A,
+            # a copy: the model's own array is read-only, which a table refuses (its views write)
+            K.SHIFT_AND_LINEARISE_BUFFERS, self._functions.copy(), qp.z, qp.x, qp.w, qp.dyn_A,
             qp.dyn_B, qp.dyn_c, self._x_next, self._z_lin,
         )
         self._accept_buffers = K.BufferTable(

@@ -12,6 +12,7 @@ QPs).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import pickle
 
@@ -21,7 +22,7 @@ import pytest
 import rti_mpc
 from rti_mpc import _kernels as K
 from rti_mpc._kernels import box_qp
-from rti_mpc._kernels.buffers import BufferTable
+from rti_mpc._kernels.buffers import BufferTable, layout_id
 from rti_mpc._kernels.condense import (
     condensed_measurement,
     condensed_measurement_bound,
@@ -29,7 +30,7 @@ from rti_mpc._kernels.condense import (
     expand_finite_bound,
 )
 from rti_mpc._kernels.sparse import fill_sparse, fill_sparse_bound
-from rti_mpc.model import euler_step
+from rti_mpc.backends.daqp_backend import _SOFT
 
 
 @pytest.mark.parametrize("layout, arrays, message", [
@@ -41,8 +42,12 @@ from rti_mpc.model import euler_step
     ("f1", (np.zeros(6)[::2],), "slot 0 is not C-contiguous"),
     ("f2", (np.zeros((3, 4)).T,), "slot 0 is not C-contiguous"),
     ("x1", (np.zeros(3),), "unknown kind 'x1'"),
+    ("f1", (np.zeros(3).view(),), None),  # made read-only below
 ])
 def test_a_table_refuses_what_its_layout_does_not_declare(layout, arrays, message):
+    if message is None:  # a read-only array: the kernels' views of it would be writable
+        arrays[0].flags.writeable = False
+        message = "slot 0 is read-only"
     with pytest.raises(ValueError, match=message):
         BufferTable(layout, *arrays)
 
@@ -50,9 +55,25 @@ def test_a_table_refuses_what_its_layout_does_not_declare(layout, arrays, messag
 def test_a_table_holds_the_addresses_and_shapes_and_keeps_its_arrays():
     a, b, c = np.zeros((2, 3, 4)), np.zeros(5, dtype=np.bool_), np.zeros((0, 3))
     table = BufferTable("f3 b1 f2", a, b, c)
-    np.testing.assert_array_equal(table.addresses[:, 1:], [[2, 3, 4], [5, 1, 1], [0, 3, 1]])
+    np.testing.assert_array_equal(table.addresses[:3, 1:], [[2, 3, 4], [5, 1, 1], [0, 3, 1]])
     assert table.addresses[0, 0] == a.ctypes.data and table.addresses[1, 0] == b.ctypes.data
+    # the last row: the layout's fingerprint (the same for any spacing) and the count
+    assert table.addresses[3, 0] == layout_id("f3  b1 f2") and table.addresses[3, 1] == 3
+    assert layout_id("f3 b1 f2") != layout_id("f3 f2 b1")
+    assert not table.addresses.flags.writeable
     assert table.arrays[0] is a and table.arrays[2] is c
+
+
+def test_a_bound_entry_point_refuses_a_table_of_another_layout(loops):
+    """Its rows would be read as the kernel's buffers: an error, before anything is read."""
+    controller, _ = loops["daqp"]
+    backend = controller.replanner.core.backend
+    with pytest.raises(ValueError, match="another layout"):
+        expand_finite_bound(backend._measurement_buffers.addresses, np.zeros(backend.n_var),
+                            backend.first_position_row)
+    with pytest.raises(ValueError, match="another layout"):
+        K.accept_solution_bound(controller.tracker.core._shift_buffers.addresses, 0.0, 1.0,
+                                0.0, False)
 
 
 @pytest.mark.parametrize("duplicate", [copy.copy, copy.deepcopy, pickle.dumps])
@@ -62,19 +83,25 @@ def test_a_table_refuses_to_be_copied(duplicate):
         duplicate(BufferTable("f1", np.zeros(3)))
 
 
-def _controller(backend):
-    """A closed loop on the built-in circle, 40 samples in (its buffers as a step leaves them)."""
-    scenario = rti_mpc.load_scenario("circle").with_solver(backend=backend)
+def _controller(backend, name="circle", pass_side=None):
+    """A closed loop, 40 samples in (its buffers as a step leaves them)."""
+    scenario = rti_mpc.load_scenario(name).with_solver(backend=backend)
+    if pass_side is not None:  # the encounter rule's buffers are then not empty
+        scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(
+            scenario.replanner, pass_side=pass_side))
     controller = rti_mpc.Controller.from_scenario(scenario)
+    model = controller.tracker.model  # the plant: the tracker's own prediction model
     x = np.array(scenario.initial_state, float)
     for n in range(40):  # past the first obstacle's approach: clearance rows are active
-        x = euler_step(x, controller.step(x, n * scenario.dt), scenario.dt)
+        x = model.step(x, controller.step(x, n * scenario.dt), scenario.dt)
     return controller, x
 
 
 @pytest.fixture(scope="module")
 def loops():
-    return {backend: _controller(backend) for backend in ("daqp", "osqp")}
+    return {"daqp": _controller("daqp"), "osqp": _controller("osqp"),
+            "port": _controller("daqp", pass_side="port"),
+            "supply": _controller("daqp", "supply-circle")}
 
 
 def _same_writes(arrays, plain, bound):
@@ -107,8 +134,9 @@ def _same_writes(arrays, plain, bound):
         assert got == expected
 
 
-def test_stage_terms_and_clearance_rows(loops):
-    controller, _ = loops["daqp"]
+@pytest.mark.parametrize("loop", ["daqp", "port"])
+def test_stage_terms_and_clearance_rows(loops, loop):
+    controller, _ = loops[loop]
     for layer in (controller.replanner, controller.tracker):
         cost = layer.cost
         s = getattr(cost, "settings", None)
@@ -127,6 +155,7 @@ def test_stage_terms_and_clearance_rows(loops):
     s = cost.settings
     arrays = cost._clearance_buffers.arrays
     assert cost.hard_clearance and arrays[-1].shape[1] > 0
+    assert (arrays[8].shape[0] > 0) == (loop == "port")  # the encounter rule's sides
     _same_writes(
         arrays,
         lambda: K.clearance_halfspaces(arrays[0], arrays[1], cost._px, cost._py, cost._heading,
@@ -138,7 +167,7 @@ def test_stage_terms_and_clearance_rows(loops):
     )
 
 
-@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+@pytest.mark.parametrize("backend", ["daqp", "osqp", "port", "supply"])
 def test_shift_acceptance_and_the_published_plan(loops, backend):
     controller, x = loops[backend]
     for layer in (controller.replanner, controller.tracker):
@@ -176,29 +205,32 @@ def test_shift_acceptance_and_the_published_plan(loops, backend):
     )
 
 
-def test_the_dense_backend_feedback_kernels(loops):
-    controller, _ = loops["daqp"]
+@pytest.mark.parametrize("loop", ["daqp", "supply"])
+def test_the_dense_backend_feedback_kernels(loops, loop):
+    """The supply vessel's tracker solves in its inputs' bounds (unit scaling): the box
+    kernel reads the scaled H and the scales through its table."""
+    controller, _ = loops[loop]
     backend = controller.replanner.core.backend
     a = backend._measurement_buffers.arrays
     for warm in (False, True):
         _same_writes(
             a,
             lambda: condensed_measurement(*a[:5], backend.first_position_row, a[5], a[6], warm,
-                                          *a[7:11], backend.first_soft, 8, a[11]),
+                                          *a[7:11], backend.first_soft, _SOFT, a[11]),
             lambda: condensed_measurement_bound(backend._measurement_buffers.addresses,
                                                 backend.first_position_row, warm,
-                                                backend.first_soft, 8),
+                                                backend.first_soft, _SOFT),
         )
     a = backend._expand_buffers.arrays
     v = np.random.default_rng(0).normal(size=backend.n_var)
     _same_writes(
         a,
         lambda: expand_finite(v, *a[:6], backend.first_position_row, *a[6:]),
-        lambda: expand_finite_bound(v, backend._expand_buffers.addresses,
+        lambda: expand_finite_bound(backend._expand_buffers.addresses, v,
                                     backend.first_position_row),
     )
     box = controller.tracker.core.backend
-    assert box.box
+    assert box.box and box._unit == (loop == "supply")
     a = box._box_buffers.arrays
     for warm in (False, True):
         _same_writes(

@@ -17,7 +17,7 @@ import math
 
 from numba import njit
 
-from .buffers import floats1, floats2, floats3, int32s1, integers1
+from .buffers import check_layout, floats1, floats2, floats3, int32s1, integers1, layout_id
 from .condense import condensed_measurement, expand_finite, scale_measurement
 from .geometry import INF
 
@@ -206,11 +206,13 @@ BOX_FEEDBACK_BUFFERS = ("f1 f2 f2 f1 f1 f2 f2 f1 f1 f2 f2 f3 f3 f2 f2 f1 f1 j1"
 """The buffers of :func:`box_feedback_bound`: f0, F, H, lower0, upper0, Bx, A, d, x0, w,
 slack, dyn_A, dyn_B, dyn_c, x_out, f, lower, sense, then the scratch f_s, lower_s,
 upper_s, state, v, gradient, step, index, L."""
+_BOX_FEEDBACK_ID = layout_id(BOX_FEEDBACK_BUFFERS)
 
 
 @njit(cache=True)
 def box_feedback_bound(buffers, warm, first_position_row, max_iter):
     """:func:`box_feedback` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _BOX_FEEDBACK_ID)
     b = buffers
     return box_feedback(
         floats1(b, 0), floats2(b, 1), floats2(b, 2), floats1(b, 3), floats1(b, 4),

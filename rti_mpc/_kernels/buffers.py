@@ -9,30 +9,34 @@ entry points (``*_bound`` beside each kernel) rebuild the very same arrays from 
 (:func:`floats1` .. :func:`flags1`: no copy, writes land in the caller's buffers).
 
 What keeps this safe: the table holds a reference to every array (none can be freed
-while a kernel may read it), accepts only C-contiguous arrays of the declared dtype and
-dimension (the views are rebuilt C-ordered), and checks each against the layout its
-kernel declares beside it (a string such as ``"f2 f2 f3 b1"``). Rebinding an attribute
+while a kernel may read it), accepts only writable, C-contiguous arrays of the declared
+dtype and dimension (the views are rebuilt C-ordered and writable), checks each against
+the layout its kernel declares beside it (a string such as ``"f2 f2 f3 b1"``), and
+carries the layout's fingerprint, which each bound entry point checks before it reads a
+row (a table of another layout raises ``ValueError``). Rebinding an attribute
 that a table holds (``obj.buffer = np.zeros(...)``) would leave the kernel writing to
 the old array: the hot path's buffers are written in place only (``buffer[:] = ...``).
 
-The decoding below is inlined into each bound entry point; numba's cache checks a
-function against its own source file only, so a change here must also touch the files
-of the bound entry points (``costs``, ``condense``, ``dynamics``, ``phases``,
-``box_qp``, ``sparse``) to renew their caches.
+A bound entry point never returns a view: the views' memory is the table's arrays', which
+nothing in compiled code keeps alive. The decoding below is inlined into each bound entry
+point; numba's cache checks a function against its own source file only, so a change here
+must also touch the files of the bound entry points (``costs``, ``condense``,
+``dynamics``, ``phases``, ``box_qp``, ``sparse``) to renew their caches.
 """
 
 from __future__ import annotations
 
+import zlib
 from typing import Any
 
 import numpy as np
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 from numba.np.arrayobj import populate_array
 
-__all__ = ["BufferTable", "floats1", "floats2", "floats3", "flags1", "integers1", "integers2",
-           "integers3", "int32s1"]
+__all__ = ["BufferTable", "check_layout", "layout_id", "floats1", "floats2", "floats3", "flags1",
+           "integers1", "integers2", "integers3", "int32s1"]
 
 # kind code -> (dtype, ndim)
 _KINDS = {
@@ -57,14 +61,16 @@ class BufferTable:
 
     Attributes
     ----------
-    addresses : ndarray, int64 (n, 4)
-        Per buffer: its data address and its shape (unused dimensions 1). What the
-        bound entry points take.
+    addresses : ndarray, int64 (n + 1, 4), read-only
+        Per buffer: its data address and its shape (unused dimensions 1); the last row
+        holds the layout's :func:`layout_id` and ``n``, which each bound entry point
+        checks (:func:`check_layout`). What the bound entry points take.
 
     Raises
     ------
     ValueError
-        If the count, a dtype, a dimension or the memory order does not match the layout.
+        If the count, a dtype, a dimension or the memory order does not match the layout,
+        or an array is read-only (the kernels' views of it would be writable).
 
     Notes
     -----
@@ -79,7 +85,7 @@ class BufferTable:
         if len(kinds) != len(arrays):
             raise ValueError(f"BufferTable: the layout names {len(kinds)} buffers, "
                              f"got {len(arrays)}")
-        table = np.ones((len(arrays), 4), dtype=np.int64)
+        table = np.ones((len(arrays) + 1, 4), dtype=np.int64)
         for i, (kind, array) in enumerate(zip(kinds, arrays)):
             if kind not in _KINDS:
                 raise ValueError(f"BufferTable: unknown kind {kind!r} (slot {i})")
@@ -91,8 +97,14 @@ class BufferTable:
                                  f"dimensions ({kind}), got {described}")
             if not array.flags.c_contiguous:
                 raise ValueError(f"BufferTable: slot {i} is not C-contiguous")
+            if not array.flags.writeable:
+                # the kernels' views are writable: a read-only array's guard would not hold
+                raise ValueError(f"BufferTable: slot {i} is read-only")
             table[i, 0] = array.ctypes.data
             table[i, 1 : 1 + ndim] = array.shape
+        table[-1, 0] = layout_id(layout)
+        table[-1, 1] = len(arrays)
+        table.flags.writeable = False
         self.addresses = table
         self.arrays = arrays
 
@@ -100,6 +112,18 @@ class BufferTable:
         # a copy's addresses would be the original arrays': its kernels would write there
         raise TypeError("BufferTable cannot be copied or pickled: its addresses are those "
                         "of its arrays in this process; build one for the copies instead")
+
+
+def layout_id(layout: str) -> int:
+    """A fingerprint of a layout string: a table's last row carries it, a kernel checks it."""
+    return zlib.crc32(" ".join(layout.split()).encode()) & 0x7FFFFFFF
+
+
+@njit(cache=True)
+def check_layout(table, expected):  # pragma: no cover - compiled
+    """Refuse a table of another layout (its rows would be read as this kernel's buffers)."""
+    if table[table.shape[0] - 1, 0] != expected:
+        raise ValueError("a buffer table of another layout")
 
 
 def _view(dtype, ndim):

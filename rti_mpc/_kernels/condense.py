@@ -16,7 +16,7 @@ from typing import Any
 
 from numba import njit
 
-from .buffers import floats1, floats2, floats3, int32s1
+from .buffers import check_layout, floats1, floats2, floats3, int32s1, layout_id
 from .dynamics import linear_rollout
 from .geometry import INF
 from .sparse import scale_bounds, scale_gradient
@@ -336,9 +336,13 @@ u_prev, normals, rhs, rate_step, u_lower, u_upper; the scratch M, G, e, W, Y, WB
 lam, lin; the condensed QP's H, f0, F, A, lower0, upper0, Bx."""
 
 
+_CONDENSE_ID = layout_id(CONDENSE_BUFFERS)
+
+
 @njit(cache=True, inline="always")
 def _tuples(b, slack_quadratic, slack_linear, position_x, position_y, has_rates):
     """The (stage, scratch, out) tuples the inlined bodies read, rebuilt from ``b``."""
+    check_layout(b, _CONDENSE_ID)
     stage = (floats2(b, 0), floats2(b, 1), floats3(b, 2), floats3(b, 3), floats2(b, 4),
              floats3(b, 5), floats2(b, 6), floats1(b, 7), floats1(b, 8), floats1(b, 9),
              slack_quadratic, slack_linear, floats3(b, 10), floats2(b, 11), position_x,
@@ -397,8 +401,8 @@ def condensed_gradient(buffers, slack_linear):
     ``f0`` (n,) alone: ``e`` is still the one :func:`condense` wrote. The stage terms
     ``l_k`` reach the inputs through the adjoint ``lambda_k = l_k + A_k' lambda_{k+1}``:
     ``f0`` collects ``B_{k-1}' lambda_k`` (N nx^2 operations, no sensitivities).
-    It reads ``e`` and writes ``lam`` (2, nx) and ``lin`` (nz,) of ``scratch`` and ``f0``
-    (the buffers of :func:`condense`).
+    It reads ``e`` and writes ``lam`` (2, nx), ``lin`` (nz,) and ``f0`` (the buffers of
+    :func:`condense`).
     """
     stage, scratch, out = _tuples(buffers, 0.0, slack_linear, 0, 1, False)
     _condensed_gradient(stage, scratch, out, stage[0].shape[1], stage[1].shape[1])
@@ -588,11 +592,13 @@ def expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w_ou
 CONDENSED_MEASUREMENT_BUFFERS = "f1 f2 f1 f2 f1 f1 f1 f2 f2 f2 f1 j1"
 """The buffers of :func:`condensed_measurement_bound`: f0, F, lower0, Bx, x0, f, lower, w,
 slack, A, upper, sense."""
+_CONDENSED_MEASUREMENT_ID = layout_id(CONDENSED_MEASUREMENT_BUFFERS)
 
 
 @njit(cache=True)
 def condensed_measurement_bound(buffers, first_position_row, warm, first_soft, soft_flag):
     """:func:`condensed_measurement` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _CONDENSED_MEASUREMENT_ID)
     b = buffers
     condensed_measurement(floats1(b, 0), floats2(b, 1), floats1(b, 2), floats2(b, 3),
                           floats1(b, 4), first_position_row, floats1(b, 5), floats1(b, 6), warm,
@@ -603,14 +609,16 @@ def condensed_measurement_bound(buffers, first_position_row, warm, first_soft, s
 EXPAND_FINITE_BUFFERS = "f1 f3 f3 f2 f2 f1 f2 f2 f2"
 """The buffers of :func:`expand_finite_bound`: x0, dyn_A, dyn_B, dyn_c, A, lower, w_out,
 slack_out, x_out."""
+_EXPAND_FINITE_ID = layout_id(EXPAND_FINITE_BUFFERS)
 
 
 @njit(cache=True)
-def expand_finite_bound(v, buffers, first_position_row):
+def expand_finite_bound(buffers, v, first_position_row):
     """:func:`expand_finite` of the solution ``v`` on the buffers of a ``BufferTable``.
 
     ``v`` is an argument of its own: a solver's solution may be a new array each solve.
     """
+    check_layout(buffers, _EXPAND_FINITE_ID)
     b = buffers
     return expand_finite(v, floats1(b, 0), floats3(b, 1), floats3(b, 2), floats2(b, 3),
                          floats2(b, 4), floats1(b, 5), first_position_row, floats2(b, 6),

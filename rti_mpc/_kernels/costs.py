@@ -12,7 +12,7 @@ import math
 
 from numba import njit
 
-from .buffers import flags1, floats1, floats2, floats3
+from .buffers import check_layout, flags1, floats1, floats2, floats3, layout_id
 from .geometry import _TINY, INF, nearest_on_segment, potential_shape, wrap_angle
 
 
@@ -221,12 +221,14 @@ def clearance_halfspaces(
 STAGE_GAUSS_NEWTON_BUFFERS = "f2 f2 f2 f2 f1 f3 f3 f1 b1 f3 f2"
 """The buffers of :func:`stage_gauss_newton_bound`: x_lin, w_lin, ref, state_weight,
 input_weight, obs_a, obs_b, obs_radius, obs_active, stage_hessian, stage_gradient."""
+_STAGE_GAUSS_NEWTON_ID = layout_id(STAGE_GAUSS_NEWTON_BUFFERS)
 
 
 @njit(cache=True)
 def stage_gauss_newton_bound(buffers, heading_index, position_x, position_y, speed_u, speed_v,
                              s_obs, zeta, obstacle_range):
     """:func:`stage_gauss_newton` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _STAGE_GAUSS_NEWTON_ID)
     return stage_gauss_newton(
         floats2(buffers, 0), floats2(buffers, 1), floats2(buffers, 2), floats2(buffers, 3),
         floats1(buffers, 4), heading_index, position_x, position_y, speed_u, speed_v,
@@ -238,11 +240,13 @@ def stage_gauss_newton_bound(buffers, heading_index, position_x, position_y, spe
 CLEARANCE_HALFSPACES_BUFFERS = "f2 f2 f3 f3 f1 b1 f1 f1 f1 f3 f2"
 """The buffers of :func:`clearance_halfspaces_bound`: x_lin, ref, obs_a, obs_b, obs_radius,
 obs_active, side_memory, side_chosen, side_rule, normals, rhs."""
+_CLEARANCE_HALFSPACES_ID = layout_id(CLEARANCE_HALFSPACES_BUFFERS)
 
 
 @njit(cache=True)
 def clearance_halfspaces_bound(buffers, position_x, position_y, heading_index, margin, sin_tilt):
     """:func:`clearance_halfspaces` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _CLEARANCE_HALFSPACES_ID)
     return clearance_halfspaces(
         floats2(buffers, 0), floats2(buffers, 1), position_x, position_y, heading_index,
         floats3(buffers, 2), floats3(buffers, 3), floats1(buffers, 4), flags1(buffers, 5),

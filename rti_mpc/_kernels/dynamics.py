@@ -15,7 +15,7 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ..models.functions import DYNAMICS_TYPE, JACOBIANS_TYPE, LINEARISATION_TYPE
-from .buffers import floats1, floats2, floats3, integers1
+from .buffers import check_layout, floats1, floats2, floats3, integers1, layout_id
 from .geometry import wrap_angle
 
 _TWO_PI = 2.0 * math.pi
@@ -136,12 +136,14 @@ def shift_and_linearise(functions, z, x_view, w_view, slack_offset, n_slack_stag
 SHIFT_AND_LINEARISE_BUFFERS = "i1 f1 f2 f2 f3 f3 f2 f1 f1"
 """The buffers of :func:`shift_and_linearise_bound`: functions, z, x_view, w_view, A, B,
 c, x_next, z_lin."""
+_SHIFT_AND_LINEARISE_ID = layout_id(SHIFT_AND_LINEARISE_BUFFERS)
 
 
 @njit(cache=True)
 def shift_and_linearise_bound(buffers, slack_offset, n_slack_stages, slack_per_stage, h,
                               heading):
     """:func:`shift_and_linearise` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _SHIFT_AND_LINEARISE_ID)
     b = buffers
     return shift_and_linearise(
         integers1(b, 0), floats1(b, 1), floats2(b, 2), floats2(b, 3), slack_offset,

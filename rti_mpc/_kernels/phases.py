@@ -14,7 +14,7 @@ import math
 
 from numba import njit
 
-from .buffers import flags1, floats1, floats2, floats3
+from .buffers import check_layout, flags1, floats1, floats2, floats3, layout_id
 from .costs import adapt_damping, gauss_newton_value
 from .dynamics import clip_inputs
 from .geometry import min_active_clearance
@@ -84,11 +84,13 @@ ACCEPT_SOLUTION_BUFFERS = "f2 f2 f2 f1 f2 f2 f3 f2 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1
 """The buffers of :func:`accept_solution_bound`: x, w, slack, x0, x_lin, w_lin,
 stage_hessian, stage_gradient, r_delta, u_prev, lm_weight, last_input, last_change,
 threshold, damping, lm_base, u_lower, u_upper, rate_step, bound_slack."""
+_ACCEPT_SOLUTION_ID = layout_id(ACCEPT_SOLUTION_BUFFERS)
 
 
 @njit(cache=True)
 def accept_solution_bound(buffers, stage_cost, slack_quadratic, slack_linear, adapt):
     """:func:`accept_solution` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _ACCEPT_SOLUTION_ID)
     b = buffers
     return accept_solution(
         floats2(b, 0), floats2(b, 1), floats2(b, 2), floats1(b, 3), floats2(b, 4),
@@ -150,12 +152,14 @@ def place_rows(source, rows, cols, out):
 PUBLISH_PLAN_BUFFERS = "f2 f2 f1 f1 f1 f1 f2 f2 f1 b1"
 """The buffers of :func:`publish_plan_bound`: x_solution, plan, side_memory, side_chosen,
 encounter_side, encounter_next, obs_a, obs_b, obs_radius, obs_active."""
+_PUBLISH_PLAN_ID = layout_id(PUBLISH_PLAN_BUFFERS)
 
 
 @njit(cache=True)
 def publish_plan_bound(buffers, measured, heading, offset, preferred_side, position_x,
                        position_y):
     """:func:`publish_plan` on the buffers of a ``BufferTable`` and the measurement."""
+    check_layout(buffers, _PUBLISH_PLAN_ID)
     b = buffers
     return publish_plan(
         floats2(b, 0), heading, offset, measured, floats2(b, 1), floats1(b, 2), floats1(b, 3),

@@ -10,7 +10,16 @@ import math
 
 from numba import njit
 
-from .buffers import floats1, floats2, floats3, integers1, integers2, integers3
+from .buffers import (
+    check_layout,
+    floats1,
+    floats2,
+    floats3,
+    integers1,
+    integers2,
+    integers3,
+    layout_id,
+)
 from .geometry import INF
 
 
@@ -91,11 +100,13 @@ FILL_SPARSE_BUFFERS = ("f2 f2 f3 f2 f1 i2 i1 f1 f1 f1 f1 f3 f3 f2 i1 i1 i1 i1 i2
 p_const, p_stage_map, w_diag_map, q_const, r_delta, lm_weight, u_prev, dyn_A, dyn_B,
 dyn_c, a_rows, a_cols, b_rows, b_cols, dyn_map, rate_step, normals, rhs, hs_map, a_data,
 p_data, q, lower, upper."""
+_FILL_SPARSE_ID = layout_id(FILL_SPARSE_BUFFERS)
 
 
 @njit(cache=True)
 def fill_sparse_bound(buffers, stage_cost, dyn_row, has_rates, rate_row, hs_row, w_offset):
     """:func:`fill_sparse` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _FILL_SPARSE_ID)
     b = buffers
     return fill_sparse(
         floats2(b, 0), floats2(b, 1), floats3(b, 2), floats2(b, 3), stage_cost, floats1(b, 4),

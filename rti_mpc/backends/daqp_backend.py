@@ -238,7 +238,7 @@ class DaqpBackend:
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
-        self._condensed_gradient(self._buffers.addresses, self.qp.slack_linear)
+        self._condensed_gradient(self._buffers.addresses, self._scalars[1])
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
@@ -277,7 +277,7 @@ class DaqpBackend:
             return status
         if self._unit:
             x = np.multiply(x, self._d, out=self._v)
-        if not expand_finite_bound(x, self._expand_buffers.addresses, self.first_position_row):
+        if not expand_finite_bound(self._expand_buffers.addresses, x, self.first_position_row):
             return SolverStatus.NON_FINITE_SOLUTION
         return status
 
