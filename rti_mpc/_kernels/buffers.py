@@ -56,8 +56,8 @@ class BufferTable:
         dimensions, ``b1`` bool vectors, ``i1``/``i2``/``i3`` int64 of 1-3 dimensions,
         ``j1`` int32 vectors (the kernel's ``*_BUFFERS`` constant).
     *arrays : ndarray
-        The buffers, in the layout's order; each C-contiguous, of its kind's dtype and
-        dimension, and kept alive by the table.
+        The buffers, in the layout's order; each writable, C-contiguous, of its kind's
+        dtype and dimension, and kept alive by the table.
 
     Attributes
     ----------
