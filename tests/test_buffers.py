@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib
+import inspect
 import math
 import pickle
+import re
 
 import numpy as np
 import pytest
@@ -81,6 +84,37 @@ def test_a_table_refuses_to_be_copied(duplicate):
     """A copy's addresses would be the original arrays': its kernels would write there."""
     with pytest.raises(TypeError, match="cannot be copied or pickled"):
         duplicate(BufferTable("f1", np.zeros(3)))
+
+
+_VIEW_KINDS = {"floats1": "f1", "floats2": "f2", "floats3": "f3", "flags1": "b1",
+               "integers1": "i1", "integers2": "i2", "integers3": "i3", "int32s1": "j1"}
+_BOUND = [  # (module, bound entry point or the function that reads its table, its layout)
+    ("costs", "stage_gauss_newton_bound", "STAGE_GAUSS_NEWTON_BUFFERS"),
+    ("costs", "clearance_halfspaces_bound", "CLEARANCE_HALFSPACES_BUFFERS"),
+    ("dynamics", "shift_and_linearise_bound", "SHIFT_AND_LINEARISE_BUFFERS"),
+    ("phases", "accept_solution_bound", "ACCEPT_SOLUTION_BUFFERS"),
+    ("phases", "publish_plan_bound", "PUBLISH_PLAN_BUFFERS"),
+    ("condense", "_tuples", "CONDENSE_BUFFERS"),
+    ("condense", "condensed_measurement_bound", "CONDENSED_MEASUREMENT_BUFFERS"),
+    ("condense", "expand_finite_bound", "EXPAND_FINITE_BUFFERS"),
+    ("box_qp", "box_feedback_bound", "BOX_FEEDBACK_BUFFERS"),
+    ("sparse", "fill_sparse_bound", "FILL_SPARSE_BUFFERS"),
+]
+
+
+@pytest.mark.parametrize("module, function, layout", _BOUND, ids=[b[1] for b in _BOUND])
+def test_each_entry_point_reads_every_slot_of_its_layout_once_as_its_kind(module, function,
+                                                                          layout):
+    """The views in the source against the declared layout: a view of another kind than
+    its slot's (a 2-D buffer read as 3-D) would read the wrong memory, which no table check
+    can see (the table checks the arrays against the layout, not the kernel's views)."""
+    source = importlib.import_module(f"rti_mpc._kernels.{module}")
+    code = inspect.getsource(getattr(source, function).py_func)
+    views = re.findall(r"\b(" + "|".join(_VIEW_KINDS) + r")\((?:b|buffers), (\d+)\)", code)
+    kinds = getattr(source, layout).split()
+    assert sorted(int(i) for _, i in views) == list(range(len(kinds)))
+    assert all(_VIEW_KINDS[view] == kinds[int(i)] for view, i in views)
+    assert f"check_layout({'b' if function == '_tuples' else 'buffers'}, " in code
 
 
 def _controller(backend, name="circle", pass_side=None):
