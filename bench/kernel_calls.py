@@ -30,28 +30,27 @@ def _kernel_modules():
             if name.startswith("rti_mpc") and m is not None]
 
 
+def _spy(calls, name, kernel):
+    """``kernel`` that records each call into ``calls`` as (name, kernel, args)."""
+    def spy(*args):
+        calls.append((name, kernel, args))
+        return kernel(*args)
+    return spy
+
+
 def record_step(controller, x, t):
     """The kernel calls of one ``controller.step(x, t)``: (name, dispatcher, args) each."""
     calls, patched = [], []
-    for module in _kernel_modules():
-        for name, value in list(vars(module).items()):
-            if isinstance(value, CPUDispatcher):
-                def spy(*args, _kernel=value, _name=name):
-                    calls.append((_name, _kernel, args))
-                    return _kernel(*args)
-                setattr(module, name, spy)
-                patched.append((module, name, value))
+    owners = [(module, vars(module)) for module in _kernel_modules()]
     # the dense backend keeps its condensing kernels as attributes
-    for layer in (controller.replanner, controller.tracker):
-        backend = layer.core.backend
-        for name in ("_condense", "_condensed_gradient"):
-            kernel = getattr(backend, name, None)
-            if isinstance(kernel, CPUDispatcher):
-                def spy(*args, _kernel=kernel, _name=name):
-                    calls.append((_name, _kernel, args))
-                    return _kernel(*args)
-                setattr(backend, name, spy)
-                patched.append((backend, name, kernel))
+    owners += [(layer.core.backend, {name: getattr(layer.core.backend, name, None)
+                                     for name in ("_condense", "_condensed_gradient")})
+               for layer in (controller.replanner, controller.tracker)]
+    for owner, attributes in owners:
+        for name, value in list(attributes.items()):
+            if isinstance(value, CPUDispatcher):
+                setattr(owner, name, _spy(calls, name, value))
+                patched.append((owner, name, value))
     try:
         controller.step(x, t)
     finally:
