@@ -63,16 +63,20 @@ class TrackingCost:
     def linearise(self, core: RtiCore) -> float:
         """Fill the core's Gauss-Newton stage terms; return the cost at the linearisation."""
         if self._bound_core is not core:
-            self._stage_buffers = K.BufferTable(
-                K.STAGE_GAUSS_NEWTON_BUFFERS, core.x_lin, core.w_lin, self.reference,
-                self.state_weight, self.input_weight, *_NO_OBSTACLES, core.stage_hessian,
-                core.stage_gradient,
-            )
-            self._bound_core = core
+            self._bind(core)
         return K.stage_gauss_newton_bound(
             self._stage_buffers.addresses, self._heading, self._px, self._py, self._speed_u,
             self._speed_v, 0.0, 1.0, math.inf,
         )
+
+    def _bind(self, core: RtiCore) -> None:
+        """The kernel's buffer table for the core this cost linearises for."""
+        self._stage_buffers = K.BufferTable(
+            K.STAGE_GAUSS_NEWTON_BUFFERS, core.x_lin, core.w_lin, self.reference,
+            self.state_weight, self.input_weight, *_NO_OBSTACLES, core.stage_hessian,
+            core.stage_gradient,
+        )
+        self._bound_core = core
 
 
 class Tracker:
