@@ -15,7 +15,7 @@ Jacobian ``Jr`` at ``zbar``,
 
 Constraint rows: ``x_0 = x0`` (3), linearised Euler dynamics (3 N), input box
 (3 Nc), optional rate bounds (3 Nc), clearance half-planes (N n_obs) and slack
-non-negativity (N n_obs).
+non-negativity (N n_obs; an inactive obstacle's slacks are held at zero).
 """
 
 from __future__ import annotations
@@ -221,7 +221,8 @@ def _assemble(
                     radius[o] + margin + float(normal @ c), BIG)
         for k in range(1, N + 1):
             for o in range(n_hs):
-                con([(si(k, o), 1.0)], 0.0, BIG)
+                # an inactive obstacle's slack is held at zero (it has nothing to relax)
+                con([(si(k, o), 1.0)], 0.0, BIG if active[o] else 0.0)
 
     return DenseQp(
         H=H, q=q, A=np.array(rows_A), l=np.array(rows_l), u=np.array(rows_u),

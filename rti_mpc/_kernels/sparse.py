@@ -33,7 +33,8 @@ def fill_sparse(
 ):
     """Write ``P.data``, ``q``, ``A.data``, ``l``, ``u`` from the stage QP, in place.
 
-    Every entry of the pattern is written (explicit zeros included). The
+    Every entry of the pattern is written (explicit zeros included), and the upper
+    bound of each soft row's slack (0 for an inactive row, else none). The
     initial-state rows are left to the feedback phase. Returns the constant that
     turns the sparse objective ``1/2 z'Pz + q'z`` into the Gauss-Newton model.
     """
@@ -91,6 +92,10 @@ def fill_sparse(
             row = hs_row + k * n_rows + o
             lower[row] = rhs[k, o]
             upper[row] = INF
+            # a row with no obstacle behind it (rhs -INF) pins its slack to zero: a free
+            # slack still enters OSQP's residual norms and rho adaptation, so without
+            # equilibration an empty obstacle slot moved the other inputs by up to 1e-2
+            upper[hs_row + n_stages * n_rows + k * n_rows + o] = 0.0 if rhs[k, o] <= -INF else INF
     return constant
 
 
