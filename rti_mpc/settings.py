@@ -136,8 +136,13 @@ class SolverSettings:
         Warm-start OSQP's primal and dual from the shifted previous solution;
         ``False`` starts every QP from zero (for comparisons).
     scaling : int
-        OSQP's Ruiz equilibration passes (0 for none); it is redone at every update
-        of the matrices, which is most of OSQP's preparation time.
+        OSQP's Ruiz equilibration passes (0, the default, for none). They are redone at
+        every update of the matrices, which was most of OSQP's preparation time; with
+        ``unit_scaling`` the QP is already in units near one, and on the stress scenes
+        no passes held every criterion where 1, 4 and 10 passes each missed one or two,
+        at 0.71-0.75x the step time of 10 on the built-ins (the latency unchanged);
+        the re-planner is somewhat less accurate, the tracker as accurate (see the
+        README).
     unit_scaling : bool
         Solve in scaled variables instead of SI units. OSQP gets positions (and
         clearance slacks) measured in the layer's length scale (the way covered over the
@@ -150,10 +155,11 @@ class SolverSettings:
         vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of 400 samples;
         scaled, a median of 1 iteration and none capped). On by default; ``False`` gives
         the first release's SI-unit QP: on the stress scenes OSQP's x25 copies then end
-        1-4 % of the scene off (0.00-0.4 % scaled), while on the built-ins its inputs
-        are somewhat closer to the exact QP's (98th percentile 1-10 % of the bound
-        against 7-12 %, ``tests/test_accuracy.py``; on the hairpin stress scene the
-        tracker's 5 % against 45 %). Where accuracy matters, DAQP is exact.
+        1-4 % of the scene off (0.00-0.4 % scaled), while on the built-ins (with 10
+        equilibration passes) its inputs are somewhat closer to the exact QP's (98th
+        percentile 1-10 % of the bound against 7-12 %, ``tests/test_accuracy.py``; on
+        the hairpin stress scene the tracker's 5 % against 45 %). Where accuracy
+        matters, DAQP is exact.
     bound_tolerance : float
         How far a solved QP's free inputs may lie outside their box or rate band and
         still be acted on, as a share of each input's larger bound magnitude (in the
@@ -239,7 +245,7 @@ class SolverSettings:
     warm_start: bool = True
     backend: str = "osqp"
     rescue: str | None = "daqp"
-    scaling: int = 10
+    scaling: int = 0
     unit_scaling: bool = True
     bound_tolerance: float = 1e-3
     extra_iterations: int = 0

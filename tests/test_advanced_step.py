@@ -42,6 +42,10 @@ def test_where_the_prediction_comes_true_it_is_a_second_sqp_iteration(backend):
     its own first one: the preparation's QP is then the first of two SQP iterations at the
     measurement, so the plans equal a two-iteration layer's; a one-QP layer's differ."""
     scenario = _hairpin(backend)
+    if backend == "osqp":
+        # equilibrated (10 passes), some of OSQP's "solved" hairpin QPs miss their bounds
+        # and are rescued, in the preparation too: the bookkeeping of that is checked here
+        scenario = scenario.with_solver(scaling=10)
     advanced = replanner(scenario, advanced_step=True)
     twice = replanner(scenario, sqp_iterations=2)
     once = replanner(scenario)
