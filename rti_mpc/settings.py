@@ -140,7 +140,7 @@ class SolverSettings:
         every update of the matrices, which was most of OSQP's preparation time; with
         ``unit_scaling`` the QP is already in units near one, and on the stress scenes
         no passes held every criterion where 1, 4 and 10 passes each missed one or two,
-        at 0.71-0.75x the step time of 10 on the built-ins (the latency unchanged);
+        at 0.73-0.75x the step time of 10 on the built-ins (the latency unchanged);
         the re-planner is somewhat less accurate, the tracker as accurate (see the
         README).
     unit_scaling : bool
@@ -153,13 +153,13 @@ class SolverSettings:
         newtons; the kinematic model's speeds and rates are left as they are): its
         tolerances are absolute, and forces in newtons made it cycle (the supply
         vessel's tracker: the cap of 1000 iterations reached at 7 to 96 of 400 samples;
-        scaled, a median of 1 iteration and none capped). On by default; ``False`` gives
-        the first release's SI-unit QP: on the stress scenes OSQP's x25 copies then end
-        1-4 % of the scene off (0.00-0.4 % scaled), while on the built-ins (with 10
-        equilibration passes) its inputs are somewhat closer to the exact QP's (98th
-        percentile 1-10 % of the bound against 7-12 %, ``tests/test_accuracy.py``; on
-        the hairpin stress scene the tracker's 5 % against 45 %). Where accuracy
-        matters, DAQP is exact.
+        scaled, a median of 1 iteration and none capped). On by default; ``False`` (with
+        ``scaling = 10``) gives the first release's SI-unit QP: on the stress scenes
+        OSQP's x25 copies then end 1-4 % of the scene off (0.00-0.4 % scaled), while on
+        the built-ins (with 10 equilibration passes) its inputs are somewhat closer to
+        the exact QP's (98th percentile 1-10 % of the bound against 7-12 %,
+        ``tests/test_accuracy.py``; on the hairpin stress scene the tracker's 5 % against
+        45 %). Where accuracy matters, DAQP is exact.
     bound_tolerance : float
         How far a solved QP's free inputs may lie outside their box or rate band and
         still be acted on, as a share of each input's larger bound magnitude (in the

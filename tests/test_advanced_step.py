@@ -36,16 +36,18 @@ def _hairpin(backend: str = "daqp") -> rti_mpc.Scenario:
     return rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(backend=backend)
 
 
-@pytest.mark.parametrize("backend", ["daqp", "osqp"])
-def test_where_the_prediction_comes_true_it_is_a_second_sqp_iteration(backend):
+# (backend, OSQP's equilibration passes or None for the default, rescues expected): with 10
+# passes some of OSQP's "solved" hairpin QPs miss their bounds and are rescued, in the
+# preparation too, so the bookkeeping of rescues is checked there; the default solves all
+@pytest.mark.parametrize(("backend", "scaling", "rescues"),
+                         [("daqp", None, False), ("osqp", None, False), ("osqp", 10, True)])
+def test_where_the_prediction_comes_true_it_is_a_second_sqp_iteration(backend, scaling, rescues):
     """A re-planner whose every measurement is the state it predicted and whose input is
     its own first one: the preparation's QP is then the first of two SQP iterations at the
     measurement, so the plans equal a two-iteration layer's; a one-QP layer's differ."""
     scenario = _hairpin(backend)
-    if backend == "osqp":
-        # equilibrated (10 passes), some of OSQP's "solved" hairpin QPs miss their bounds
-        # and are rescued, in the preparation too: the bookkeeping of that is checked here
-        scenario = scenario.with_solver(scaling=10)
+    if scaling is not None:
+        scenario = scenario.with_solver(scaling=scaling)
     advanced = replanner(scenario, advanced_step=True)
     twice = replanner(scenario, sqp_iterations=2)
     once = replanner(scenario)
@@ -73,7 +75,7 @@ def test_where_the_prediction_comes_true_it_is_a_second_sqp_iteration(backend):
     assert apart > 1e-2  # the option is not a no-op on this scene
     # OSQP's inaccurate QPs are rescued in the preparation as in the feedback (exactly)
     assert advanced.info.rescue_count == twice.info.rescue_count >= rescued
-    assert (rescued > 0) == (backend == "osqp")
+    assert (rescued > 0) == rescues
 
 
 def _record_solves(core) -> list:
