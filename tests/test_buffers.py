@@ -32,7 +32,21 @@ from rti_mpc._kernels.condense import (
     expand_finite,
     expand_finite_bound,
 )
-from rti_mpc._kernels.sparse import fill_sparse, fill_sparse_bound
+from rti_mpc._kernels.sparse import (
+    fill_scaled_bound,
+    fill_sparse,
+    fill_sparse_bound,
+    scale_bounds,
+    scale_data,
+    scale_data_bound,
+    scale_gradient,
+    scale_iterate,
+    scaled_feedback_bound,
+    sparse_gradient,
+    sparse_gradient_bound,
+    unscale_iterate,
+    unscale_iterate_bound,
+)
 from rti_mpc.backends.daqp_backend import _SOFT
 
 
@@ -99,6 +113,10 @@ _BOUND = [  # (module, bound entry point or the function that reads its table, i
     ("condense", "expand_finite_bound", "EXPAND_FINITE_BUFFERS"),
     ("box_qp", "box_feedback_bound", "BOX_FEEDBACK_BUFFERS"),
     ("sparse", "fill_sparse_bound", "FILL_SPARSE_BUFFERS"),
+    ("sparse", "sparse_gradient_bound", "SPARSE_GRADIENT_BUFFERS"),
+    ("sparse", "scale_data_bound", "SCALE_DATA_BUFFERS"),
+    ("sparse", "scaled_feedback_bound", "SCALED_FEEDBACK_BUFFERS"),
+    ("sparse", "unscale_iterate_bound", "UNSCALE_ITERATE_BUFFERS"),
 ]
 
 
@@ -290,3 +308,61 @@ def test_the_sparse_form(loops):
             lambda: fill_sparse_bound(form._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
                                       qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset),
         )
+
+
+def test_the_sparse_gradient_and_the_osqp_scaling(loops):
+    """The OSQP backend's scaling in its bound entry points, each against the plain kernels
+    it replaces: the preparation's fill and scaled copies (one call), the feedback's pinned
+    and scaled bounds, linear term and warm start (one call), the solution scaled back."""
+    controller, _ = loops["osqp"]
+    for layer in (controller.replanner, controller.tracker):
+        backend = layer.core.backend
+        form, qp = backend.form, layer.core.qp
+        lay = form.layout
+        assert backend._unit  # the default: the QP in scaled variables
+        a = form._gradient_buffers.arrays
+        _same_writes(
+            a,
+            lambda: sparse_gradient(*a[:4], qp.stage_cost, *a[4:8], qp.w_offset, a[8]),
+            lambda: sparse_gradient_bound(form._gradient_buffers.addresses, qp.stage_cost,
+                                          qp.w_offset),
+        )
+        s = backend._scale_data_buffers.arrays
+        _same_writes(s, lambda: scale_data(*s),
+                     lambda: scale_data_bound(backend._scale_data_buffers.addresses))
+        f = form._fill_buffers.arrays
+
+        def fill_then_scale():
+            constant = fill_sparse(*f[:4], qp.stage_cost, *f[4:18], f[18], lay.dyn_row,
+                                   qp.has_rates, lay.rate_row, f[19], f[20], f[21], f[22],
+                                   lay.hs_row, qp.w_offset, *f[23:])
+            scale_data(*s)
+            return constant
+        _same_writes(
+            f + s, fill_then_scale,
+            lambda: fill_scaled_bound(form._fill_buffers.addresses,
+                                      backend._scale_data_buffers.addresses, qp.stage_cost,
+                                      lay.dyn_row, qp.has_rates, lay.rate_row, lay.hs_row,
+                                      qp.w_offset),
+        )
+        b = backend._feedback_buffers.arrays  # x0, l, u, e, l~, u~, q, d, q~, z, y, z~, y~
+        for gradient in (False, True):
+            def plain(gradient=gradient):
+                b[1][: qp.nx] = b[0]
+                b[2][: qp.nx] = b[0]
+                scale_bounds(b[1], b[2], b[3], b[4], b[5])
+                if gradient:
+                    scale_gradient(b[6], b[7], b[8])
+                scale_iterate(b[9], b[7], b[10], b[3], b[11], b[12])
+            _same_writes(b, plain, lambda gradient=gradient: scaled_feedback_bound(
+                backend._feedback_buffers.addresses, gradient))
+        u = backend._unscale_buffers.arrays  # d, e, z, y
+        rng = np.random.default_rng(2)
+        solved = (rng.normal(size=u[2].shape), rng.normal(size=u[3].shape))
+        _same_writes(u, lambda: unscale_iterate(*solved, *u),
+                     lambda: unscale_iterate_bound(backend._unscale_buffers.addresses, *solved))
+        # a solution that is not finite writes nothing, through the table as without it
+        solved[0][3] = math.nan
+        z_before = u[2].copy()
+        assert not unscale_iterate_bound(backend._unscale_buffers.addresses, *solved)
+        np.testing.assert_array_equal(u[2], z_before)

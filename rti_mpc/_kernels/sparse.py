@@ -216,3 +216,91 @@ def unscale_iterate(z_scaled, y_scaled, d, e, z, y):
     for r in range(y.shape[0]):
         y[r] = y_scaled[r] / e[r]
     return True
+
+
+SPARSE_GRADIENT_BUFFERS = "f2 f2 f3 f2 f1 f1 f1 f1 f1"
+"""The buffers of :func:`sparse_gradient_bound`: x_lin, w_lin, stage_hessian,
+stage_gradient, q_const, r_delta, lm_weight, u_prev, q."""
+_SPARSE_GRADIENT_ID = layout_id(SPARSE_GRADIENT_BUFFERS)
+
+
+@njit(cache=True)
+def sparse_gradient_bound(buffers, stage_cost, w_offset):
+    """:func:`sparse_gradient` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _SPARSE_GRADIENT_ID)
+    return sparse_gradient(
+        floats2(buffers, 0), floats2(buffers, 1), floats3(buffers, 2), floats2(buffers, 3),
+        stage_cost, floats1(buffers, 4), floats1(buffers, 5), floats1(buffers, 6),
+        floats1(buffers, 7), w_offset, floats1(buffers, 8),
+    )
+
+
+SCALE_DATA_BUFFERS = "f1 f1 f1 f1 f1 f1 f1 f1 f1"
+"""The buffers of :func:`scale_data_bound`: p_data, p_factor, a_data, a_factor, q, d,
+p_out, a_out, q_out."""
+_SCALE_DATA_ID = layout_id(SCALE_DATA_BUFFERS)
+
+
+@njit(cache=True)
+def scale_data_bound(buffers):
+    """:func:`scale_data` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _SCALE_DATA_ID)
+    scale_data(floats1(buffers, 0), floats1(buffers, 1), floats1(buffers, 2),
+               floats1(buffers, 3), floats1(buffers, 4), floats1(buffers, 5),
+               floats1(buffers, 6), floats1(buffers, 7), floats1(buffers, 8))
+
+
+@njit(cache=True)
+def fill_scaled_bound(fill_buffers, scale_buffers, stage_cost, dyn_row, has_rates, rate_row,
+                      hs_row, w_offset):
+    """:func:`fill_sparse_bound`, then :func:`scale_data_bound`: the preparation's one call."""
+    constant = fill_sparse_bound(fill_buffers, stage_cost, dyn_row, has_rates, rate_row,
+                                 hs_row, w_offset)
+    scale_data_bound(scale_buffers)
+    return constant
+
+
+SCALED_FEEDBACK_BUFFERS = "f1 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1"
+"""The buffers of :func:`scaled_feedback_bound`: x0, lower, upper, e, lower_out, upper_out,
+q, d, q_out, z, y, z_out, y_out."""
+_SCALED_FEEDBACK_ID = layout_id(SCALED_FEEDBACK_BUFFERS)
+
+
+@njit(cache=True)
+def scaled_feedback_bound(buffers, gradient):
+    """The feedback's data in scaled variables, in one call.
+
+    Pins the measurement ``x0`` into the initial-state rows of ``lower`` and ``upper``,
+    writes the scaled bounds (:func:`scale_bounds`), the scaled linear term
+    (:func:`scale_gradient`) if ``gradient``, and the scaled warm start
+    (:func:`scale_iterate`).
+    """
+    check_layout(buffers, _SCALED_FEEDBACK_ID)
+    x0 = floats1(buffers, 0)
+    lower = floats1(buffers, 1)
+    upper = floats1(buffers, 2)
+    e = floats1(buffers, 3)
+    for i in range(x0.shape[0]):
+        lower[i] = x0[i]
+        upper[i] = x0[i]
+    scale_bounds(lower, upper, e, floats1(buffers, 4), floats1(buffers, 5))
+    q = floats1(buffers, 6)
+    d = floats1(buffers, 7)
+    q_out = floats1(buffers, 8)
+    if gradient:
+        scale_gradient(q, d, q_out)
+    scale_iterate(floats1(buffers, 9), d, floats1(buffers, 10), e, floats1(buffers, 11),
+                  floats1(buffers, 12))
+
+
+UNSCALE_ITERATE_BUFFERS = "f1 f1 f1 f1"
+"""The buffers of :func:`unscale_iterate_bound`: d, e, z, y."""
+_UNSCALE_ITERATE_ID = layout_id(UNSCALE_ITERATE_BUFFERS)
+
+
+@njit(cache=True)
+def unscale_iterate_bound(buffers, z_scaled, y_scaled):
+    """:func:`unscale_iterate` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _UNSCALE_ITERATE_ID)
+    return unscale_iterate(z_scaled, y_scaled, floats1(buffers, 0), floats1(buffers, 1),
+                           floats1(buffers, 2), floats1(buffers, 3))

@@ -15,12 +15,15 @@ import numpy as np
 import osqp
 
 from .._kernels import all_finite, shift_duals
+from .._kernels.buffers import BufferTable
 from .._kernels.sparse import (
+    SCALE_DATA_BUFFERS,
+    SCALED_FEEDBACK_BUFFERS,
+    UNSCALE_ITERATE_BUFFERS,
     scale_bounds,
     scale_data,
-    scale_gradient,
-    scale_iterate,
-    unscale_iterate,
+    scaled_feedback_bound,
+    unscale_iterate_bound,
 )
 from ..settings import SolverSettings
 from ..stage_qp import StageQp
@@ -57,9 +60,9 @@ class OsqpBackend:
         self.settings = settings
         self.form = SparseForm(qp)
         self._unit = settings.unit_scaling
+        self.y = np.zeros(self.form.layout.n_con)
         if self._unit:
             self._scales()
-        self.y = np.zeros(self.form.layout.n_con)
         self._y_saved = np.zeros_like(self.y)
         self._zeros_n = np.zeros(qp.n_primal)
         self._zeros_m = np.zeros(self.form.layout.n_con)
@@ -104,6 +107,17 @@ class OsqpBackend:
         self._us = np.zeros(lay.n_con)
         self._zs = np.zeros(lay.n_var)
         self._ys = np.zeros(lay.n_con)
+        form = self.form
+        # what each phase's scaling kernel reads and writes, gathered once (fixed buffers)
+        self._scale_data_buffers = BufferTable(
+            SCALE_DATA_BUFFERS, form.p_data, self._p_factor, form.a_data, self._a_factor,
+            form.q, d, self._ps, self._as, self._qs,
+        )
+        self._feedback_buffers = BufferTable(
+            SCALED_FEEDBACK_BUFFERS, qp.x0, form.lower, form.upper, e, self._ls, self._us,
+            form.q, d, self._qs, qp.z, self.y, self._zs, self._ys,
+        )
+        self._unscale_buffers = BufferTable(UNSCALE_ITERATE_BUFFERS, d, e, qp.z, self.y)
 
     def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """P.data, A.data and q as OSQP gets them: scaled, or the sparse form's own arrays."""
@@ -150,8 +164,13 @@ class OsqpBackend:
         ``gradient`` is not used: the sparse form writes q with P, in one pass.
         """
         self._q_pending = False
-        self.form.fill()
-        p_data, a_data, q = self._data()
+        form = self.form
+        if self._unit:
+            form.fill(self._scale_data_buffers)  # and the scaled copies, in one call
+            p_data, a_data, q = self._ps, self._as, self._qs
+        else:
+            form.fill()
+            p_data, a_data, q = form.p_data, form.a_data, form.q
         if self._ext is not None:
             self._ext.update_data_mat(P_x=p_data, P_i=None, A_x=a_data, A_i=None)
             self._ext.update_data_vec(q=q, l=None, u=None)
@@ -166,20 +185,17 @@ class OsqpBackend:
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Pin x0, warm-start from ``qp.z`` and the shifted duals, solve."""
         form, qp = self.form, self.qp
-        form.pin_initial_state()
-        lower, upper = self._bounds()
-        q = None
-        if self._q_pending:
-            self._q_pending = False
-            if self._unit:
-                scale_gradient(form.q, self._d, self._qs)
-                q = self._qs
-            else:
-                q = form.q
-        z, y = qp.z, self.y
+        pending = self._q_pending
+        self._q_pending = False
         if self._unit:
-            scale_iterate(qp.z, self._d, self.y, self._e, self._zs, self._ys)
-            z, y = self._zs, self._ys
+            # x0 pinned, the bounds, q (if refreshed) and the warm start scaled: one call
+            scaled_feedback_bound(self._feedback_buffers.addresses, pending)
+            lower, upper, z, y = self._ls, self._us, self._zs, self._ys
+            q = self._qs if pending else None
+        else:
+            form.pin_initial_state()
+            lower, upper, z, y = form.lower, form.upper, qp.z, self.y
+            q = form.q if pending else None
         t0 = time.perf_counter_ns()
         if self._ext is not None:
             ext = self._ext
@@ -204,7 +220,7 @@ class OsqpBackend:
             return status
         x = solution.x
         if self._unit:
-            if not unscale_iterate(x, solution.y, self._d, self._e, qp.z, self.y):
+            if not unscale_iterate_bound(self._unscale_buffers.addresses, x, solution.y):
                 return SolverStatus.NON_FINITE_SOLUTION
             return status
         if not all_finite(x):

@@ -7,7 +7,13 @@ import scipy.sparse as sp
 
 from .._kernels.buffers import BufferTable
 from .._kernels.geometry import INF
-from .._kernels.sparse import FILL_SPARSE_BUFFERS, fill_sparse_bound, sparse_gradient
+from .._kernels.sparse import (
+    FILL_SPARSE_BUFFERS,
+    SPARSE_GRADIENT_BUFFERS,
+    fill_scaled_bound,
+    fill_sparse_bound,
+    sparse_gradient_bound,
+)
 from ..stage_qp import StageQp
 from .sparse_layout import SparseLayout, build_sparse_layout
 
@@ -44,18 +50,29 @@ class SparseForm:
             qp.row_normals, qp.row_rhs, lay.hs_map, self.a_data, self.p_data, self.q, self.lower,
             self.upper,
         )
+        self._gradient_buffers = BufferTable(
+            SPARSE_GRADIENT_BUFFERS, qp.x, qp.w, qp.cost_H, qp.cost_g, lay.q_const, qp.r_delta,
+            qp.lm_weight, qp.u_prev, self.q,
+        )
 
-    def fill(self) -> float:
-        """Write every number but the initial-state rows; return the objective's constant."""
+    def fill(self, scaled: BufferTable | None = None) -> float:
+        """Write every number but the initial-state rows; return the objective's constant.
+
+        ``scaled``, a table of :data:`rti_mpc._kernels.sparse.SCALE_DATA_BUFFERS` on these
+        ``p_data``, ``a_data`` and ``q``, also writes their scaled copies, in the same call.
+        """
         qp, lay = self.qp, self.layout
+        if scaled is not None:
+            return fill_scaled_bound(self._fill_buffers.addresses, scaled.addresses,
+                                     qp.stage_cost, lay.dyn_row, qp.has_rates, lay.rate_row,
+                                     lay.hs_row, qp.w_offset)
         return fill_sparse_bound(self._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
                                  qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset)
 
     def refresh_gradient(self) -> None:
         """Rewrite ``q`` alone: the stage gradients changed since :meth:`fill`, the Hessians not."""
-        qp, lay = self.qp, self.layout
-        sparse_gradient(qp.x, qp.w, qp.cost_H, qp.cost_g, qp.stage_cost, lay.q_const, qp.r_delta,
-                        qp.lm_weight, qp.u_prev, qp.w_offset, self.q)
+        sparse_gradient_bound(self._gradient_buffers.addresses, self.qp.stage_cost,
+                              self.qp.w_offset)
 
     def pin_initial_state(self) -> None:
         """Write ``qp.x0`` into the initial-state rows."""
