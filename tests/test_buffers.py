@@ -320,6 +320,22 @@ def test_the_sparse_gradient_and_the_osqp_scaling(loops):
         form, qp = backend.form, layer.core.qp
         lay = form.layout
         assert backend._unit  # the default: the QP in scaled variables
+        # each table holds the backend's own buffers in its layout's slots (the kernels
+        # check shapes, not which buffer fills a slot: a swap of two alike would pass below)
+        tables = {
+            "gradient": (form._gradient_buffers, (qp.x, qp.w, qp.cost_H, qp.cost_g,
+                         lay.q_const, qp.r_delta, qp.lm_weight, qp.u_prev, form.q)),
+            "scale": (backend._scale_data_buffers, (
+                form.p_data, backend._p_factor, form.a_data, backend._a_factor, form.q,
+                backend._d, backend._ps, backend._as, backend._qs)),
+            "feedback": (backend._feedback_buffers, (
+                qp.x0, form.lower, form.upper, backend._e, backend._ls, backend._us, form.q,
+                backend._d, backend._qs, qp.z, backend.y, backend._zs, backend._ys)),
+            "unscale": (backend._unscale_buffers, (backend._d, backend._e, qp.z, backend.y)),
+        }
+        for name, (table, expected) in tables.items():
+            assert len(table.arrays) == len(expected), name
+            assert all(a is b for a, b in zip(table.arrays, expected)), name
         a = form._gradient_buffers.arrays
         _same_writes(
             a,
