@@ -3,8 +3,10 @@
 The default backend. Settings, chosen from measurements (see the README):
 ``adaptive_rho_interval = 25`` and ``check_termination = 5`` make runs
 deterministic (OSQP's default adapts rho on measured time); polishing is off
-(it costs a second factorisation per step); the tolerances, iteration cap, rho
-and time budget come from :class:`~rti_mpc.SolverSettings`.
+(it costs a second factorisation per step); the tolerances, iteration cap, rho,
+equilibration passes (none by default: the unit-scaled QP needs none, and OSQP
+redoes them at every matrix update) and time budget come from
+:class:`~rti_mpc.SolverSettings`.
 """
 
 from __future__ import annotations
