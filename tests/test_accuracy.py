@@ -10,8 +10,8 @@ VM, 2026-12-21): median 1.5e-4 to 8e-4 (re-planner) and 1.2e-2 to 2.4e-2 (tracke
 bound; 98th percentile 11-12 % (re-planner) and 8-10 % (tracker); the largest single step
 85 % (re-planner, circle, the yaw rate beside an obstacle). With OSQP's 10 equilibration
 passes (the default until then): medians 1.2e-4 to 1.7e-3 and 1.3e-2 to 2.5e-2, 98th
-percentiles 7-10 % and 10-12 %, the largest step 30 %. In SI units (``unit_scaling = False``, the
-first release) the same runs gave medians 1e-4 to 1e-3 and 8e-3 to 1e-2, 98th
+percentiles 7-10 % and 10-12 %, the largest step 30 %. In SI units with 10 passes
+(``unit_scaling = False``, the first release) the same runs gave medians 1e-4 to 1e-3 and 8e-3 to 1e-2, 98th
 percentiles 1-5 % and 4-10 %: the unit-free QP is the slightly less accurate one on the
 built-ins. The bounds below hold these with a margin and fail if OSQP's accuracy
 degrades; DAQP is exact (it is the reference here) and is the backend to pick where
