@@ -294,6 +294,14 @@ def test_the_dense_backend_feedback_kernels(loops, loop):
         )
 
 
+def _plain_fill(form, qp):
+    """:func:`fill_sparse` called with the arrays of ``form``'s fill table."""
+    a, lay = form._fill_buffers.arrays, form.layout
+    return fill_sparse(*a[:4], qp.stage_cost, *a[4:18], a[18], lay.dyn_row, qp.has_rates,
+                       lay.rate_row, a[19], a[20], a[21], a[22], lay.hs_row, qp.w_offset,
+                       *a[23:])
+
+
 def test_the_sparse_form(loops):
     controller, _ = loops["osqp"]
     for layer in (controller.replanner, controller.tracker):
@@ -302,9 +310,7 @@ def test_the_sparse_form(loops):
         a = form._fill_buffers.arrays
         _same_writes(
             a,
-            lambda: fill_sparse(*a[:4], qp.stage_cost, *a[4:18], a[18], lay.dyn_row,
-                                qp.has_rates, lay.rate_row, a[19], a[20], a[21], a[22],
-                                lay.hs_row, qp.w_offset, *a[23:]),
+            lambda: _plain_fill(form, qp),
             lambda: fill_sparse_bound(form._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
                                       qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset),
         )
@@ -349,9 +355,7 @@ def test_the_sparse_gradient_and_the_osqp_scaling(loops):
         f = form._fill_buffers.arrays
 
         def fill_then_scale():
-            constant = fill_sparse(*f[:4], qp.stage_cost, *f[4:18], f[18], lay.dyn_row,
-                                   qp.has_rates, lay.rate_row, f[19], f[20], f[21], f[22],
-                                   lay.hs_row, qp.w_offset, *f[23:])
+            constant = _plain_fill(form, qp)
             scale_data(*s)
             return constant
         _same_writes(

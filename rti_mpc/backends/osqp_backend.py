@@ -23,7 +23,6 @@ from .._kernels.sparse import (
     SCALED_FEEDBACK_BUFFERS,
     UNSCALE_ITERATE_BUFFERS,
     scale_bounds,
-    scale_data,
     scaled_feedback_bound,
     unscale_iterate_bound,
 )
@@ -121,13 +120,17 @@ class OsqpBackend:
         )
         self._unscale_buffers = BufferTable(UNSCALE_ITERATE_BUFFERS, d, e, qp.z, self.y)
 
-    def _data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """P.data, A.data and q as OSQP gets them: scaled, or the sparse form's own arrays."""
+    def _fill(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Write the sparse form; return P.data, A.data and q as OSQP gets them.
+
+        Unit-scaled, the scaled copies are written in the same kernel call and returned;
+        otherwise the sparse form's own arrays.
+        """
         form = self.form
         if not self._unit:
+            form.fill()
             return form.p_data, form.a_data, form.q
-        scale_data(form.p_data, self._p_factor, form.a_data, self._a_factor, form.q, self._d,
-                   self._ps, self._as, self._qs)
+        form.fill(self._scale_data_buffers)
         return self._ps, self._as, self._qs
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -139,8 +142,7 @@ class OsqpBackend:
 
     def _setup(self) -> None:
         s = self.settings
-        self.form.fill()
-        p_data, a_data, q = self._data()
+        p_data, a_data, q = self._fill()
         lower, upper = self._bounds()
         lay = self.form.layout
         P, A = lay.P.copy(), lay.A.copy()
@@ -166,13 +168,7 @@ class OsqpBackend:
         ``gradient`` is not used: the sparse form writes q with P, in one pass.
         """
         self._q_pending = False
-        form = self.form
-        if self._unit:
-            form.fill(self._scale_data_buffers)  # and the scaled copies, in one call
-            p_data, a_data, q = self._ps, self._as, self._qs
-        else:
-            form.fill()
-            p_data, a_data, q = form.p_data, form.a_data, form.q
+        p_data, a_data, q = self._fill()
         if self._ext is not None:
             self._ext.update_data_mat(P_x=p_data, P_i=None, A_x=a_data, A_i=None)
             self._ext.update_data_vec(q=q, l=None, u=None)
