@@ -176,7 +176,8 @@ class Controller:
         # the tracker follows the plan stage by stage, holding its end if it looks further
         self._plan_rows = np.minimum(np.arange(tracker.horizon + 1), n_plan)
         self._x = np.zeros(track_model.nx)
-        self._nu = np.zeros(track_model.nu)
+        # the tracker's output buffer: its feedback writes the applied input there
+        self._nu = self.tracker._output
         self._nu_view = self._nu.view()
         self._nu_view.flags.writeable = False
         self._last_t = -math.inf
@@ -190,6 +191,7 @@ class Controller:
         self._history = np.zeros((self._window, 4))
         self._recorded = 0
         self._px, self._py = plan_model.position_indices
+        self._reference_now = self.replanner.cost.reference[0]  # a view: filled in place
         self._phase = 0  # samples since the last re-plan (always 0 with replan_every = 1)
         self._sampler: PlanSampler | None = None
         if every > 1:
@@ -402,8 +404,7 @@ class Controller:
             self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
             info.replanned = True
-        nu = self.tracker._feedback_checked(self._x)
-        self._nu[:] = nu
+        self.tracker._feedback_checked(self._x)  # into self._nu
         self._watch_progress(info)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
@@ -452,7 +453,7 @@ class Controller:
         self._recorded += 1
         moved, reference_moved, lag = K.record_progress(
             self._history, recorded % self._window, recorded > self._window, self._x,
-            self._px, self._py, self.replanner.cost.reference[0],
+            self._px, self._py, self._reference_now,
         )
         if recorded <= self._window:
             return

@@ -84,6 +84,8 @@ class ReplanningCost:
                 f"got {type(reference).__name__}"
             )
         self.packed_reference = reference.pack()
+        self.path_mode = settings.reference == "path"
+        """Whether the reference point is the path's nearest to the vehicle (not timed)."""
         goal = reference.goal
         if settings.reference == "path" and goal is None:
             raise ValueError("reference.goal: ReplannerSettings.reference='path' needs a goal")
@@ -297,7 +299,7 @@ class ReplanningCost:
         """
         ref = self.packed_reference
         start = t
-        if self.settings.reference == "path":
+        if self.path_mode:
             start = K.path_reference_time(
                 ref.kind, ref.circle, ref.points, ref.times, position[0], position[1],
                 self.goal[0], self.goal[1], t,
@@ -389,8 +391,10 @@ class Replanner:
             settings.length_scale,
         )
         self._x = np.zeros(model.nx)
-        self._u_prev = np.zeros(model.nu)
+        self._u_prev = self.core.qp.u_prev  # the core's: its preparation copies nothing
+        self._u_read = np.zeros(model.nu)
         self._position = np.zeros(2)
+        self._position_indices = model.position_indices
         self._t = 0.0
         self.clearance = math.inf
         """Clearance [m] of the last measured state to the nearest active inflated obstacle
@@ -519,8 +523,9 @@ class Replanner:
             non-finite entry.
         """
         t = read_time(t)
-        read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
-        self._prepare_checked(t, self._u_prev)
+        # checked aside: a refused input must not reach the core's (the last feedback's)
+        read_vector(nu_prev, self._u_read, "nu_prev", str(list(self.model.input_names)))
+        self._prepare_checked(t, self._u_read)
 
     def feedback(self, eta: np.ndarray) -> np.ndarray:
         """The feedback phase: re-plan from the measured state.
@@ -554,18 +559,19 @@ class Replanner:
         core = self.core
         cold = core._cold
         if not cold:
-            px, py = self.model.position_indices
-            # where the previous plan puts the vehicle now: its row 1, or row 0 once shifted
-            row = 0 if core._prepared else 1
-            self._position[0] = core.x_solution[row, px]
-            self._position[1] = core.x_solution[row, py]
+            if self.cost.path_mode:  # the timed reference does not read the position
+                px, py = self.model.position_indices
+                # where the previous plan puts the vehicle now: its row 1, or row 0 once shifted
+                row = 0 if core._prepared else 1
+                self._position[0] = core.x_solution[row, px]
+                self._position[1] = core.x_solution[row, py]
             self.cost.set_reference(self._position, t)
         core.prepare(self.cost, self._u_prev)
 
     def _feedback_checked(self, x: np.ndarray) -> np.ndarray:
         """:meth:`feedback` on a checked state."""
         core = self.core
-        px, py = self.model.position_indices
+        px, py = self._position_indices
         if core._cold:
             # nothing was predicted: the reference waits for the measurement
             self._position[0] = x[px]

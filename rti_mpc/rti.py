@@ -314,6 +314,19 @@ class RtiCore:
         """Free inputs of the last step, shape (Nc, nu), read-only; the next step overwrites it."""
         return self._w_view
 
+    @property
+    def solver_settings(self) -> SolverSettings:
+        """The solver settings; settings set anew act from the next phase on."""
+        return self._solver_settings
+
+    @solver_settings.setter
+    def solver_settings(self, settings: SolverSettings) -> None:
+        self._solver_settings = settings
+        # one QP a sample, the real-time iteration's common case: the feedback's short path
+        self._single_qp = settings.sqp_iterations == 1 and settings.extra_iterations == 0
+        self._warm_start = settings.warm_start
+        self._advanced_step = settings.advanced_step
+
     def _nominal(self) -> None:
         """The stage QP at rest at the origin, with no cost: what a backend is set up on."""
         qp = self.qp
@@ -404,7 +417,8 @@ class RtiCore:
         """
         t_start = time.perf_counter_ns()
         qp = self.qp
-        qp.u_prev[:] = u_prev
+        if u_prev is not qp.u_prev:  # the layers hand the core its own array
+            qp.u_prev[:] = u_prev
         if self._advanced_qps and not self._prepared:
             self._clear_advanced()  # only after an advanced step: the default path calls nothing
         if not self._cold and not self._prepared:
@@ -422,7 +436,7 @@ class RtiCore:
             qp.stage_cost = cost.linearise(self)
             self.backend.prepare(gradient=not refresh_follows)
             self._gradient_pending = refresh_follows
-            if self.solver_settings.advanced_step and not refresh_follows:
+            if self._advanced_step and not refresh_follows:
                 self._advance(cost)
         elif not self._cold:
             # a second prepare before the feedback re-linearises (new data) without a second
@@ -431,7 +445,7 @@ class RtiCore:
                 self._advance_anew(cost)
             else:
                 self._linearise(cost)
-                if self.solver_settings.advanced_step:
+                if self._advanced_step:
                     self._advance(cost)
             self._gradient_pending = False
         self._prepared = True
@@ -526,7 +540,7 @@ class RtiCore:
         else:
             self.qp.stage_cost = cost.linearise(self)
             self.backend.refresh_gradient()
-            if self.solver_settings.advanced_step:
+            if self._advanced_step:
                 self._advance(cost)
         self._gradient_pending = False
         self.info.preparation_time += (time.perf_counter_ns() - t_start) * 1e-9
@@ -558,11 +572,37 @@ class RtiCore:
             raise RuntimeError("RtiCore.feedback: prepare(refresh_follows=True) needs "
                                "refresh_gradient() before the feedback")
         self._prepared = False
-        info = self.info
         qp = self.qp
         cold = self._cold
         self.heading_offset = K.pin_measurement(x0, qp.x0, qp.x[0], self._heading,
                                                 self.heading_offset, cold)
+        info = self.info
+        if self._single_qp and not cold:
+            # the loop below for one QP, in fewer steps (the common case): the QP, then
+            # its acceptance, else the rescue, else the fallback
+            backend = self.backend
+            status = backend.feedback(self._warm_start)
+            info.qp_time = self._advanced_qp_time + backend.solve_time
+            info.qp_count = self._advanced_qps + 1
+            info.iterations = self._advanced_iterations + backend.iterations
+            info.fallback = False
+            info.rescued = self._advanced_rescued
+            if status is SolverStatus.SOLVED and not self._accept(self._adaptive):
+                status = SolverStatus.SOLVED_INACCURATE
+            info.status = status
+            if status is not SolverStatus.SOLVED and self.rescue is not None:
+                status, _ = self._rescue(status, True, 0)
+            if status is SolverStatus.SOLVED:
+                info.consecutive_failures = 0
+            else:
+                self._fall_back()
+                if self._adaptive:
+                    self._adapt_damping()
+            self._rescued_last = info.rescued
+            info.steps += 1
+            info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
+            info.total_time = info.preparation_time + info.feedback_time
+            return info
         if cold:
             qp.z[:] = 0.0
             qp.x[:] = qp.x0
@@ -584,7 +624,7 @@ class RtiCore:
         info.qp_time = self._advanced_qp_time
         info.fallback = False
         info.rescued = self._advanced_rescued
-        warm = self.solver_settings.warm_start
+        warm = self._warm_start
         extra = 0 if cold else self.solver_settings.extra_iterations
         planned = iterations
         it = 0
@@ -630,13 +670,18 @@ class RtiCore:
             it += 1
         self._rescued_last = info.rescued
         if self._adaptive and unadapted:
-            K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
-                            self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
+            self._adapt_damping()
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         # the re-linearisations inside the feedback count once, in its latency
         info.total_time = info.preparation_time - relinearising + info.feedback_time
         return info
+
+    def _adapt_damping(self) -> None:
+        """Adapt the damping to the inputs the sample keeps, which no acceptance adapted to."""
+        qp = self.qp
+        K.adapt_damping(qp.w[0], self._last_first_input, self._last_change,
+                        self._chatter_threshold, self._damping, self._lm_base, qp.lm_weight)
 
     def step(self, x0: np.ndarray, u_prev: np.ndarray, cost: Cost) -> StepInfo:
         """Both phases: :meth:`prepare` then :meth:`feedback`.

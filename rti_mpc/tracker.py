@@ -122,7 +122,8 @@ class Tracker:
         self._predicted = np.zeros(model.nx)
         self._heading = -1 if model.heading_index is None else model.heading_index
         self._x = np.zeros(model.nx)
-        self._u_prev = np.zeros(model.nu)
+        self._u_prev = self.core.qp.u_prev  # the core's: its preparation copies nothing
+        self._u_read = np.zeros(model.nu)
         self._output = np.zeros(model.nu)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
@@ -217,12 +218,13 @@ class Tracker:
             If ``eta_plan`` has the wrong shape or a non-finite entry, or ``nu_prev``
             the wrong size or a non-finite entry.
         """
-        self._read_plan(eta_plan)
         if nu_prev is None:
-            self._u_prev[:] = self._output
+            u_prev = self._output
         else:
-            read_vector(nu_prev, self._u_prev, "nu_prev", str(list(self.model.input_names)))
-        self._prepare_checked(self._u_prev, plan_follows)
+            # checked aside: a refused input must not reach the core's (the last feedback's)
+            u_prev = read_vector(nu_prev, self._u_read, "nu_prev", str(list(self.model.input_names)))
+        self._read_plan(eta_plan)
+        self._prepare_checked(u_prev, plan_follows)
 
     def update_plan(self, eta_plan: np.ndarray) -> None:
         """Replace the trajectory to follow between :meth:`prepare` and :meth:`feedback`.

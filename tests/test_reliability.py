@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -847,3 +848,95 @@ def test_a_streak_of_rescued_steps_warns_once():
     rescued = [w for w in caught if "rescue backend" in str(w.message)]
     assert len(rescued) == 1
     assert controller.info.replanner.rescue_count >= 30
+
+
+@pytest.mark.parametrize("layer", ["replanner", "tracker"])
+@pytest.mark.parametrize("bad", [[0.5, 0.1, math.nan], [0.5, 0.1, math.inf], [0.5, 0.1]],
+                         ids=["nan-last", "inf-last", "short"])
+def test_a_refused_nu_prev_changes_nothing(circle, layer, bad):
+    """``prepare`` refusing ``nu_prev`` leaves the layer as the last preparation left it.
+
+    Twins run the same steps; one of them is also handed a bad input between a
+    preparation and its feedback. The input is checked before anything is written (the
+    last entries are the bad ones, after finite ones): both feedbacks agree to the bit.
+    """
+    twins = []
+    for _ in range(2):
+        if layer == "replanner":
+            twins.append(rti_mpc.Replanner(circle.replanner, circle.reference, circle.obstacles,
+                                           circle.vehicle_radius))
+        else:
+            twins.append(Tracker(circle.tracker))
+    plan = np.zeros((circle.tracker.horizon + 1, 3))
+    plan[:, 0] = np.linspace(0.0, 0.5, plan.shape[0])
+    eta, nu = np.array(circle.initial_state, float), np.array([0.4, 0.0, 0.1])
+    outputs = []
+    for n, twin in enumerate(twins):
+        x = eta.copy()
+        for k in range(6):
+            prepare = ((lambda v, tw=twin, k=k: tw.prepare(k * circle.dt, v))
+                       if layer == "replanner" else (lambda v, tw=twin: tw.prepare(plan, v)))
+            prepare(nu)
+            if n == 1 and k >= 3:
+                with pytest.raises(ValueError, match="nu_prev"):
+                    prepare(bad)
+            out = twin.feedback(x)
+            x = x + 0.01 * (k + 1)
+        outputs.append((np.array(out, copy=True), twin.info.status, twin.info.fallback))
+    assert np.array_equal(outputs[0][0], outputs[1][0])
+    assert outputs[0][1:] == outputs[1][1:] == (SolverStatus.SOLVED, False)
+
+
+# the one-QP sample's short path against the loop it shortens: solved, refused
+# ("solved" outside the bounds), rescued and fallen-back QPs, with the damping adapted
+SHORT_PATH_CASES = [
+    pytest.param("osqp", {}, id="osqp"),
+    pytest.param("daqp", {}, id="daqp"),
+    # capped OSQP: some QPs fail, DAQP rescues them
+    pytest.param("osqp", dict(max_iter=25), id="osqp-capped-rescued"),
+    # capped OSQP without a rescue: solved QPs among refused and failed ones, which fall back
+    pytest.param("osqp", dict(max_iter=200, rescue=None), id="osqp-capped-fallback"),
+    # a bound tolerance no iterative solution meets: solved QPs refused, then rescued
+    pytest.param("osqp", dict(bound_tolerance=1e-12), id="osqp-refused"),
+]
+
+
+def _step_recording_warnings(controller: Controller, eta: np.ndarray, t: float):
+    """``controller.step`` and the messages of the warnings it gave."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        nu = controller.step(eta, t).copy()
+    return nu, [str(w.message) for w in caught]
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("backend, changes", SHORT_PATH_CASES)
+def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, backend, changes):
+    """A sample of one QP (the default) takes a short path through ``RtiCore.feedback``.
+
+    Switched off (``_single_qp``), the same core runs its general SQP loop with one
+    iteration: over a whole run the commands, plans, warnings and every field of the
+    step information are the same, also where QPs fail, are refused, rescued or fall back.
+    """
+    scenario = rti_mpc.load_scenario(name).with_solver(backend=backend, **changes)
+    short, loop = Controller.from_scenario(scenario), Controller.from_scenario(scenario)
+    for layer in (loop.replanner, loop.tracker):
+        assert layer.core._single_qp  # the default takes the short path ...
+        layer.core._single_qp = False  # ... which this one does not
+    fields = [f.name for f in dataclasses.fields(rti_mpc.StepInfo) if not f.name.endswith("time")]
+    eta = np.array(scenario.initial_state, dtype=float)
+    branches = set()
+    for n in range(scenario.steps):
+        nu, said = _step_recording_warnings(short, eta, n * scenario.dt)
+        nu_loop, said_loop = _step_recording_warnings(loop, eta, n * scenario.dt)
+        assert np.array_equal(nu, nu_loop) and said == said_loop, (n, nu, nu_loop, said, said_loop)
+        assert np.array_equal(short.plan, loop.plan)
+        for a, b in ((short.info.replanner, loop.info.replanner),
+                     (short.info.tracker, loop.info.tracker)):
+            for f in fields:
+                x, y = getattr(a, f), getattr(b, f)
+                assert x == y or (x != x and y != y), (n, f, x, y)  # NaN: a fallback's objective
+            branches.add((a.fallback, a.rescued))
+        eta = euler_step(eta, nu, scenario.dt)
+    if changes:  # each faulty case reaches a failure branch
+        assert branches - {(False, False)}, branches
