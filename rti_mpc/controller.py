@@ -191,7 +191,15 @@ class Controller:
         self._history = np.zeros((self._window, 4))
         self._recorded = 0
         self._px, self._py = plan_model.position_indices
-        self._reference_now = self.replanner.cost.reference[0]  # a view: filled in place
+        self._progress_buffers = K.BufferTable(
+            # the reference's row 0: a view, the reference is filled in place
+            K.RECORD_PROGRESS_BUFFERS, self._history, self._x, self.replanner.cost.reference[0],
+        )
+        # the re-planner's feedback writes its plan there (the tracker's reference columns)
+        self._place_buffers = K.BufferTable(
+            K.PLACE_ROWS_BUFFERS, self.replanner._plan, self._plan_rows, self._plan_state_cols,
+            self.tracker.cost.reference,
+        )
         self._phase = 0  # samples since the last re-plan (always 0 with replan_every = 1)
         self._sampler: PlanSampler | None = None
         if every > 1:
@@ -398,9 +406,9 @@ class Controller:
         if self._sampler is not None:
             self._feedback_multirate(info)
         else:
-            plan = self._replan()
+            self._replan()
             # the plan's states into their columns of the tracker's reference (the rest unweighted)
-            K.place_rows(plan, self._plan_rows, self._plan_state_cols, self.tracker.cost.reference)
+            K.place_rows_bound(self._place_buffers.addresses)
             self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
             info.replanned = True
@@ -451,9 +459,9 @@ class Controller:
             return  # the flag stands until the next re-plan's reference (replan_every > 1)
         recorded = self._recorded
         self._recorded += 1
-        moved, reference_moved, lag = K.record_progress(
-            self._history, recorded % self._window, recorded > self._window, self._x,
-            self._px, self._py, self._reference_now,
+        moved, reference_moved, lag = K.record_progress_bound(
+            self._progress_buffers.addresses, recorded % self._window, recorded > self._window,
+            self._px, self._py,
         )
         if recorded <= self._window:
             return

@@ -127,6 +127,10 @@ class Tracker:
         self._output = np.zeros(model.nu)
         self._output_view = self._output.view()
         self._output_view.flags.writeable = False
+        self._first_input_buffers = K.BufferTable(
+            K.FIRST_INPUT_BUFFERS, self.core.qp.w, self.core.input_lower, self.core.input_upper,
+            self._u_prev, self.core.rate_step, self._output,
+        )
 
     @property
     def info(self) -> StepInfo:
@@ -310,6 +314,5 @@ class Tracker:
             self._has_last = True
         core.feedback(x, self.cost)
         # iterative solvers meet bounds only to their tolerance: clip into the rate band and the box
-        K.first_input(core.w_solution, core.input_lower, core.input_upper, self._u_prev,
-                      core.rate_step, self._output)
+        K.first_input_bound(self._first_input_buffers.addresses)
         return self._output_view

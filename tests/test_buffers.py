@@ -108,6 +108,9 @@ _BOUND = [  # (module, bound entry point or the function that reads its table, i
     ("dynamics", "shift_and_linearise_bound", "SHIFT_AND_LINEARISE_BUFFERS"),
     ("phases", "accept_solution_bound", "ACCEPT_SOLUTION_BUFFERS"),
     ("phases", "publish_plan_bound", "PUBLISH_PLAN_BUFFERS"),
+    ("phases", "first_input_bound", "FIRST_INPUT_BUFFERS"),
+    ("phases", "place_rows_bound", "PLACE_ROWS_BUFFERS"),
+    ("phases", "record_progress_bound", "RECORD_PROGRESS_BUFFERS"),
     ("condense", "_tuples", "CONDENSE_BUFFERS"),
     ("condense", "condensed_measurement_bound", "CONDENSED_MEASUREMENT_BUFFERS"),
     ("condense", "expand_finite_bound", "EXPAND_FINITE_BUFFERS"),
@@ -255,6 +258,40 @@ def test_shift_acceptance_and_the_published_plan(loops, backend):
                                a[5], px, py, *a[6:]),
         lambda: K.publish_plan_bound(table.addresses, x, *scalars, cost.preferred_side, px, py),
     )
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp", "supply"])
+def test_the_output_the_plan_into_the_tracker_and_the_progress_ring(loops, backend):
+    """The tracker's clipped first input, the plan placed into the tracker's reference and
+    the stall detector's ring: each table holds its owner's own buffers, and writes what
+    the plain kernel writes. (The supply vessel's re-planner is kinematic: its plan fills
+    three of the tracker's six reference columns.)"""
+    controller, _ = loops[backend]
+    tracker, core = controller.tracker, controller.tracker.core
+    table = tracker._first_input_buffers
+    owned = (core.qp.w, core.input_lower, core.input_upper, core.qp.u_prev, core.rate_step,
+             tracker._output)
+    assert all(a is b for a, b in zip(table.arrays, owned))
+    assert tracker._u_prev is core.qp.u_prev and controller._nu is tracker._output
+    a = table.arrays
+    _same_writes(a, lambda: K.first_input(*a), lambda: K.first_input_bound(table.addresses))
+    table = controller._place_buffers
+    owned = (controller.replanner._plan, controller._plan_rows, controller._plan_state_cols,
+             tracker.cost.reference)
+    assert all(a is b for a, b in zip(table.arrays, owned))
+    assert controller.replanner.plan.base is controller.replanner._plan  # what _replan returns
+    assert (backend == "supply") == (table.arrays[3].shape[1] > table.arrays[0].shape[1])
+    a = table.arrays
+    _same_writes(a, lambda: K.place_rows(*a), lambda: K.place_rows_bound(table.addresses))
+    table = controller._progress_buffers
+    history, x, now = table.arrays
+    assert history is controller._history and x is controller._x
+    reference = controller.replanner.cost.reference
+    assert now.base is reference and now.ctypes.data == reference.ctypes.data  # its row 0
+    px, py = controller._px, controller._py
+    for row, full in ((0, False), (0, True), (history.shape[0] - 1, True)):
+        _same_writes(table.arrays, lambda: K.record_progress(history, row, full, x, px, py, now),
+                     lambda: K.record_progress_bound(table.addresses, row, full, px, py))
 
 
 @pytest.mark.parametrize("loop", ["daqp", "supply"])

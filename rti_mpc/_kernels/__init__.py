@@ -52,15 +52,21 @@ from .geometry import (
 )
 from .phases import (
     ACCEPT_SOLUTION_BUFFERS,
+    FIRST_INPUT_BUFFERS,
+    PLACE_ROWS_BUFFERS,
     PUBLISH_PLAN_BUFFERS,
+    RECORD_PROGRESS_BUFFERS,
     accept_solution,
     accept_solution_bound,
     first_input,
+    first_input_bound,
     pin_measurement,
     place_rows,
+    place_rows_bound,
     publish_plan,
     publish_plan_bound,
     record_progress,
+    record_progress_bound,
     sample_plan,
 )
 from .sparse import fill_sparse
@@ -69,7 +75,8 @@ __all__ = [
     "BufferTable", "CLEARANCE_HALFSPACES_BUFFERS", "STAGE_GAUSS_NEWTON_BUFFERS",
     "clearance_halfspaces_bound", "stage_gauss_newton_bound", "ACCEPT_SOLUTION_BUFFERS",
     "accept_solution_bound", "SHIFT_AND_LINEARISE_BUFFERS", "shift_and_linearise_bound",
-    "PUBLISH_PLAN_BUFFERS", "publish_plan_bound",
+    "PUBLISH_PLAN_BUFFERS", "publish_plan_bound", "FIRST_INPUT_BUFFERS", "first_input_bound",
+    "PLACE_ROWS_BUFFERS", "place_rows_bound", "RECORD_PROGRESS_BUFFERS", "record_progress_bound",
     "INF", "accept_solution", "adapt_damping", "add_disturbance", "all_finite",
     "clearance_halfspaces", "clip_inputs", "condense", "condensed_feedback",
     "encounter_sides", "estimate_disturbance",

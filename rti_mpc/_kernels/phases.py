@@ -14,7 +14,7 @@ import math
 
 from numba import njit
 
-from .buffers import check_layout, flags1, floats1, floats2, floats3, layout_id
+from .buffers import check_layout, flags1, floats1, floats2, floats3, integers1, layout_id
 from .costs import adapt_damping, gauss_newton_value
 from .dynamics import clip_inputs
 from .geometry import min_active_clearance
@@ -138,6 +138,20 @@ def first_input(w, lower, upper, u_prev, rate_step, out):
     clip_inputs(out.reshape((1, out.shape[0])), lower, upper, u_prev, rate_step)
 
 
+FIRST_INPUT_BUFFERS = "f2 f1 f1 f1 f1 f1"
+"""The buffers of :func:`first_input_bound`: w, lower, upper, u_prev, rate_step, out."""
+_FIRST_INPUT_ID = layout_id(FIRST_INPUT_BUFFERS)
+
+
+@njit(cache=True)
+def first_input_bound(buffers):
+    """:func:`first_input` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _FIRST_INPUT_ID)
+    b = buffers
+    first_input(floats2(b, 0), floats1(b, 1), floats1(b, 2), floats1(b, 3), floats1(b, 4),
+                floats1(b, 5))
+
+
 @njit(cache=True)
 def place_rows(source, rows, cols, out):
     """``out[k, cols[i]] = source[rows[k], i]``: rows of ``source`` into columns of ``out``.
@@ -147,6 +161,19 @@ def place_rows(source, rows, cols, out):
     for k in range(out.shape[0]):
         for i in range(cols.shape[0]):
             out[k, cols[i]] = source[rows[k], i]
+
+
+PLACE_ROWS_BUFFERS = "f2 i1 i1 f2"
+"""The buffers of :func:`place_rows_bound`: source, rows, cols, out."""
+_PLACE_ROWS_ID = layout_id(PLACE_ROWS_BUFFERS)
+
+
+@njit(cache=True)
+def place_rows_bound(buffers):
+    """:func:`place_rows` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _PLACE_ROWS_ID)
+    place_rows(floats2(buffers, 0), integers1(buffers, 1), integers1(buffers, 2),
+               floats2(buffers, 3))
 
 
 PUBLISH_PLAN_BUFFERS = "f2 f2 f1 f1 f1 f1 f2 f2 f1 b1"
@@ -187,6 +214,20 @@ def record_progress(history, row, full, x, position_x, position_y, reference):
                                  history[row, 3] - history[oldest, 3])
     lag = math.hypot(history[row, 2] - history[row, 0], history[row, 3] - history[row, 1])
     return moved, reference_moved, lag
+
+
+RECORD_PROGRESS_BUFFERS = "f2 f1 f1"
+"""The buffers of :func:`record_progress_bound`: history, x, reference."""
+_RECORD_PROGRESS_ID = layout_id(RECORD_PROGRESS_BUFFERS)
+
+
+@njit(cache=True)
+def record_progress_bound(buffers, row, full, position_x, position_y):
+    """:func:`record_progress` on the buffers of a ``BufferTable`` (see ``buffers``)."""
+    check_layout(buffers, _RECORD_PROGRESS_ID)
+    b = buffers
+    return record_progress(floats2(b, 0), row, full, floats1(b, 1), position_x, position_y,
+                           floats1(b, 2))
 
 
 @njit(cache=True)
