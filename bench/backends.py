@@ -1,11 +1,14 @@
 """Step time and feedback latency of every backend, in one process, one run.
 
 Controller.step on the built-in circle (4 obstacles) and polyline for each
-backend, then the split loop (prepare while "waiting", feedback timed alone),
-then the re-planner's scaling with the horizon and the obstacle count. Medians
-after a warm-up; ratios are only meaningful within one run.
+backend, and the split loop (prepare while "waiting", feedback timed alone), all
+interleaved: every configuration steps a slice of its closed loop in turn, round
+after round, so that each one sees the same sittings of this noisy machine (its
+speed swings by up to 2x within a minute) and the ratios between them hold.
+Then the re-planner's scaling with the horizon and the obstacle count. Medians
+over all the timed steps after a warm-up; ratios are only meaningful within one run.
 
-    python bench/backends.py [--steps N] [--out bench/results]
+    python bench/backends.py [--steps N] [--rounds R] [--out bench/results]
 """
 
 from __future__ import annotations
@@ -23,35 +26,56 @@ import rti_mpc
 from rti_mpc.model import euler_step
 
 BACKENDS = ("osqp", "daqp")
+SETTLE = 5
 
 
-def controller_times(scenario, steps, split):
-    controller = rti_mpc.Controller.from_scenario(scenario)
-    x = np.array(scenario.initial_state, float)
-    total, latency, qp = [], [], []
-    for n in range(steps):
-        t = (n % scenario.steps) * scenario.dt
-        if n % scenario.steps == 0 and n:
-            controller.reset()
-            x = np.array(scenario.initial_state, float)
-        start = time.perf_counter_ns()
-        if split:
-            controller.prepare(t)
-            middle = time.perf_counter_ns()
-            nu = controller.feedback(x)
-        else:
-            nu = controller.step(x, t)
-            middle = start
-        end = time.perf_counter_ns()
-        if n % scenario.steps >= 1:  # the first step of a run is a cold start (10 QPs)
-            total.append((end - start) / 1e3)
-            latency.append((end - middle) / 1e3)
-            info = controller.info
-            qp.append((info.replanner.qp_time + info.tracker.qp_time) * 1e6)
-        x = euler_step(x, nu, scenario.dt)
-    q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
-    return dict(median=q(total, 50), p90=q(total, 90), p99=q(total, 99), max=max(total),
-                feedback_median=q(latency, 50), qp_share=q(qp, 50) / q(total, 50))
+class ClosedLoop:
+    """A controller on the Euler plant, stepped a slice at a time; it keeps every step's timing.
+
+    The scenario's run restarts (``reset``) at its end; the first step of each run is a
+    cold start (10 QPs) and is not timed, nor are the first ``SETTLE`` steps of a slice
+    (the other configurations' slices between have evicted this one's data from the
+    caches: its p99 would otherwise be those first steps).
+    """
+
+    def __init__(self, scenario, split):
+        self.scenario, self.split = scenario, split
+        self.controller = rti_mpc.Controller.from_scenario(scenario)
+        self.x = np.array(scenario.initial_state, float)
+        self.n = 0
+        self.total, self.latency, self.qp = [], [], []
+
+    def run(self, steps, record=True):
+        scenario, controller = self.scenario, self.controller
+        for i in range(steps + SETTLE):
+            k = self.n % scenario.steps
+            if k == 0 and self.n:
+                controller.reset()
+                self.x = np.array(scenario.initial_state, float)
+            t = k * scenario.dt
+            start = time.perf_counter_ns()
+            if self.split:
+                controller.prepare(t)
+                middle = time.perf_counter_ns()
+                nu = controller.feedback(self.x)
+            else:
+                nu = controller.step(self.x, t)
+                middle = start
+            end = time.perf_counter_ns()
+            if record and k >= 1 and i >= SETTLE:
+                self.total.append((end - start) / 1e3)
+                self.latency.append((end - middle) / 1e3)
+                info = controller.info
+                self.qp.append((info.replanner.qp_time + info.tracker.qp_time) * 1e6)
+            self.x = euler_step(self.x, nu, scenario.dt)
+            self.n += 1
+
+    def summary(self):
+        q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
+        total, latency = self.total, self.latency
+        return dict(median=q(total, 50), p90=q(total, 90), p99=q(total, 99), max=max(total),
+                    feedback_median=q(latency, 50), qp_share=q(self.qp, 50) / q(total, 50),
+                    steps=len(total))
 
 
 def replanner_time(backend, horizon, n_obstacles, steps=200):
@@ -76,19 +100,31 @@ def replanner_time(backend, horizon, n_obstacles, steps=200):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--steps", type=int, default=1200,
+                        help="timed steps per configuration (each of step and split)")
+    parser.add_argument("--rounds", type=int, default=12,
+                        help="slices the steps are cut into, interleaved across configurations")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     results = {"machine": f"{platform.machine()}, {platform.python_version()}", "controller": {},
-               "scaling": {}}
+               "scaling": {}, "rounds": args.rounds}
+    loops = {}
     for name in ("circle", "polyline"):
         base = rti_mpc.load_scenario(name)
         for backend in BACKENDS:
             scenario = base.with_solver(backend=backend)
-            controller_times(scenario, 50, False)  # JIT and caches warm
-            step = controller_times(scenario, args.steps, False)
-            split = controller_times(scenario, args.steps, True)
+            for split in (False, True):
+                loop = ClosedLoop(scenario, split)
+                loop.run(50, record=False)  # JIT and caches warm
+                loops[name, backend, split] = loop
+    per_round = max(1, args.steps // args.rounds)
+    for _ in range(args.rounds):
+        for loop in loops.values():
+            loop.run(per_round)
+    for name in ("circle", "polyline"):
+        for backend in BACKENDS:
+            step, split = loops[name, backend, False].summary(), loops[name, backend, True].summary()
             results["controller"][f"{name}/{backend}"] = dict(step=step, split=split)
             print(f"{name:8s} {backend:5s} step median {step['median']:6.1f} us  p99 {step['p99']:6.1f}"
                   f"  QP share {step['qp_share']:.0%}  | split: feedback latency median "
