@@ -155,7 +155,7 @@ class Controller:
         plan_model, track_model = self.replanner.model, self.tracker.model
         self._same_models = (plan_model.state_names == track_model.state_names
                              and plan_model.input_names == track_model.input_names)
-        self._plan_state_cols = np.arange(plan_model.nx)
+        self._plan_state_cols = np.arange(plan_model.nx, dtype=np.int64)  # a table's i1 slot
         if not self._same_models:
             # e.g. a kinematic re-planner ([x, y, psi], inputs [u, v, r]) over a dynamic
             # tracker ([x, y, psi, u, v, r], forces): the planner's states are tracker
@@ -167,17 +167,17 @@ class Controller:
                     f"replanner.model: its states and inputs must be states of the tracker's "
                     f"model {list(names)} (matched by name), missing {missing}"
                 )
-            self._plan_state_cols = np.array([names.index(n) for n in plan_model.state_names])
+            self._plan_state_cols = np.array([names.index(n) for n in plan_model.state_names],
+                                             dtype=np.int64)
             self._plan_input_cols = np.array([names.index(n) for n in plan_model.input_names])
             self._plan_x = np.zeros(plan_model.nx)
             self._plan_u = np.zeros(plan_model.nu)
         self.limits = tracker.limits
         n_plan = replanner.horizon
         # the tracker follows the plan stage by stage, holding its end if it looks further
-        self._plan_rows = np.minimum(np.arange(tracker.horizon + 1), n_plan)
+        self._plan_rows = np.minimum(np.arange(tracker.horizon + 1, dtype=np.int64), n_plan)
         self._x = np.zeros(track_model.nx)
-        # the tracker's output buffer: its feedback writes the applied input there
-        self._nu = self.tracker._output
+        self._nu = np.zeros(track_model.nu)
         self._nu_view = self._nu.view()
         self._nu_view.flags.writeable = False
         self._last_t = -math.inf
@@ -412,7 +412,8 @@ class Controller:
             self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
             info.replanned = True
-        self.tracker._feedback_checked(self._x)  # into self._nu
+        # its own copy: a tracker reset alone must not forget the input the vehicle has
+        self._nu[:] = self.tracker._feedback_checked(self._x)
         self._watch_progress(info)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9

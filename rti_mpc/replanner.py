@@ -87,7 +87,7 @@ class ReplanningCost:
         self.path_mode = settings.reference == "path"
         """Whether the reference point is the path's nearest to the vehicle (not timed)."""
         goal = reference.goal
-        if settings.reference == "path" and goal is None:
+        if self.path_mode and goal is None:
             raise ValueError("reference.goal: ReplannerSettings.reference='path' needs a goal")
         self.goal = np.zeros(3) if goal is None else np.asarray(goal, dtype=float)
         packed = pack_obstacles(obstacles, vehicle_radius)
@@ -560,7 +560,7 @@ class Replanner:
         cold = core._cold
         if not cold:
             if self.cost.path_mode:  # the timed reference does not read the position
-                px, py = self.model.position_indices
+                px, py = self._position_indices
                 # where the previous plan puts the vehicle now: its row 1, or row 0 once shifted
                 row = 0 if core._prepared else 1
                 self._position[0] = core.x_solution[row, px]

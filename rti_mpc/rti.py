@@ -316,7 +316,12 @@ class RtiCore:
 
     @property
     def solver_settings(self) -> SolverSettings:
-        """The solver settings; settings set anew act from the next phase on."""
+        """The solver settings.
+
+        Set anew, the iteration counts, ``warm_start``, ``advanced_step`` and
+        ``max_consecutive_failures`` act from the next phase on; the backends, the rescue,
+        the tolerances and the weights are the construction's.
+        """
         return self._solver_settings
 
     @solver_settings.setter
@@ -346,7 +351,9 @@ class RtiCore:
 
         For inspection and tests: linearises the cost and the model at
         ``x_lin``/``w_lin`` as they are now (no shift) and returns copies of the sparse
-        form (whatever the backend).
+        form (whatever the backend). It overwrites the initial state and the
+        linearisation's terms (the next preparation writes them anew), not the last
+        input the layer's command is rate-limited from.
 
         Parameters
         ----------
@@ -370,6 +377,8 @@ class RtiCore:
         from .backends.sparse_form import SparseForm
 
         qp = self.qp
+        # the core's last input is its layer's (the rate band of the command): kept
+        kept = qp.u_prev.copy()
         qp.x0[:] = x0
         qp.u_prev[:] = u_prev
         self._linearise_terms(cost)
@@ -377,6 +386,7 @@ class RtiCore:
         constant = form.fill()
         form.pin_initial_state()
         P, q, A, lower, upper = form.matrices()
+        qp.u_prev[:] = kept
         return P, q, A, lower, upper, constant
 
     # ------------------------------------------------------------------ phases
@@ -478,7 +488,7 @@ class RtiCore:
         self.backend.save_duals()
         kept = (info.status, info.iterations, info.qp_time, info.rescued, info.objective)
         qp.x0[:] = qp.x[0]
-        status = self.backend.feedback(self.solver_settings.warm_start)
+        status = self.backend.feedback(self._warm_start)
         info.iterations, info.qp_time = self.backend.iterations, self.backend.solve_time
         info.rescued = False
         if status is SolverStatus.SOLVED and not self._accept(False):
@@ -578,15 +588,16 @@ class RtiCore:
                                                 self.heading_offset, cold)
         info = self.info
         if self._single_qp and not cold:
-            # the loop below for one QP, in fewer steps (the common case): the QP, then
-            # its acceptance, else the rescue, else the fallback
+            # the loop below for one QP (the default sample): its bookkeeping for any count
+            # of iterations costs more Python than the QP's own kernels; the same steps
+            # (tests/test_reliability.py runs both side by side)
             backend = self.backend
+            info.fallback = False
+            info.rescued = self._advanced_rescued
             status = backend.feedback(self._warm_start)
             info.qp_time = self._advanced_qp_time + backend.solve_time
             info.qp_count = self._advanced_qps + 1
             info.iterations = self._advanced_iterations + backend.iterations
-            info.fallback = False
-            info.rescued = self._advanced_rescued
             if status is SolverStatus.SOLVED and not self._accept(self._adaptive):
                 status = SolverStatus.SOLVED_INACCURATE
             info.status = status

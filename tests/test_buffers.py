@@ -272,7 +272,7 @@ def test_the_output_the_plan_into_the_tracker_and_the_progress_ring(loops, backe
     owned = (core.qp.w, core.input_lower, core.input_upper, core.qp.u_prev, core.rate_step,
              tracker._output)
     assert all(a is b for a, b in zip(table.arrays, owned))
-    assert tracker._u_prev is core.qp.u_prev and controller._nu is tracker._output
+    assert tracker._u_prev is core.qp.u_prev
     a = table.arrays
     _same_writes(a, lambda: K.first_input(*a), lambda: K.first_input_bound(table.addresses))
     table = controller._place_buffers

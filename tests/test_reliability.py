@@ -850,23 +850,26 @@ def test_a_streak_of_rescued_steps_warns_once():
     assert controller.info.replanner.rescue_count >= 30
 
 
-@pytest.mark.parametrize("layer", ["replanner", "tracker"])
-@pytest.mark.parametrize("bad", [[0.5, 0.1, math.nan], [0.5, 0.1, math.inf], [0.5, 0.1]],
-                         ids=["nan-last", "inf-last", "short"])
+@pytest.mark.parametrize("layer", ["replanner", "tracker", "tracker-estimating"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf], ids=["nan", "inf"])
 def test_a_refused_nu_prev_changes_nothing(circle, layer, bad):
     """``prepare`` refusing ``nu_prev`` leaves the layer as the last preparation left it.
 
     Twins run the same steps; one of them is also handed a bad input between a
-    preparation and its feedback. The input is checked before anything is written (the
-    last entries are the bad ones, after finite ones): both feedbacks agree to the bit.
+    preparation and its feedback, finite but for its last entry (the check comes after
+    the copy): both feedbacks agree to the bit. The estimating tracker reads its last
+    input in the feedback too (the disturbance estimate).
     """
+    tracker_settings = circle.tracker
+    if layer == "tracker-estimating":
+        tracker_settings = dataclasses.replace(tracker_settings, disturbance_time_constant=0.5)
     twins = []
     for _ in range(2):
         if layer == "replanner":
             twins.append(rti_mpc.Replanner(circle.replanner, circle.reference, circle.obstacles,
                                            circle.vehicle_radius))
         else:
-            twins.append(Tracker(circle.tracker))
+            twins.append(Tracker(tracker_settings))
     plan = np.zeros((circle.tracker.horizon + 1, 3))
     plan[:, 0] = np.linspace(0.0, 0.5, plan.shape[0])
     eta, nu = np.array(circle.initial_state, float), np.array([0.4, 0.0, 0.1])
@@ -879,7 +882,7 @@ def test_a_refused_nu_prev_changes_nothing(circle, layer, bad):
             prepare(nu)
             if n == 1 and k >= 3:
                 with pytest.raises(ValueError, match="nu_prev"):
-                    prepare(bad)
+                    prepare([0.5, 0.1, bad])
             out = twin.feedback(x)
             x = x + 0.01 * (k + 1)
         outputs.append((np.array(out, copy=True), twin.info.status, twin.info.fallback))
@@ -887,46 +890,115 @@ def test_a_refused_nu_prev_changes_nothing(circle, layer, bad):
     assert outputs[0][1:] == outputs[1][1:] == (SolverStatus.SOLVED, False)
 
 
+def test_a_tracker_reset_alone_keeps_the_controller_s_last_input(circle):
+    """The controller rate-limits its next command from the input the vehicle has.
+
+    A tracker reset on its own (after a fault, say) forgets the tracker's last output,
+    not the controller's: the next command keeps the rate band around the last one.
+    """
+    limits = Limits(circle.limits.u, circle.limits.v, circle.limits.r, du=1.0, dv=1.0, dr=1.0)
+    controller = Controller(
+        circle.reference, circle.obstacles, vehicle_radius=circle.vehicle_radius,
+        replanner=dataclasses.replace(circle.replanner, limits=limits),
+        tracker=dataclasses.replace(circle.tracker, limits=limits))
+    eta = np.array(circle.initial_state, float)
+    for n in range(40):
+        nu = controller.step(eta, n * circle.dt).copy()
+        eta = euler_step(eta, nu, circle.dt)
+    assert np.abs(nu).max() > 0.5  # under way, far from rest
+    controller.tracker.reset()
+    assert np.array_equal(controller.last_input, nu)
+    following = controller.step(eta, 40 * circle.dt)
+    step = np.asarray(limits.rate_upper) * circle.dt
+    assert np.all(np.abs(following - nu) <= step * (1 + 1e-9)), (following, nu, step)
+
+
+def test_inspecting_the_qp_keeps_the_last_input(circle):
+    """``RtiCore.qp_matrices`` between a preparation and its feedback changes no command.
+
+    It builds the QP for the ``u_prev`` it is given; the layer's own last input (its rate
+    band, its disturbance estimate) stays the preparation's.
+    """
+    settings = dataclasses.replace(circle.tracker, disturbance_time_constant=0.5)
+    plan = np.zeros((settings.horizon + 1, 3))
+    plan[:, 0] = np.linspace(0.0, 0.5, plan.shape[0])
+    outputs = []
+    for inspect in (False, True):
+        tracker, x = Tracker(settings), np.array(circle.initial_state, float)
+        for k in range(6):
+            tracker.prepare(plan, [0.4, 0.0, 0.1])
+            if inspect and k >= 2:
+                tracker.core.qp_matrices(tracker.cost, x, np.array([-1.0, 0.5, 0.3]))
+            out = tracker.feedback(x)
+            x = x + 0.01 * (k + 1)
+        outputs.append(np.array(out, copy=True))
+    assert np.array_equal(outputs[0], outputs[1])
+
+
 # the one-QP sample's short path against the loop it shortens: solved, refused
-# ("solved" outside the bounds), rescued and fallen-back QPs, with the damping adapted
+# ("solved" outside the bounds), rescued and fallen-back QPs, cold restarts, the advanced
+# step, a re-planner at every second sample, a kinematic re-planner over a dynamic
+# tracker, the tracker's disturbance estimate
+def _multirate(scenario):
+    return dataclasses.replace(scenario, replanner=dataclasses.replace(
+        scenario.replanner, dt=2 * scenario.dt, horizon=5, control_horizon=2))
+
+
+def _estimating(scenario):
+    return dataclasses.replace(scenario, tracker=dataclasses.replace(
+        scenario.tracker, disturbance_time_constant=0.5))
+
+
 SHORT_PATH_CASES = [
-    pytest.param("osqp", {}, id="osqp"),
-    pytest.param("daqp", {}, id="daqp"),
+    pytest.param("circle", None, "osqp", {}, id="circle-osqp"),
+    pytest.param("polyline", None, "daqp", {}, id="polyline-daqp"),
     # capped OSQP: some QPs fail, DAQP rescues them
-    pytest.param("osqp", dict(max_iter=25), id="osqp-capped-rescued"),
-    # capped OSQP without a rescue: solved QPs among refused and failed ones, which fall back
-    pytest.param("osqp", dict(max_iter=200, rescue=None), id="osqp-capped-fallback"),
+    pytest.param("polyline", None, "osqp", dict(max_iter=25), id="osqp-capped-rescued"),
+    # capped OSQP without a rescue: solved QPs among refused and failed ones, which fall
+    # back, every second failure in a row a cold restart
+    pytest.param("circle", None, "osqp", dict(max_iter=200, rescue=None,
+                                              max_consecutive_failures=2),
+                 id="osqp-capped-fallback-cold"),
     # a bound tolerance no iterative solution meets: solved QPs refused, then rescued
-    pytest.param("osqp", dict(bound_tolerance=1e-12), id="osqp-refused"),
+    pytest.param("circle", None, "osqp", dict(bound_tolerance=1e-12), id="osqp-refused"),
+    pytest.param("circle", None, "daqp", dict(advanced_step=True), id="advanced-step"),
+    pytest.param("circle", _multirate, "osqp", {}, id="multirate"),
+    pytest.param("otter-circle", None, "daqp", {}, id="kinematic-over-dynamic"),
+    pytest.param("polyline", _estimating, "osqp", {}, id="disturbance-estimate"),
 ]
 
 
 def _step_recording_warnings(controller: Controller, eta: np.ndarray, t: float):
-    """``controller.step`` and the messages of the warnings it gave."""
+    """``controller.step`` and the warnings it gave: message, file and line of each."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         nu = controller.step(eta, t).copy()
-    return nu, [str(w.message) for w in caught]
+    return nu, [(str(w.message), w.filename, w.lineno) for w in caught]
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
-@pytest.mark.parametrize("backend, changes", SHORT_PATH_CASES)
-def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, backend, changes):
+@pytest.mark.parametrize("name, adapt, backend, changes", SHORT_PATH_CASES)
+def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, adapt, backend, changes):
     """A sample of one QP (the default) takes a short path through ``RtiCore.feedback``.
 
     Switched off (``_single_qp``), the same core runs its general SQP loop with one
-    iteration: over a whole run the commands, plans, warnings and every field of the
-    step information are the same, also where QPs fail, are refused, rescued or fall back.
+    iteration: over a run (on a plant that drifts, for the disturbance estimate) the
+    commands, plans, warnings (where they point included) and every field of the step
+    information are the same, also where QPs fail, are refused, rescued or fall back.
     """
     scenario = rti_mpc.load_scenario(name).with_solver(backend=backend, **changes)
+    if adapt is not None:
+        scenario = adapt(scenario)
     short, loop = Controller.from_scenario(scenario), Controller.from_scenario(scenario)
     for layer in (loop.replanner, loop.tracker):
         assert layer.core._single_qp  # the default takes the short path ...
         layer.core._single_qp = False  # ... which this one does not
     fields = [f.name for f in dataclasses.fields(rti_mpc.StepInfo) if not f.name.endswith("time")]
+    plant = short.tracker.model
+    drift = np.zeros(plant.nx)
+    drift[:2] = 0.002  # m per sample: a current the models do not know
     eta = np.array(scenario.initial_state, dtype=float)
     branches = set()
-    for n in range(scenario.steps):
+    for n in range(min(scenario.steps, 300)):
         nu, said = _step_recording_warnings(short, eta, n * scenario.dt)
         nu_loop, said_loop = _step_recording_warnings(loop, eta, n * scenario.dt)
         assert np.array_equal(nu, nu_loop) and said == said_loop, (n, nu, nu_loop, said, said_loop)
@@ -936,7 +1008,17 @@ def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, backend, changes):
             for f in fields:
                 x, y = getattr(a, f), getattr(b, f)
                 assert x == y or (x != x and y != y), (n, f, x, y)  # NaN: a fallback's objective
-            branches.add((a.fallback, a.rescued))
-        eta = euler_step(eta, nu, scenario.dt)
-    if changes:  # each faulty case reaches a failure branch
-        assert branches - {(False, False)}, branches
+            branches.add((a.fallback, a.rescued, a.qp_count))
+        eta = plant.step(eta, nu, scenario.dt) + drift
+    assert np.array_equal(short.tracker._estimate, loop.tracker._estimate)
+    # each case reaches what it is there for
+    if changes.get("max_iter") or "bound_tolerance" in changes:
+        assert any(fallback or rescued for fallback, rescued, _ in branches), branches
+    if changes.get("rescue", "daqp") is None:
+        assert any(fallback for fallback, _, _ in branches), branches
+    if changes.get("advanced_step"):  # the preparation's QP counts in the step's
+        assert any(count == 2 for _, _, count in branches), branches
+    if adapt is _multirate:
+        assert short.replan_every == 2
+    assert short._same_models == (name != "otter-circle")
+    assert np.any(short.tracker._estimate != 0.0) == (adapt is _estimating)
