@@ -5,8 +5,9 @@ backend, and the split loop (prepare while "waiting", feedback timed alone), all
 interleaved: every configuration steps a slice of its closed loop in turn, round
 after round, so that each one sees the same sittings of this noisy machine (its
 speed swings by up to 2x within a minute) and the ratios between them hold.
-Then the re-planner's scaling with the horizon and the obstacle count. Medians
-over all the timed steps after a warm-up; ratios are only meaningful within one run.
+Then the re-planner's scaling with the horizon and the obstacle count, interleaved
+the same way. Medians over all the timed steps after a warm-up; ratios are only
+meaningful within one run.
 
     python bench/backends.py [--steps N] [--rounds R] [--out bench/results]
 """
@@ -78,24 +79,35 @@ class ClosedLoop:
                     steps=len(total))
 
 
-def replanner_time(backend, horizon, n_obstacles, steps=200):
-    rng = np.random.default_rng(0)
-    obstacles = [rti_mpc.PointObstacle((float(x), float(y)))
-                 for x, y in zip(rng.uniform(2, 30, n_obstacles), rng.uniform(-1.5, 1.5, n_obstacles))]
-    settings = rti_mpc.ReplannerSettings(
-        horizon=horizon, control_horizon=2, limits=rti_mpc.Limits(2.0, 2.0, 1.0),
-        solver=rti_mpc.SolverSettings(backend=backend))
-    reference = rti_mpc.WaypointReference(((0.0, 0.0), (40.0, 0.0)), (0.0, 40.0))
-    planner = rti_mpc.Replanner(settings, reference, obstacles, 0.1)
-    x, nu, times = np.zeros(3), np.zeros(3), []
-    for n in range(steps):
-        start = time.perf_counter_ns()
-        plan = planner.step(x, n * 0.05, nu)
-        times.append((time.perf_counter_ns() - start) / 1e3)
-        nu = (plan[1] - plan[0]) / 0.05
-        nu = np.array([nu[0], nu[1], nu[2]])
-        x = plan[1].copy()
-    return float(np.median(times[5:]))
+class PlannerLoop:
+    """The re-planner alone on a straight reference past random point obstacles, a slice at a time.
+
+    Each step starts where the last plan put the vehicle one sample on, with the plan's
+    first velocity; the first ``SETTLE`` steps of a slice are not timed (as in
+    :class:`ClosedLoop`).
+    """
+
+    def __init__(self, backend, horizon, n_obstacles):
+        rng = np.random.default_rng(0)
+        obstacles = [rti_mpc.PointObstacle((float(x), float(y)))
+                     for x, y in zip(rng.uniform(2, 30, n_obstacles),
+                                     rng.uniform(-1.5, 1.5, n_obstacles))]
+        settings = rti_mpc.ReplannerSettings(
+            horizon=horizon, control_horizon=2, limits=rti_mpc.Limits(2.0, 2.0, 1.0),
+            solver=rti_mpc.SolverSettings(backend=backend))
+        reference = rti_mpc.WaypointReference(((0.0, 0.0), (40.0, 0.0)), (0.0, 40.0))
+        self.planner = rti_mpc.Replanner(settings, reference, obstacles, 0.1)
+        self.x, self.nu, self.n, self.times = np.zeros(3), np.zeros(3), 0, []
+
+    def run(self, steps, record=True):
+        for i in range(steps + SETTLE):
+            start = time.perf_counter_ns()
+            plan = self.planner.step(self.x, self.n * 0.05, self.nu)
+            if record and i >= SETTLE:
+                self.times.append((time.perf_counter_ns() - start) / 1e3)
+            self.nu = (plan[1] - plan[0]) / 0.05
+            self.x = plan[1].copy()
+            self.n += 1
 
 
 def main() -> None:
@@ -129,16 +141,28 @@ def main() -> None:
             print(f"{name:8s} {backend:5s} step median {step['median']:6.1f} us  p99 {step['p99']:6.1f}"
                   f"  QP share {step['qp_share']:.0%}  | split: feedback latency median "
                   f"{split['feedback_median']:6.1f} us")
+    horizons, counts = (9, 20, 40, 80), (0, 4, 16, 64)
+    planners = {}
     for backend in BACKENDS:
-        horizons = {N: replanner_time(backend, N, 4) for N in (9, 20, 40, 80)}
-        counts = {n: replanner_time(backend, 9, n) for n in (0, 4, 16, 64)}
-        exponent = math.log(horizons[80] / horizons[9]) / math.log(80 / 9)
-        results["scaling"][backend] = dict(horizon=horizons, obstacles=counts,
+        for horizon, n_obstacles in [(N, 4) for N in horizons] + [(9, n) for n in counts]:
+            if (backend, horizon, n_obstacles) not in planners:  # (9, 4) is in both series
+                planner = PlannerLoop(backend, horizon, n_obstacles)
+                planner.run(5, record=False)
+                planners[backend, horizon, n_obstacles] = planner
+    for _ in range(10):
+        for planner in planners.values():
+            planner.run(20)
+    median = lambda key: float(np.median(planners[key].times))  # noqa: E731
+    for backend in BACKENDS:
+        by_horizon = {N: median((backend, N, 4)) for N in horizons}
+        by_count = {n: median((backend, 9, n)) for n in counts}
+        exponent = math.log(by_horizon[80] / by_horizon[9]) / math.log(80 / 9)
+        results["scaling"][backend] = dict(horizon=by_horizon, obstacles=by_count,
                                            horizon_exponent=exponent)
         print(f"re-planner {backend}: horizon 9/20/40/80 -> "
-              + "/".join(f"{v:.0f}" for v in horizons.values())
+              + "/".join(f"{v:.0f}" for v in by_horizon.values())
               + f" us (exponent {exponent:.2f}); obstacles 0/4/16/64 -> "
-              + "/".join(f"{v:.0f}" for v in counts.values()) + " us")
+              + "/".join(f"{v:.0f}" for v in by_count.values()) + " us")
     (args.out / "backends.json").write_text(json.dumps(results, indent=2))
     try:
         import matplotlib
