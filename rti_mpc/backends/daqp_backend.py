@@ -231,10 +231,12 @@ class DaqpBackend:
             H, A = self._Hs, self._As
         if self.box:
             return  # the feedback's kernel factorises H itself
+        # the upper bounds need no measurement (unscaled): handed over now, off the latency
+        upper = None if self._unit else self.upper0
         if A.shape[0]:
-            self._model.update(H=H, A=A)
+            self._model.update(H=H, A=A, bupper=upper)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
-            self._model.update(H=H)
+            self._model.update(H=H, bupper=upper)
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
@@ -249,7 +251,7 @@ class DaqpBackend:
             # the budget spent, H not positive definite, or numbers not finite: the same
             # QP to DAQP
             box_iterations, box_time = self.iterations, self.solve_time
-            self._model.update(H=self._H_solved)
+            self._model.update(H=self._H_solved, bupper=None if self._unit else self.upper0)
             status = self._daqp_feedback(warm_start)
             self.iterations += box_iterations
             self.solve_time += box_time
@@ -262,7 +264,7 @@ class DaqpBackend:
                                     self.first_position_row, warm_start, self.first_soft, _SOFT)
         t0 = time.perf_counter_ns()
         model = self._model
-        f, lower, upper = self.f, self.lower, self.upper0
+        f, lower, upper = self.f, self.lower, None  # unscaled, the preparation's upper bounds
         if self._unit:
             # the active-set guess above is made in the inputs' own units: the same set
             scale_measurement(self.f, self.lower, self.upper0, self._d, self._bound_scale,
