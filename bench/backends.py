@@ -164,27 +164,39 @@ def main() -> None:
               + f" us (exponent {exponent:.2f}); obstacles 0/4/16/64 -> "
               + "/".join(f"{v:.0f}" for v in by_count.values()) + " us")
     (args.out / "backends.json").write_text(json.dumps(results, indent=2))
+    plot_scaling(results, args.out / "backends_scaling.png")
+
+
+def plot_scaling(results, path):
+    """The re-planner's step against the horizon and the obstacle count, per backend.
+
+    Labelled at the measured values: a log axis's minor labels (3x10^1, 4x10^1) overlap.
+    """
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        for backend in BACKENDS:
-            sc = results["scaling"][backend]
-            axes[0].loglog(list(sc["horizon"]), list(sc["horizon"].values()), "o-", label=backend)
-            axes[1].semilogy(list(sc["obstacles"]), list(sc["obstacles"].values()), "o-",
-                             label=backend)
-        axes[0].set(xlabel="horizon N", ylabel="re-planner step median [us]")
-        axes[1].set(xlabel="obstacles", ylabel="re-planner step median [us]")
-        for ax in axes:
-            ax.legend()
-            ax.grid(True, which="both", alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(args.out / "backends_scaling.png", dpi=120)
-    except ImportError:  # pragma: no cover - plotting is optional
-        pass
+        from matplotlib.ticker import NullFormatter
+    except ImportError:  # plotting is optional
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for backend in BACKENDS:
+        sc = results["scaling"][backend]
+        horizons = [int(n) for n in sc["horizon"]]  # JSON keys are strings
+        axes[0].loglog(horizons, list(sc["horizon"].values()), "o-", label=backend)
+        axes[1].semilogy([int(n) for n in sc["obstacles"]], list(sc["obstacles"].values()), "o-",
+                         label=backend)
+    axes[0].set_xticks(horizons, [str(n) for n in horizons])
+    axes[0].xaxis.set_minor_formatter(NullFormatter())
+    axes[0].set(xlabel="horizon N", ylabel="re-planner step median [us]")
+    axes[1].set(xlabel="obstacles", ylabel="re-planner step median [us]")
+    for ax in axes:
+        ax.legend()
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
