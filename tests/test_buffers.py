@@ -335,8 +335,8 @@ def _plain_fill(form, qp):
     """:func:`fill_sparse` called with the arrays of ``form``'s fill table."""
     a, lay = form._fill_buffers.arrays, form.layout
     return fill_sparse(*a[:4], qp.stage_cost, *a[4:18], a[18], lay.dyn_row, qp.has_rates,
-                       lay.rate_row, a[19], a[20], a[21], a[22], lay.hs_row, qp.w_offset,
-                       *a[23:])
+                       lay.rate_row, a[19], a[20], a[21], a[22], lay.hs_row, lay.slack_row,
+                       qp.w_offset, *a[23:])
 
 
 def test_the_sparse_form(loops):
@@ -349,7 +349,8 @@ def test_the_sparse_form(loops):
             a,
             lambda: _plain_fill(form, qp),
             lambda: fill_sparse_bound(form._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
-                                      qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset),
+                                      qp.has_rates, lay.rate_row, lay.hs_row, lay.slack_row,
+                                      qp.w_offset),
         )
 
 
@@ -400,7 +401,7 @@ def test_the_sparse_gradient_and_the_osqp_scaling(loops):
             lambda: fill_scaled_bound(form._fill_buffers.addresses,
                                       backend._scale_data_buffers.addresses, qp.stage_cost,
                                       lay.dyn_row, qp.has_rates, lay.rate_row, lay.hs_row,
-                                      qp.w_offset),
+                                      lay.slack_row, qp.w_offset),
         )
         b = backend._feedback_buffers.arrays  # x0, l, u, e, l~, u~, q, d, q~, z, y, z~, y~
         for gradient in (False, True):

@@ -28,7 +28,7 @@ def fill_sparse(
     x_lin, w_lin, stage_hessian, stage_gradient, stage_cost,
     p_const, p_stage_map, w_diag_map, q_const, r_delta, lm_weight, u_prev,
     dyn_A, dyn_B, dyn_c, a_rows, a_cols, b_rows, b_cols, dyn_map, dyn_row,
-    has_rates, rate_row, rate_step, normals, rhs, hs_map, hs_row, w_offset,
+    has_rates, rate_row, rate_step, normals, rhs, hs_map, hs_row, slack_row, w_offset,
     a_data, p_data, q, lower, upper,
 ):
     """Write ``P.data``, ``q``, ``A.data``, ``l``, ``u`` from the stage QP, in place.
@@ -95,7 +95,7 @@ def fill_sparse(
             # a row with no obstacle behind it (rhs -INF) pins its slack to zero: a free
             # slack still enters OSQP's residual norms and rho adaptation, so without
             # equilibration an empty obstacle slot moved the other inputs by up to 1e-2
-            upper[hs_row + n_stages * n_rows + k * n_rows + o] = 0.0 if rhs[k, o] <= -INF else INF
+            upper[slack_row + k * n_rows + o] = 0.0 if rhs[k, o] <= -INF else INF
     return constant
 
 
@@ -109,7 +109,8 @@ _FILL_SPARSE_ID = layout_id(FILL_SPARSE_BUFFERS)
 
 
 @njit(cache=True)
-def fill_sparse_bound(buffers, stage_cost, dyn_row, has_rates, rate_row, hs_row, w_offset):
+def fill_sparse_bound(buffers, stage_cost, dyn_row, has_rates, rate_row, hs_row, slack_row,
+                      w_offset):
     """:func:`fill_sparse` on the buffers of a ``BufferTable`` (see ``buffers``)."""
     check_layout(buffers, _FILL_SPARSE_ID)
     b = buffers
@@ -119,7 +120,8 @@ def fill_sparse_bound(buffers, stage_cost, dyn_row, has_rates, rate_row, hs_row,
         floats1(b, 10), floats3(b, 11), floats3(b, 12), floats2(b, 13), integers1(b, 14),
         integers1(b, 15), integers1(b, 16), integers1(b, 17), integers2(b, 18), dyn_row,
         has_rates, rate_row, floats1(b, 19), floats3(b, 20), floats2(b, 21), integers3(b, 22),
-        hs_row, w_offset, floats1(b, 23), floats1(b, 24), floats1(b, 25), floats1(b, 26),
+        hs_row, slack_row, w_offset, floats1(b, 23), floats1(b, 24), floats1(b, 25),
+        floats1(b, 26),
         floats1(b, 27),
     )
 
@@ -252,10 +254,10 @@ def scale_data_bound(buffers):
 
 @njit(cache=True)
 def fill_scaled_bound(fill_buffers, scale_buffers, stage_cost, dyn_row, has_rates, rate_row,
-                      hs_row, w_offset):
+                      hs_row, slack_row, w_offset):
     """:func:`fill_sparse_bound`, then :func:`scale_data_bound`: the preparation's one call."""
     constant = fill_sparse_bound(fill_buffers, stage_cost, dyn_row, has_rates, rate_row,
-                                 hs_row, w_offset)
+                                 hs_row, slack_row, w_offset)
     scale_data_bound(scale_buffers)
     return constant
 

@@ -65,9 +65,10 @@ class SparseForm:
         if scaled is not None:
             return fill_scaled_bound(self._fill_buffers.addresses, scaled.addresses,
                                      qp.stage_cost, lay.dyn_row, qp.has_rates, lay.rate_row,
-                                     lay.hs_row, qp.w_offset)
+                                     lay.hs_row, lay.slack_row, qp.w_offset)
         return fill_sparse_bound(self._fill_buffers.addresses, qp.stage_cost, lay.dyn_row,
-                                 qp.has_rates, lay.rate_row, lay.hs_row, qp.w_offset)
+                                 qp.has_rates, lay.rate_row, lay.hs_row, lay.slack_row,
+                                 qp.w_offset)
 
     def refresh_gradient(self) -> None:
         """Rewrite ``q`` alone: the stage gradients changed since :meth:`fill`, the Hessians not."""
