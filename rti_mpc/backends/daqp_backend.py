@@ -169,6 +169,9 @@ class DaqpBackend:
             if self.box:
                 self._box_scales = self._d
         self._H_solved = self._Hs if self._unit else self.H  # the H the solvers are given
+        # unscaled, the upper bounds need no measurement: DAQP gets them with H (off the
+        # latency); scaled, the feedback hands over their scaled copy with the lower ones
+        self._upper_prepared = None if self._unit else self.upper0
         self._measurement_buffers = BufferTable(
             CONDENSED_MEASUREMENT_BUFFERS, self.f0, self.F, self.lower0, self.Bx, qp.x0, self.f,
             self.lower, qp.w, qp.slack, self.A, self.upper0, self.sense,
@@ -231,12 +234,10 @@ class DaqpBackend:
             H, A = self._Hs, self._As
         if self.box:
             return  # the feedback's kernel factorises H itself
-        # the upper bounds need no measurement (unscaled): handed over now, off the latency
-        upper = None if self._unit else self.upper0
         if A.shape[0]:
-            self._model.update(H=H, A=A, bupper=upper)
+            self._model.update(H=H, A=A, bupper=self._upper_prepared)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
-            self._model.update(H=H, bupper=upper)
+            self._model.update(H=H, bupper=self._upper_prepared)
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
@@ -251,7 +252,7 @@ class DaqpBackend:
             # the budget spent, H not positive definite, or numbers not finite: the same
             # QP to DAQP
             box_iterations, box_time = self.iterations, self.solve_time
-            self._model.update(H=self._H_solved, bupper=None if self._unit else self.upper0)
+            self._model.update(H=self._H_solved, bupper=self._upper_prepared)
             status = self._daqp_feedback(warm_start)
             self.iterations += box_iterations
             self.solve_time += box_time
