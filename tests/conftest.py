@@ -1,5 +1,5 @@
 """Test set-up: the development-only benchmark package (bench/rti_bench) is importable,
-and a spy on the dense backend's box kernel."""
+and spies on the dense backend's box and soft kernels."""
 
 import sys
 from pathlib import Path
@@ -14,17 +14,28 @@ if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
 
 
-@pytest.fixture()
-def kernel_statuses(monkeypatch):
-    """The box kernel's own statuses, call by call (a pass-through spy): a backend test
-    that passes with DAQP taking every QP over would prove nothing about the kernel."""
+def _status_spy(monkeypatch, module, name):
+    """The statuses a kernel returns, call by call: it is replaced by a pass-through spy."""
     statuses = []
-    kernel = daqp_backend.box_qp.box_feedback_bound
+    kernel = getattr(module, name)
 
     def spy(*args):
         status, iterations = kernel(*args)
         statuses.append(status)
         return status, iterations
 
-    monkeypatch.setattr(daqp_backend.box_qp, "box_feedback_bound", spy)
+    monkeypatch.setattr(module, name, spy)
     return statuses
+
+
+@pytest.fixture()
+def kernel_statuses(monkeypatch):
+    """The box kernel's own statuses, call by call: a backend test that passes with DAQP
+    taking every QP over would prove nothing about the kernel."""
+    return _status_spy(monkeypatch, daqp_backend.box_qp, "box_feedback_bound")
+
+
+@pytest.fixture()
+def soft_kernel_statuses(monkeypatch):
+    """The soft kernel's own statuses, call by call (as above)."""
+    return _status_spy(monkeypatch, daqp_backend.soft_qp, "soft_feedback_bound")

@@ -24,7 +24,7 @@ import pytest
 
 import rti_mpc
 from rti_mpc import _kernels as K
-from rti_mpc._kernels import box_qp
+from rti_mpc._kernels import box_qp, soft_qp
 from rti_mpc._kernels.buffers import BufferTable, layout_id
 from rti_mpc._kernels.condense import (
     condensed_measurement,
@@ -115,6 +115,7 @@ _BOUND = [  # (module, bound entry point or the function that reads its table, i
     ("condense", "condensed_measurement_bound", "CONDENSED_MEASUREMENT_BUFFERS"),
     ("condense", "expand_finite_bound", "EXPAND_FINITE_BUFFERS"),
     ("box_qp", "box_feedback_bound", "BOX_FEEDBACK_BUFFERS"),
+    ("soft_qp", "soft_feedback_bound", "SOFT_FEEDBACK_BUFFERS"),
     ("sparse", "fill_sparse_bound", "FILL_SPARSE_BUFFERS"),
     ("sparse", "sparse_gradient_bound", "SPARSE_GRADIENT_BUFFERS"),
     ("sparse", "scale_data_bound", "SCALE_DATA_BUFFERS"),
@@ -328,6 +329,19 @@ def test_the_dense_backend_feedback_kernels(loops, loop):
                                         box._box_iterations),
             lambda: box_qp.box_feedback_bound(box._box_buffers.addresses, warm,
                                               box.first_position_row, box._box_iterations),
+        )
+    soft = controller.replanner.core.backend
+    assert soft.soft
+    a = soft._soft_buffers.arrays
+    scalars = (soft.first_position_row, soft.first_soft, soft.qp.slack_quadratic,
+               soft.qp.slack_linear)
+    for warm in (False, True):
+        _same_writes(
+            a,
+            lambda: soft_qp.soft_feedback(*a[:11], warm, *scalars, *a[11:],
+                                          soft._soft_iterations),
+            lambda: soft_qp.soft_feedback_bound(soft._soft_buffers.addresses, warm, *scalars,
+                                                soft._soft_iterations),
         )
 
 

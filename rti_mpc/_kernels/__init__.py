@@ -5,7 +5,9 @@ preallocated buffers, so the hot path allocates nothing. All are compiled with
 ``cache=True`` so a second process starts warm. ``geometry`` holds angles,
 references and obstacles; ``costs`` the Gauss-Newton stage terms; ``encounters``
 the passing-side rule; ``dynamics`` the model over the horizon and the iterate's
-shift; ``sparse`` and ``condense`` write the stage QP into each backend's form.
+shift; ``sparse`` and ``condense`` write the stage QP into each backend's form;
+``box_qp`` and ``soft_qp`` solve the dense backend's condensed QPs of bounds only and of
+bounds and soft rows.
 The hot path calls the kernels of many buffers through their bound entry points
 (``*_bound``): the buffers cross as one table of addresses (``buffers``), which
 costs a fraction of unboxing each array.

@@ -52,6 +52,95 @@ def _cholesky_free(H, state, index, L):
 
 
 @njit(cache=True)
+def start_in_box(f, lower, upper, state, v):
+    """Check the box and ``f``, and put the start ``v`` into the box as ``state`` holds it.
+
+    A bound held at infinity is let go, a variable whose bounds are equal is held, and a
+    start that is not finite starts from the box's point nearest zero. Returns
+    ``SOLVED`` (all is well), ``INFEASIBLE`` or ``NON_FINITE``. (Shared with
+    ``soft_qp``, whose cache a change here must renew: touch that file too.)
+    """
+    for i in range(v.shape[0]):
+        if not lower[i] <= upper[i]:
+            return INFEASIBLE
+        if not math.isfinite(f[i]):
+            return NON_FINITE
+        if state[i] == _AT_LOWER and lower[i] <= -INF or state[i] == _AT_UPPER and upper[i] >= INF:
+            state[i] = _FREE
+        if lower[i] == upper[i] and -INF < lower[i] < INF:
+            state[i] = _AT_LOWER
+        if state[i] == _AT_LOWER:
+            v[i] = lower[i]
+        elif state[i] == _AT_UPPER:
+            v[i] = upper[i]
+        else:
+            start = v[i] if math.isfinite(v[i]) else 0.0
+            v[i] = min(max(start, lower[i]), upper[i])
+    return SOLVED
+
+
+@njit(cache=True)
+def box_gradient(H, f, v, gradient):
+    """``H v + f`` into ``gradient``."""
+    n = v.shape[0]
+    for i in range(n):
+        value = f[i]
+        for j in range(n):
+            value += H[i, j] * v[j]
+        gradient[i] = value
+
+
+@njit(cache=True)
+def back_substitute(L, n_free, y):
+    """``L' x = y`` for the first ``n_free`` entries, in place."""
+    for a in range(n_free - 1, -1, -1):
+        value = y[a]
+        for c in range(a + 1, n_free):
+            value -= L[c, a] * y[c]
+        y[a] = value / L[a, a]
+
+
+@njit(cache=True)
+def first_bound(index, n_free, step, v, lower, upper):
+    """The share of ``step`` (on the free list ``index``) ``v`` may go before a bound.
+
+    Returns it (1 for the whole step) and the free variable that meets it there (its
+    place in ``index``), -1 for none.
+    """
+    length = 1.0
+    blocking = -1
+    for a in range(n_free):
+        i, p = index[a], step[a]
+        if p < 0.0 and lower[i] > -INF:
+            reach = (lower[i] - v[i]) / p
+            if reach < length:
+                length, blocking = reach, a
+        elif p > 0.0 and upper[i] < INF:
+            reach = (upper[i] - v[i]) / p
+            if reach < length:
+                length, blocking = reach, a
+    return length, blocking
+
+
+@njit(cache=True)
+def take_step(index, n_free, step, length, blocking, v, lower, upper, state):
+    """``v`` moved ``length`` (clipped at 0) of ``step``, the ``blocking`` variable held.
+
+    ``blocking`` is the variable's place in ``index`` (none if negative); it is held at
+    the bound it meets there.
+    """
+    length = max(length, 0.0)
+    for a in range(n_free):
+        i = index[a]
+        # in the box up to rounding already: the clip keeps it there to the last bit
+        v[i] = min(max(v[i] + length * step[a], lower[i]), upper[i])
+    if blocking >= 0:
+        i = index[blocking]
+        state[i] = _AT_LOWER if step[blocking] < 0.0 else _AT_UPPER
+        v[i] = lower[i] if state[i] == _AT_LOWER else upper[i]
+
+
+@njit(cache=True)
 def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_iter):
     """``min 1/2 v'Hv + f'v`` subject to ``lower <= v <= upper``, H positive definite.
 
@@ -78,28 +167,11 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
         ``max_iter`` iterations.
     """
     n = v.shape[0]
-    for i in range(n):
-        if not lower[i] <= upper[i]:
-            return INFEASIBLE, 0
-        if not math.isfinite(f[i]):
-            return NON_FINITE, 0
-        if state[i] == _AT_LOWER and lower[i] <= -INF or state[i] == _AT_UPPER and upper[i] >= INF:
-            state[i] = _FREE
-        if lower[i] == upper[i] and -INF < lower[i] < INF:
-            state[i] = _AT_LOWER
-        if state[i] == _AT_LOWER:
-            v[i] = lower[i]
-        elif state[i] == _AT_UPPER:
-            v[i] = upper[i]
-        else:
-            start = v[i] if math.isfinite(v[i]) else 0.0
-            v[i] = min(max(start, lower[i]), upper[i])
+    status = start_in_box(f, lower, upper, state, v)
+    if status != SOLVED:
+        return status, 0
     for iteration in range(1, max_iter + 1):
-        for i in range(n):
-            value = f[i]
-            for j in range(n):
-                value += H[i, j] * v[j]
-            gradient[i] = value
+        box_gradient(H, f, v, gradient)
         n_free = _cholesky_free(H, state, index, L)
         if n_free < 0:
             return NOT_CONVEX, iteration
@@ -109,33 +181,10 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
             for c in range(a):
                 value -= L[a, c] * step[c]
             step[a] = value / L[a, a]
-        for a in range(n_free - 1, -1, -1):
-            value = step[a]
-            for c in range(a + 1, n_free):
-                value -= L[c, a] * step[c]
-            step[a] = value / L[a, a]
-        # the first bound in the way, if any
-        length = 1.0
-        blocking = -1
-        for a in range(n_free):
-            i, p = index[a], step[a]
-            if p < 0.0 and lower[i] > -INF:
-                reach = (lower[i] - v[i]) / p
-                if reach < length:
-                    length, blocking = reach, a
-            elif p > 0.0 and upper[i] < INF:
-                reach = (upper[i] - v[i]) / p
-                if reach < length:
-                    length, blocking = reach, a
-        length = max(length, 0.0)
-        for a in range(n_free):
-            i = index[a]
-            # in the box up to rounding already: the clip keeps it there to the last bit
-            v[i] = min(max(v[i] + length * step[a], lower[i]), upper[i])
+        back_substitute(L, n_free, step)
+        length, blocking = first_bound(index, n_free, step, v, lower, upper)
+        take_step(index, n_free, step, length, blocking, v, lower, upper, state)
         if blocking >= 0:
-            i = index[blocking]
-            state[i] = _AT_LOWER if step[blocking] < 0.0 else _AT_UPPER
-            v[i] = lower[i] if state[i] == _AT_LOWER else upper[i]
             continue
         # at the minimum on this working set: the held variables' multipliers
         worst = -1
@@ -184,21 +233,37 @@ def box_feedback(f0, F, H, lower0, upper0, Bx, A, d, x0, warm, first_position_ro
     condensed_measurement(f0, F, lower0, Bx, x0, first_position_row, f, lower, warm, w, slack,
                           A, upper0, n, 0, sense)
     scale_measurement(f, lower, upper0, d, d, f_s, lower_s, upper_s)
-    for i in range(n):
-        # DAQP's flags: bit 0 active, bit 1 at the lower bound
-        active, at_lower = (sense[i] & 1) != 0, (sense[i] & 2) != 0
-        state[i] = (_AT_LOWER if at_lower else _AT_UPPER) if active else _FREE
-        v[i] = w[i // w.shape[1], i % w.shape[1]] / d[i]
+    start_from_guess(sense, w, d, state, v)
     status, iterations = solve_box_qp(H, f_s, lower_s, upper_s, state, v, gradient, step,
                                       index, L, max_iter)
     if status != SOLVED:
         return status, iterations
-    for i in range(n):
+    return expand_scaled(v, d, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w, slack,
+                         x_out), iterations
+
+
+@njit(cache=True)
+def start_from_guess(sense, w, d, state, v):
+    """The warm start: the bounds held that DAQP's guess marks (``sense``), ``v = w / d``."""
+    for i in range(v.shape[0]):
+        # DAQP's flags: bit 0 active, bit 1 at the lower bound
+        active, at_lower = (sense[i] & 1) != 0, (sense[i] & 2) != 0
+        state[i] = (_AT_LOWER if at_lower else _AT_UPPER) if active else _FREE
+        v[i] = w[i // w.shape[1], i % w.shape[1]] / d[i]
+
+
+@njit(cache=True)
+def expand_scaled(v, d, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w, slack, x_out):
+    """The solution ``v`` in its units (times ``d``), expanded (:func:`expand_finite`).
+
+    Returns ``SOLVED``, or ``NON_FINITE`` if it is not finite (and then nothing is written).
+    """
+    for i in range(v.shape[0]):
         v[i] *= d[i]
     if not expand_finite(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w, slack,
                          x_out):
-        return NON_FINITE, iterations
-    return SOLVED, iterations
+        return NON_FINITE
+    return SOLVED
 
 
 BOX_FEEDBACK_BUFFERS = ("f1 f2 f2 f1 f1 f2 f2 f1 f1 f2 f2 f3 f3 f2 f2 f1 f1 j1"

@@ -21,7 +21,7 @@ A bound entry point never returns a view: the views' memory is the table's array
 nothing in compiled code keeps alive. The decoding below is inlined into each bound entry
 point; numba's cache checks a function against its own source file only, so a change here
 must also touch the files of the bound entry points (``costs``, ``condense``,
-``dynamics``, ``phases``, ``box_qp``, ``sparse``) to renew their caches.
+``dynamics``, ``phases``, ``box_qp``, ``soft_qp``, ``sparse``) to renew their caches.
 """
 
 from __future__ import annotations

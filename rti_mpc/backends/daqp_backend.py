@@ -17,7 +17,7 @@ import time
 import daqp
 import numpy as np
 
-from .._kernels import box_qp
+from .._kernels import box_qp, soft_qp
 from .._kernels.buffers import BufferTable
 from .._kernels.condense import (
     CONDENSE_BUFFERS,
@@ -56,7 +56,7 @@ _BOX_STATUS = {
     box_qp.SOLVED: SolverStatus.SOLVED, box_qp.INFEASIBLE: SolverStatus.PRIMAL_INFEASIBLE,
     box_qp.MAX_ITER: SolverStatus.MAX_ITER_REACHED, box_qp.NOT_CONVEX: SolverStatus.NON_CONVEX,
     box_qp.NON_FINITE: SolverStatus.NON_FINITE_SOLUTION,
-}
+}  # the soft kernel's own two failures (DEGENERATE, UNSUPPORTED) map to UNSOLVED
 
 
 class DaqpBackend:
@@ -78,6 +78,17 @@ class DaqpBackend:
     definite, bounds that admit nothing, numbers that are not finite), DAQP solves the
     same QP in the same call.
 
+    Likewise a QP of simple bounds and soft rows only (a layer with clearance rows but
+    no rate limits, as every built-in re-planner; implicit slacks, at most
+    ``BOX_KERNEL_LIMIT`` variables, no ``time_limit``):
+    :func:`rti_mpc._kernels.soft_qp.soft_feedback` solves it exactly (a primal
+    active-set method over the rows' kinks, the slacks eliminated) in the feedback's one
+    call, and the preparation hands DAQP nothing. Should it stop without a solution
+    (its budget of ``min(max_iter, 5 (n + m) + 10)`` iterations for m rows spent, the
+    kinks it holds dependent to rounding, a soft row bounded above, or a failure as
+    the box kernel's), DAQP is handed the prepared matrices and solves the same QP in
+    the same call.
+
     Parameters
     ----------
     qp : StageQp
@@ -85,9 +96,10 @@ class DaqpBackend:
     settings : SolverSettings
         ``max_iter`` becomes DAQP's iteration limit and ``time_limit`` its time limit;
         DAQP's own tolerances are used (it is exact up to them: 1e-6 primal feasibility).
-        The box kernel stops after ``min(max_iter, 5 n + 10)`` active-set iterations, and
-        DAQP may then take up to ``max_iter`` more; it cannot keep a time limit, so a
-        ``time_limit`` leaves every QP to DAQP.
+        The box kernel stops after ``min(max_iter, 5 n + 10)`` active-set iterations (the
+        soft kernel after ``min(max_iter, 5 (n + m) + 10)``), and DAQP may then take up
+        to ``max_iter`` more; neither kernel can keep a time limit, so a ``time_limit``
+        leaves every QP to DAQP.
         With ``unit_scaling`` DAQP solves for each free input divided by its larger bound
         magnitude (``StageQp.input_scales``) if any of those lies outside [0.01, 100]
         (forces in newtons; not the kinematic model's speeds and rates, whose QP is then
@@ -156,6 +168,11 @@ class DaqpBackend:
             # takes it over)
             self._box_iterations = min(settings.max_iter, 5 * n + 10)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
+        self.soft = (not self.box and self.n_rate_rows == 0 and not self.explicit_slacks
+                     and N * nh > 0 and self.n_var <= BOX_KERNEL_LIMIT
+                     and settings.time_limit is None)
+        """Whether the QP (simple bounds and soft rows only) is solved by the soft kernel,
+        not by DAQP (fixed at construction; tests switch it off to compare with DAQP)."""
         self.sense[self.first_soft:] = _SOFT
         self.iterations = 0
         self.solve_time = 0.0
@@ -168,7 +185,8 @@ class DaqpBackend:
             self._scales()
             if self.box:
                 self._box_scales = self._d
-        self._H_solved = self._Hs if self._unit else self.H  # the H the solvers are given
+        self._H_solved = self._Hs if self._unit else self.H  # the H and A the solvers are given
+        self._A_solved = self._As if self._unit else self.A
         # unscaled, the upper bounds need no measurement: DAQP gets them with H (off the
         # latency); scaled, the feedback hands over their scaled copy with the lower ones
         self._upper_prepared = None if self._unit else self.upper0
@@ -186,7 +204,32 @@ class DaqpBackend:
                 self.upper0, self.Bx, self.A, self._box_scales, qp.x0, qp.w, qp.slack, qp.dyn_A,
                 qp.dyn_B, qp.dyn_c, qp.x, self.f, self.lower, self.sense, *self._box_work,
             )
+        if self.soft:
+            self._soft_buffers = self._soft_table()
         self._setup()
+
+    def _soft_table(self) -> BufferTable:
+        """The soft kernel's buffers: the QP's, then its scratch (see ``soft_qp``)."""
+        qp, n, m = self.qp, self.n_var, self.A.shape[0]
+        if self._unit:
+            d, e = self._d, self._bound_scale
+        else:
+            d, e = np.ones(n), np.ones(n + m)
+        # the QP as the kernel gets it (f, lower and upper scaled), the bounds' and rows'
+        # states, v, the piece's Hessian, gradient, step, free list, kink list, and the
+        # factors L, Y, S with the multipliers and a right-hand side
+        work = (np.zeros(n), np.zeros(n + m), np.zeros(n + m), np.zeros(n, dtype=np.int64),
+                np.zeros(m, dtype=np.int64), np.zeros(n), np.zeros((n, n)), np.zeros(n),
+                np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+                np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n)), np.zeros(n), np.zeros(n))
+        # a budget: each iteration holds or releases one bound or kink; beyond it DAQP
+        # takes the QP over
+        self._soft_iterations = min(self.settings.max_iter, 5 * (n + m) + 10)
+        return BufferTable(
+            soft_qp.SOFT_FEEDBACK_BUFFERS, self.f0, self.F, self._H_solved, self.lower0,
+            self.upper0, self.Bx, self.A, self._A_solved, d, e, qp.x0, qp.w, qp.slack, qp.dyn_A,
+            qp.dyn_B, qp.dyn_c, qp.x, self.f, self.lower, self.sense, *work,
+        )
 
     def _scales(self) -> None:
         """Variable scales d (DAQP solves for ``v / d``) and the scaled copies DAQP is given."""
@@ -232,7 +275,7 @@ class DaqpBackend:
             # D H D and A D: the QP in v / d (A's columns are v's)
             scale_condensed(self.H, self.A, self._d, self._Hs, self._As)
             H, A = self._Hs, self._As
-        if self.box:
+        if self.box or self.soft:
             return  # the feedback's kernel factorises H itself
         if A.shape[0]:
             self._model.update(H=H, A=A, bupper=self._upper_prepared)
@@ -245,17 +288,21 @@ class DaqpBackend:
 
     def feedback(self, warm_start: bool) -> SolverStatus:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
-        if self.box:
-            status = self._box_feedback(warm_start)
+        if self.box or self.soft:
+            status = self._box_feedback(warm_start) if self.box else self._soft_feedback(warm_start)
             if status is SolverStatus.SOLVED:
                 return status
-            # the budget spent, H not positive definite, or numbers not finite: the same
-            # QP to DAQP
-            box_iterations, box_time = self.iterations, self.solve_time
-            self._model.update(H=self._H_solved, bupper=self._upper_prepared)
+            # the budget spent, H not positive definite, numbers not finite (or, soft,
+            # rows dependent to rounding): the same QP to DAQP, which the preparation
+            # left out
+            kernel_iterations, kernel_time = self.iterations, self.solve_time
+            if self.soft:
+                self._model.update(H=self._H_solved, A=self._A_solved, bupper=self._upper_prepared)
+            else:
+                self._model.update(H=self._H_solved, bupper=self._upper_prepared)
             status = self._daqp_feedback(warm_start)
-            self.iterations += box_iterations
-            self.solve_time += box_time
+            self.iterations += kernel_iterations
+            self.solve_time += kernel_time
             return status
         return self._daqp_feedback(warm_start)
 
@@ -294,6 +341,20 @@ class DaqpBackend:
         status, self.iterations = box_qp.box_feedback_bound(
             self._box_buffers.addresses, warm_start, self.first_position_row,
             self._box_iterations,
+        )
+        self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
+        return _BOX_STATUS.get(status, SolverStatus.UNSOLVED)
+
+    def _soft_feedback(self, warm_start: bool) -> SolverStatus:
+        """:meth:`feedback` by the soft kernel (``soft``): one call, DAQP not involved.
+
+        ``solve_time`` is that whole call's (the measurement's terms and the states'
+        rollout included).
+        """
+        t0 = time.perf_counter_ns()
+        status, self.iterations = soft_qp.soft_feedback_bound(
+            self._soft_buffers.addresses, warm_start, self.first_position_row, self.first_soft,
+            self.qp.slack_quadratic, self.qp.slack_linear, self._soft_iterations,
         )
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
         return _BOX_STATUS.get(status, SolverStatus.UNSOLVED)
