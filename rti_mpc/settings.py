@@ -98,8 +98,9 @@ class SolverSettings:
     backend : str
         Which QP solver the core uses: ``"osqp"``: sparse fixed-pattern ADMM
         (default); ``"daqp"``: condensed dense active-set, exact (a QP with only
-        bounds, a layer's without rate limits and clearance rows, by its own exact
-        active-set kernel, see :class:`~rti_mpc.backends.daqp_backend.DaqpBackend`);
+        bounds, a layer's without rate limits and clearance rows, and one with bounds
+        and soft clearance rows only, a layer's without rate limits, by its own exact
+        active-set kernels, see :class:`~rti_mpc.backends.daqp_backend.DaqpBackend`);
         ``"qpsolvers:NAME"``: any solver qpsolvers knows, the slow path for research
         and cross-checks (``NAME`` non-empty, e.g. ``"qpsolvers:clarabel"``; whether
         qpsolvers has it is checked when the core is built, not here).
@@ -116,7 +117,8 @@ class SolverSettings:
         OSQP's absolute and relative tolerances.
     max_iter : int
         OSQP's iteration cap per QP; DAQP's too (the dense backend's box kernel stops
-        after ``min(max_iter, 5 n + 10)`` for n variables and hands the QP to DAQP).
+        after ``min(max_iter, 5 n + 10)`` for n variables, its soft kernel after
+        ``min(max_iter, 5 (n + m) + 10)`` with m soft rows, and hands the QP to DAQP).
     time_limit : float or None
         Per-QP wall-time budget [s] passed to OSQP; ``None`` for no limit.
     polishing : bool

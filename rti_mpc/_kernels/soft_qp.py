@@ -66,9 +66,11 @@ UNSUPPORTED = -7
 
 _INACTIVE, _KINK, _VIOLATED = 0, 1, 2
 _STATIONARITY = 1e-9  # the final check: free gradient minus the rows' share, of its size
-_DEPENDENT = 1e-9  # a row this close to the kinks' span (a sine, in the free block's metric)
-# joins no more; held kinks this close to the earlier ones' span are not trusted (smaller:
-# the span and the metric change as bounds and violated rows come and go)
+# a row this close to the span of the kinks held (a sine, in the free block's metric) does
+# not join them
+_DEPENDENT = 1e-9
+# kinks held this close to the earlier ones' span are not trusted: smaller than the above,
+# as the span and the metric change while bounds and violated rows come and go
 _PIVOT = 1e-12
 
 
