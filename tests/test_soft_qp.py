@@ -20,7 +20,8 @@ from __future__ import annotations
 import daqp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+import qpsolvers
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from test_backends import _backend_solution, _dense_reference, _random_point
 
@@ -90,8 +91,11 @@ def _objective(H, f, A, b, quadratic, linear, v):
     return terms.sum(), np.abs(terms).sum() + np.abs(A @ v).sum() * slope
 
 
-def _explicit_slacks(H, f, lower, upper, A, b, quadratic, linear):
-    """The same QP with the slacks as variables and the rows hard, by DAQP at 1e-12."""
+def _explicit_slacks(H, f, lower, upper, A, b, quadratic, linear, fall_back=False):
+    """The same QP with the slacks as variables and the rows hard, by DAQP at 1e-12.
+
+    ``fall_back``: where DAQP fails (badly scaled rows), by Clarabel at 1e-12 instead.
+    """
     n, m = f.shape[0], b.shape[0]
     HH = np.zeros((n + m, n + m))
     HH[:n, :n] = H
@@ -102,6 +106,14 @@ def _explicit_slacks(H, f, lower, upper, A, b, quadratic, linear):
     x, _, exitflag, _ = daqp.solve(HH, np.concatenate([f, np.full(m, linear)]), rows, bupper, blower,
                                    np.zeros(n + 2 * m, dtype=np.int32), primal_tol=1e-12,
                                    dual_tol=1e-12)
+    if exitflag not in (1, 2) and fall_back:
+        finite = b > -INF
+        x = qpsolvers.solve_qp(
+            HH, np.concatenate([f, np.full(m, linear)]), -rows[finite], -b[finite],
+            lb=np.concatenate([np.where(lower > -INF, lower, -np.inf), np.zeros(m)]),
+            ub=np.concatenate([np.where(upper < INF, upper, np.inf), np.full(m, np.inf)]),
+            solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        return None if x is None else np.clip(x[:n], lower, upper)
     assert exitflag in (1, 2)
     return np.clip(x[:n], lower, upper)
 
@@ -138,6 +150,68 @@ def test_random_soft_qps_equal_the_explicit_slack_qp(n, m, copies, stages, seed,
     assert np.all(gap[row_state == 2] <= 1e-9 * scale)
     assert np.all(gap[(row_state == 0) & (b > -INF)] >= -1e-9 * scale)
     assert np.all(np.abs(gap[row_state == 1]) <= 1e-9 * scale)
+
+
+def _badly_scaled_qp(rng, kind, n, m):
+    """A QP whose rows or weights are far from the rest's scale (a review's adversarial kinds)."""
+    H, f, lower, upper, A, b, quadratic, linear = _random_qp(rng, n, m, 1)
+    if kind == "rows":  # each row rescaled by up to 1e6 either way (the same rows)
+        k = 10.0 ** rng.uniform(-6.0, 6.0, m)
+        A, b = A * k[:, None], np.where(b > -INF, b * k, -INF)
+    elif kind == "all rows":  # every row 1e6 larger or smaller than H
+        k = 10.0 ** rng.choice([-6.0, 6.0])
+        A, b = A * k, np.where(b > -INF, b * k, -INF)
+    elif kind == "weight":  # a slack weight of up to 1e10
+        quadratic = 10.0 ** rng.uniform(6.0, 10.0)
+    elif kind == "H":  # H and f 1e6 larger or smaller than the rows
+        k = 10.0 ** rng.choice([-6.0, 6.0])
+        H, f = H * k, f * k
+    elif kind == "parallel" and m:  # rows nearly parallel, a large linear weight
+        base = rng.normal(size=(max(1, m // 6), n))
+        A = base[rng.integers(0, base.shape[0], m)] + 10.0 ** rng.uniform(-14, -5) * rng.normal(
+            size=(m, n))
+        b = A @ rng.uniform(lower.clip(-2.0), upper.clip(max=2.0))
+        linear = 10.0 ** rng.uniform(1.0, 3.0)
+    return H, f, lower, upper, A, b, quadratic, linear
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(["rows", "all rows", "weight", "H", "parallel"]), st.integers(1, 30),
+       st.integers(1, 60), st.integers(0, 2**32 - 1))
+def test_badly_scaled_soft_qps_are_solved_right_or_handed_to_daqp(kind, n, m, seed):
+    """Where the eliminated slacks' terms dwarf H (rows or weights far from its scale), the
+    piece's Hessian keeps too little of H to trust: the kernel must then say so (DAQP takes
+    the QP) rather than answer. Whatever it calls solved is the optimum."""
+    rng = np.random.default_rng(seed)
+    H, f, lower, upper, A, b, quadratic, linear = _badly_scaled_qp(rng, kind, n, m)
+    status, _, v, _ = _solve(H, f, lower, upper, A, b, quadratic, linear, rng.normal(size=n),
+                             rng.integers(-1, 2, n))
+    assert status in (soft_qp.SOLVED, soft_qp.DEGENERATE, soft_qp.MAX_ITER, soft_qp.NOT_CONVEX)
+    if status != soft_qp.SOLVED:
+        return
+    expected = _explicit_slacks(H, f, lower, upper, A, b, quadratic, linear, fall_back=True)
+    assume(expected is not None)  # neither reference solver copes: nothing to judge by
+    (value, size), (reference, _) = (_objective(H, f, A, b, quadratic, linear, x)
+                                     for x in (v, expected))
+    assert value <= reference + 1e-10 * max(1.0, size)
+
+
+@pytest.mark.parametrize("linear, f1", [(0.0, 0.0), (1.0, 1e7)])
+def test_a_bound_held_with_the_wrong_sign_is_let_go_beside_a_huge_row(linear, f1):
+    """A review's counterexample: one row 1e6 times H's scale made every gradient entry's
+    tolerance that of the row's variable, and the other variable stayed at its lower bound
+    with the wrong sign, "solved" (objective 3.5 where the optimum has 1.5). Now each
+    entry has its own, and a row that far above H hands the QP to DAQP; a row 1e3 above
+    it the kernel solves."""
+    H, f = np.eye(2), np.array([f1, -1.0])
+    lower, upper = np.array([-INF, -1.0]), np.array([INF, 1.0])
+    for row, status_expected in ((1e6, soft_qp.DEGENERATE), (1e3, soft_qp.SOLVED)):
+        A, b = np.array([[row, 0.0]]), np.array([2.0 * row])
+        status, _, v, _ = _solve(H, f, lower, upper, A, b, 1.0, linear, np.zeros(2),
+                                 np.array([0, -1]))
+        assert status == status_expected
+        if status == soft_qp.SOLVED:
+            assert v[1] == 1.0
 
 
 def test_the_walk_over_nearly_coincident_kinks_rarely_spends_its_budget():

@@ -18,12 +18,16 @@ kink's multiplier must lie in ``[0, linear]`` (the penalty's subgradient there);
 the row goes inactive, above, violated.
 
 It solves what DAQP solves with its soft constraints, exactly in the same sense: the
-solution satisfies the optimality conditions of its final working set to rounding
-(checked before it returns). Run in the feedback's one kernel call with the
-measurement's terms and the expansion of the solution, it replaces DAQP's Python
-interface in both phases, which costs more than the QP: on the circle's re-planner 25 us
-a sample through the interface (its two updates and its solve), of which DAQP's own
-solve time is 1.2 us.
+solution satisfies the optimality conditions of its final working set to rounding (checked
+before it returns), each sign judged against the size of the terms its gradient entry
+sums. Eliminating the slacks costs conditioning: a violated row adds ``2 quadratic a a'``
+to H, and where that exceeds H by 1e8 on a free variable's diagonal (rows or weights far
+from H's scale) the factor keeps too little of H to trust; the kernel then says so
+(``DEGENERATE``) and DAQP, which keeps the slacks, solves the QP. Run in the feedback's
+one kernel call with the measurement's terms and the expansion of the solution, it
+replaces DAQP's Python interface in both phases, which costs more than the QP: on the
+circle's re-planner 25 us a sample through the interface (its two updates and its solve),
+of which DAQP's own solve time is 1.2 us.
 """
 
 from __future__ import annotations
@@ -59,8 +63,9 @@ __all__ = ["SOLVED", "INFEASIBLE", "MAX_ITER", "NOT_CONVEX", "NON_FINITE", "DEGE
            "SOFT_FEEDBACK_BUFFERS"]  # the statuses are the box kernel's and two more
 
 DEGENERATE = -6
-"""The working set's rows became dependent to rounding (or the final optimality check
-failed): the kernel's answer is not trusted and DAQP solves the QP instead."""
+"""The working set's rows became dependent to rounding, the violated rows' terms dwarf H,
+or the final optimality check failed: the kernel's answer is not trusted and DAQP solves
+the QP instead."""
 UNSUPPORTED = -7
 """A soft row with a finite upper bound: not the one-sided rows this kernel prices."""
 
@@ -68,10 +73,15 @@ _INACTIVE, _KINK, _VIOLATED = 0, 1, 2
 _STATIONARITY = 1e-9  # the final check: free gradient minus the rows' share, of its size
 # a row this close to the span of the kinks held (a sine, in the free block's metric) does
 # not join them
-_DEPENDENT = 1e-9
+_DEPENDENT = 1e-10
 # kinks held this close to the earlier ones' span are not trusted: smaller than the above,
 # as the span and the metric change while bounds and violated rows come and go
 _PIVOT = 1e-12
+# the largest ratio of the violated rows' 2 quadratic a a' to H, on a free variable's
+# diagonal: beyond it the piece's Hessian keeps too little of H (its factor rounds H's share
+# off by 1e-16 of the rows' terms), and the step may end far from the minimum with no
+# gradient precise enough to tell
+_CONDITION = 1e8
 
 
 @njit(cache=True)
@@ -88,6 +98,36 @@ def _piece_gradient(H, f, A, b, quadratic, linear, row_state, v, gradient):
         weight = 2.0 * quadratic * gap + linear
         for i in range(n):
             gradient[i] -= weight * A[r, i]
+
+
+@njit(cache=True)
+def _term_sizes(H, f, A, b, quadratic, linear, row_state, v, kinks, n_kinks, mu, size):
+    """Per variable, the size of the terms its gradient sums, into ``size`` (n,).
+
+    ``|f_i| + sum_j |H_ij v_j|``, each violated row's ``|a_i| (2 quadratic (|b| + sum_j
+    |a_j v_j|) + linear)`` (its gap is a difference of those) and each kink's ``|mu a_i|``:
+    what the rounding of the gradient's i-th entry scales with. Per variable, as a
+    variable that no violated row reaches keeps a small gradient exact while another's
+    is large and rounded (one size for all had let a bound held with the wrong sign pass).
+    """
+    n = v.shape[0]
+    for i in range(n):
+        value = abs(f[i])
+        for j in range(n):
+            value += abs(H[i, j] * v[j])
+        size[i] = value
+    for r in range(b.shape[0]):
+        if row_state[r] != _VIOLATED:
+            continue
+        reach = abs(b[r])
+        for j in range(n):
+            reach += abs(A[r, j] * v[j])
+        weight = 2.0 * quadratic * reach + linear
+        for i in range(n):
+            size[i] += abs(A[r, i]) * weight
+    for k in range(n_kinks):
+        for i in range(n):
+            size[i] += abs(mu[k] * A[kinks[k], i])
 
 
 @njit(cache=True)
@@ -183,8 +223,8 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
         ``SOLVED``; ``INFEASIBLE`` if a lower bound exceeds its upper one (or one is
         NaN); ``NOT_CONVEX`` if a free block of the piece's Hessian is not positive
         definite; ``NON_FINITE`` if a number is not finite; ``DEGENERATE`` if the
-        kinks held became dependent or the final optimality check failed;
-        ``MAX_ITER`` after ``max_iter`` iterations.
+        kinks held became dependent, the violated rows' terms dwarf H (above) or the
+        final optimality check failed; ``MAX_ITER`` after ``max_iter`` iterations.
     """
     n, m = v.shape[0], b.shape[0]
     status = start_in_box(f, lower, upper, var_state, v)
@@ -208,6 +248,10 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
         n_free = _cholesky_free(Hm, var_state, index, L)
         if n_free < 0:
             return NOT_CONVEX, iteration
+        for a in range(n_free):
+            i = index[a]
+            if Hm[i, i] - H[i, i] > _CONDITION * H[i, i]:
+                return DEGENERATE, iteration
         if n_kinks > n_free:  # a bound held since: the kinks cannot all hold
             return DEGENERATE, iteration
         # Q R = L^-1 A_KF' (column k: the k-th kink's free part): Q into Y, R into S
@@ -288,26 +332,27 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
             kinks[n_kinks] = blocking_row
             n_kinks += 1
             continue
-        # at the working set's minimum: the multipliers of the bounds and kinks held
+        # at the working set's minimum: the multipliers of the bounds and kinks held, each
+        # judged against the size of the terms it balances (the rounding's scale)
         _piece_gradient(H, f, A, b, quadratic, linear, row_state, v, gradient)
-        size = linear
+        _term_sizes(H, f, A, b, quadratic, linear, row_state, v, kinks, n_kinks, mu, work)
         for i in range(n):
-            term = abs(f[i])
-            for j in range(n):
-                term += abs(Hm[i, j] * v[j])
-            size = max(size, term)
-        for k in range(n_kinks):
-            size = max(size, abs(mu[k]))
-        if not math.isfinite(size):
-            return NON_FINITE, iteration
-        tolerance = _ROUNDING * size
-        worst_value = 0.0
+            if not math.isfinite(work[i]):
+                return NON_FINITE, iteration
+        worst_value = _ROUNDING
         worst_var = -1
         worst_kink = -1
         for k in range(n_kinks):
-            # at its kink a row's multiplier lies in the penalty's subgradient [0, linear]
-            excess = max(-mu[k], mu[k] - linear)
-            if excess > tolerance and excess > worst_value:
+            # at its kink a row's multiplier lies in the penalty's subgradient [0, linear];
+            # its size: that of the terms it balances, per unit of its row
+            row_size = 0.0
+            balanced = 0.0
+            for i in range(n):
+                if A[kinks[k], i] != 0.0:
+                    row_size = max(row_size, abs(A[kinks[k], i]))
+                    balanced = max(balanced, work[i])
+            excess = max(-mu[k], mu[k] - linear) / (linear + balanced / row_size + 1e-300)
+            if excess > worst_value:
                 worst_value, worst_var, worst_kink = excess, -1, k
         for i in range(n):
             if var_state[i] == _FREE or lower[i] == upper[i]:
@@ -317,8 +362,8 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
                 value -= mu[k] * A[kinks[k], i]
             # held at the lower bound the cost must not fall as v_i grows; at the upper
             # one, as it shrinks
-            wrong = -value if var_state[i] == _AT_LOWER else value
-            if wrong > tolerance and wrong > worst_value:
+            wrong = (-value if var_state[i] == _AT_LOWER else value) / (work[i] + 1e-300)
+            if wrong > worst_value:
                 worst_value, worst_var, worst_kink = wrong, i, -1
         if worst_var >= 0:
             var_state[worst_var] = _FREE
@@ -336,7 +381,7 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
             value = gradient[i]
             for k in range(n_kinks):
                 value -= mu[k] * A[kinks[k], i]
-            if not abs(value) <= _STATIONARITY * size:
+            if not abs(value) <= _STATIONARITY * work[i]:
                 return DEGENERATE, iteration
         return SOLVED, iteration
     return MAX_ITER, max_iter
