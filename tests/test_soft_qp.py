@@ -7,6 +7,9 @@
   as variables and the rows hard, solved by DAQP at tolerances of 1e-12, to 1e-8 of the
   solution's size; and its objective, computed here in NumPy, is nowhere above that
   solution's (a certificate that needs no solver).
+- On badly scaled QPs (rows rescaled by up to 1e6, slack weights up to 1e10, H 1e6 off
+  the rows), where eliminating the slacks loses H to rounding, whatever it calls solved
+  is the optimum, and otherwise it hands the QP over (a review's counterexample kept).
 - Each failure has its status, and a row that cannot bind changes nothing.
 - Inside the backend: a re-planner's stage QP without rate limits (simple bounds and
   clearance rows) equals the dense reference QP of ``dense_qp``, with rows at their kinks,
@@ -17,10 +20,13 @@
 
 from __future__ import annotations
 
+import warnings
+
 import daqp
 import numpy as np
 import pytest
 import qpsolvers
+import scipy.sparse as sp
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from test_backends import _backend_solution, _dense_reference, _random_point
@@ -108,11 +114,14 @@ def _explicit_slacks(H, f, lower, upper, A, b, quadratic, linear, fall_back=Fals
                                    dual_tol=1e-12)
     if exitflag not in (1, 2) and fall_back:
         finite = b > -INF
-        x = qpsolvers.solve_qp(
-            HH, np.concatenate([f, np.full(m, linear)]), -rows[finite], -b[finite],
-            lb=np.concatenate([np.where(lower > -INF, lower, -np.inf), np.zeros(m)]),
-            ub=np.concatenate([np.where(upper < INF, upper, np.inf), np.full(m, np.inf)]),
-            solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        with warnings.catch_warnings():  # its failure is an answer here: None
+            warnings.simplefilter("ignore", UserWarning)
+            x = qpsolvers.solve_qp(
+                sp.csc_matrix(HH), np.concatenate([f, np.full(m, linear)]),
+                sp.csc_matrix(-rows[finite]), -b[finite],
+                lb=np.concatenate([np.where(lower > -INF, lower, -np.inf), np.zeros(m)]),
+                ub=np.concatenate([np.where(upper < INF, upper, np.inf), np.full(m, np.inf)]),
+                solver="clarabel", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
         return None if x is None else np.clip(x[:n], lower, upper)
     assert exitflag in (1, 2)
     return np.clip(x[:n], lower, upper)
