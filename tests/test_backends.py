@@ -53,14 +53,17 @@ HULL = 0.1
 RELEASE1 = np.load(__import__("pathlib").Path(__file__).parent / "data" / "release1_closed_loops.npz")
 
 
-def _layer(kind: str, backend: str, **solver_changes):
+def _layer(kind: str, backend: str, limits: Limits | None = None, **solver_changes):
+    """A tracker or a re-planner (with its packed obstacles) of these tests; the re-planner
+    has a yaw-rate rate limit unless ``limits`` says otherwise."""
     solver = SolverSettings(backend=backend, **{**ACCURATE[backend], **solver_changes})
     if kind == "tracker":
         settings = TrackerSettings(limits=Limits(1.0, 0.5, 0.5, du=5.0), R_delta=(0.1, 0.1, 0.1),
                                    solver=solver)
         return settings, Tracker(settings), None
-    settings = ReplannerSettings(limits=Limits(2.0, 1.0, 0.5, dr=3.0), symmetry_angle=0.0,
-                                 R_delta=(0.3, 0.3, 3.0), solver=solver)
+    limits = Limits(2.0, 1.0, 0.5, dr=3.0) if limits is None else limits
+    settings = ReplannerSettings(limits=limits, symmetry_angle=0.0, R_delta=(0.3, 0.3, 3.0),
+                                 solver=solver)
     obstacles = [CircleObstacle((0.4, 0.35), 0.1), SegmentObstacle((0.0, -0.4), (0.6, -0.5)),
                  PointObstacle((0.8, 0.1))]
     layer = Replanner(settings, LINE, obstacles, HULL)
@@ -105,8 +108,8 @@ def _dense_reference(kind, settings, obstacles, ref, x_lin, w_lin, x0, nu_prev):
     return dense, _dense_solution(dense)
 
 
-def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
-    """The layer's backend solving the stage QP at this linearisation point (a copy)."""
+def _linearise_at(layer, ref, x_lin, w_lin, x0, nu_prev):
+    """The layer's stage QP at this linearisation point, prepared for its backend's feedback."""
     core = layer.core
     layer.cost.reference[:] = ref
     core.x_lin[:] = x_lin
@@ -114,8 +117,13 @@ def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
     core.qp.u_prev[:] = nu_prev
     core._linearise(layer.cost)
     core.qp.x0[:] = x0
-    assert core.backend.feedback(False) is SolverStatus.SOLVED
-    return core.qp.z.copy()
+
+
+def _backend_solution(layer, ref, x_lin, w_lin, x0, nu_prev):
+    """The layer's backend solving the stage QP at this linearisation point (a copy)."""
+    _linearise_at(layer, ref, x_lin, w_lin, x0, nu_prev)
+    assert layer.core.backend.feedback(False) is SolverStatus.SOLVED
+    return layer.core.qp.z.copy()
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])

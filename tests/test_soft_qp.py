@@ -29,19 +29,24 @@ import qpsolvers
 import scipy.sparse as sp
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from test_backends import _backend_solution, _dense_reference, _random_point
+from test_backends import (
+    HULL,
+    LINE,
+    _backend_solution,
+    _dense_reference,
+    _layer,
+    _linearise_at,
+    _random_point,
+)
 
 import rti_mpc
 import rti_mpc.backends.daqp_backend as daqp_backend
 from rti_mpc import (
-    CircleObstacle,
     Limits,
     PointObstacle,
     Replanner,
     ReplannerSettings,
-    SegmentObstacle,
     SolverSettings,
-    WaypointReference,
 )
 from rti_mpc._kernels import box_qp, soft_qp
 from rti_mpc._kernels.geometry import INF
@@ -307,24 +312,13 @@ def test_without_rows_it_is_the_box_kernel():
 
 # ------------------------------------------------------------------- inside the backend
 
-LINE = WaypointReference(((0.0, 0.0), (10.0, 0.0)), (0.0, 10.0))
-HULL = 0.1
-
-
 def _soft_replanner(scale=1.0, **solver):
-    """A re-planner without rate limits: bounds and soft clearance rows only.
+    """The backend tests' re-planner without rate limits: bounds and soft clearance rows only.
 
     ``scale`` multiplies the speed bounds (and divides the yaw rate's): at 200 they lie
     outside [0.01, 100] and the QP is solved in the inputs' bounds (unit scaling).
     """
-    limits = Limits(2.0 * scale, 1.0 * scale, 0.5 / scale)
-    settings = ReplannerSettings(limits=limits, symmetry_angle=0.0, R_delta=(0.3, 0.3, 3.0),
-                                 solver=SolverSettings(backend="daqp", **solver))
-    obstacles = [CircleObstacle((0.4, 0.35), 0.1), SegmentObstacle((0.0, -0.4), (0.6, -0.5)),
-                 PointObstacle((0.8, 0.1))]
-    layer = Replanner(settings, LINE, obstacles, HULL)
-    packed = rti_mpc.pack_obstacles(obstacles, HULL)
-    return settings, layer, (packed.a, packed.b, packed.radius, np.ones(packed.count, bool))
+    return _layer("replanner", "daqp", Limits(2.0 * scale, 1.0 * scale, 0.5 / scale), **solver)
 
 
 def test_the_backend_takes_the_soft_kernel_exactly_for_bounds_and_soft_rows():
@@ -429,15 +423,10 @@ def test_a_soft_row_with_an_upper_bound_goes_to_daqp(soft_kernel_statuses):
     ref, x_lin, w_lin, x0, nu_prev = _random_point(settings, layer, 0)
     _, expected = _dense_reference("replanner", settings, obstacles, ref, x_lin, w_lin, x0,
                                    nu_prev)
-    core, backend = layer.core, layer.core.backend
-    layer.cost.reference[:] = ref
-    core.x_lin[:] = x_lin
-    core.w_lin[:] = w_lin
-    core.qp.u_prev[:] = nu_prev
-    core._linearise(layer.cost)
-    core.qp.x0[:] = x0
+    _linearise_at(layer, ref, x_lin, w_lin, x0, nu_prev)
+    backend = layer.core.backend
     backend.upper0[backend.first_soft] = 1e3  # never reached, but not the kernel's kind
     assert backend.feedback(False) is SolverStatus.SOLVED
     assert soft_kernel_statuses == [soft_qp.UNSUPPORTED]
-    got = core.qp.z
+    got = layer.core.qp.z
     assert np.max(np.abs(got - expected)) <= 1e-6 * max(1.0, float(np.abs(expected).max()))

@@ -18,7 +18,7 @@ import math
 from numba import njit
 
 from .buffers import check_layout, floats1, floats2, floats3, int32s1, integers1, layout_id
-from .condense import condensed_measurement, expand_finite, scale_measurement
+from .condense import condensed_measurement, expand_finite, offset_product, scale_measurement
 from .geometry import INF
 
 SOLVED, INFEASIBLE, MAX_ITER, NOT_CONVEX, NON_FINITE = 1, -1, -4, -5, -9
@@ -80,14 +80,19 @@ def start_in_box(f, lower, upper, state, v):
 
 
 @njit(cache=True)
-def box_gradient(H, f, v, gradient):
-    """``H v + f`` into ``gradient``."""
-    n = v.shape[0]
-    for i in range(n):
-        value = f[i]
-        for j in range(n):
-            value += H[i, j] * v[j]
-        gradient[i] = value
+def forward_substitute(L, index, n_free, y, out):
+    """``L x = y_F`` into ``out[:n_free]``, ``y_F`` the entries of ``y`` on the free list ``index``.
+
+    Returns the norm of ``x``.
+    """
+    norm = 0.0
+    for a in range(n_free):
+        value = y[index[a]]
+        for c in range(a):
+            value -= L[a, c] * out[c]
+        out[a] = value / L[a, a]
+        norm += out[a] * out[a]
+    return math.sqrt(norm)
 
 
 @njit(cache=True)
@@ -171,16 +176,15 @@ def solve_box_qp(H, f, lower, upper, state, v, gradient, step, index, L, max_ite
     if status != SOLVED:
         return status, 0
     for iteration in range(1, max_iter + 1):
-        box_gradient(H, f, v, gradient)
+        offset_product(f, H, v, gradient)
         n_free = _cholesky_free(H, state, index, L)
         if n_free < 0:
             return NOT_CONVEX, iteration
-        # the step to the minimum over the free variables: L L' p = -g (on F)
+        # the step to the minimum over the free variables: L L' p = -g (on F); the sign
+        # after the solve, exactly as before it (rounding is symmetric)
+        forward_substitute(L, index, n_free, gradient, step)
         for a in range(n_free):
-            value = -gradient[index[a]]
-            for c in range(a):
-                value -= L[a, c] * step[c]
-            step[a] = value / L[a, a]
+            step[a] = -step[a]
         back_substitute(L, n_free, step)
         length, blocking = first_bound(index, n_free, step, v, lower, upper)
         take_step(index, n_free, step, length, blocking, v, lower, upper, state)

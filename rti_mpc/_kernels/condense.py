@@ -473,15 +473,20 @@ def condensing_kernels(nx: int, nu: int) -> tuple[Any, Any]:
 
 
 @njit(cache=True)
+def offset_product(offset, M, x, out):
+    """``out = offset + M x`` (M of shape (len(out), len(x)))."""
+    for i in range(out.shape[0]):
+        value = offset[i]
+        for j in range(x.shape[0]):
+            value += M[i, j] * x[j]
+        out[i] = value
+
+
+@njit(cache=True)
 def condensed_feedback(f0, F, lower0, Bx, x0, first_position_row, f, lower):
     """The measurement's terms: ``f = f0 + F x0`` and the position rows' ``lower -= Bx x0``."""
-    n = f0.shape[0]
     nx = x0.shape[0]
-    for m in range(n):
-        value = f0[m]
-        for p in range(nx):
-            value += F[m, p] * x0[p]
-        f[m] = value
+    offset_product(f0, F, x0, f)
     lower[:] = lower0
     for r in range(Bx.shape[0]):
         if lower0[first_position_row + r] <= -INF:

@@ -47,15 +47,15 @@ from .box_qp import (
     SOLVED,
     _cholesky_free,
     back_substitute,
-    box_gradient,
     expand_scaled,
     first_bound,
+    forward_substitute,
     start_from_guess,
     start_in_box,
     take_step,
 )
 from .buffers import check_layout, floats1, floats2, floats3, int32s1, integers1, layout_id
-from .condense import condensed_measurement, scale_measurement
+from .condense import condensed_measurement, offset_product, scale_measurement
 from .geometry import INF
 
 __all__ = ["SOLVED", "INFEASIBLE", "MAX_ITER", "NOT_CONVEX", "NON_FINITE", "DEGENERATE",
@@ -88,7 +88,7 @@ _CONDITION = 1e8
 def _piece_gradient(H, f, A, b, quadratic, linear, row_state, v, gradient):
     """The gradient at ``v`` of the model of the current piece (violated rows priced)."""
     n = v.shape[0]
-    box_gradient(H, f, v, gradient)
+    offset_product(f, H, v, gradient)
     for r in range(b.shape[0]):
         if row_state[r] != _VIOLATED:
             continue
@@ -148,19 +148,6 @@ def _piece_hessian(H, A, quadratic, row_state, Hm):
 
 
 @njit(cache=True)
-def _forward_row(A, r, index, n_free, L, out):
-    """``L^-1 a_F`` of row ``r`` into ``out``; returns its norm."""
-    norm = 0.0
-    for a in range(n_free):
-        value = A[r, index[a]]
-        for c in range(a):
-            value -= L[a, c] * out[c]
-        out[a] = value / L[a, a]
-        norm += out[a] * out[a]
-    return math.sqrt(norm)
-
-
-@njit(cache=True)
 def _orthogonalise(Q, k, n_free, coefficients, y):
     """``y`` less its projection on ``Q``'s first ``k`` (orthonormal) columns; its norm.
 
@@ -198,7 +185,7 @@ def _depends_on_kinks(A, r, index, n_free, L, Q, n_kinks, y, t):
     """
     if n_kinks == 0:
         return False
-    size = _forward_row(A, r, index, n_free, L, y)
+    size = forward_substitute(L, index, n_free, A[r], y)
     return _orthogonalise(Q, n_kinks, n_free, t, y) <= _DEPENDENT * size
 
 
@@ -256,16 +243,12 @@ def solve_soft_qp(H, f, lower, upper, A, b, quadratic, linear, var_state, row_st
             return DEGENERATE, iteration
         # Q R = L^-1 A_KF' (column k: the k-th kink's free part): Q into Y, R into S
         for k in range(n_kinks):
-            size = _forward_row(A, kinks[k], index, n_free, L, Y[:, k])
+            size = forward_substitute(L, index, n_free, A[kinks[k]], Y[:, k])
             if not _orthogonalise(Y, k, n_free, S[:, k], Y[:, k]) > _PIVOT * size:
                 return DEGENERATE, iteration  # dependent to rounding (or NaN)
             for a in range(n_free):
                 Y[a, k] /= S[k, k]
-        for a in range(n_free):
-            value = gradient[index[a]]
-            for c in range(a):
-                value -= L[a, c] * work[c]
-            work[a] = value / L[a, a]
+        forward_substitute(L, index, n_free, gradient, work)
         # the kinks' multipliers solve R mu = Q' L^-1 g_F, and the step to the working
         # set's minimum is p_F = L^-T (Q Q' - I) L^-1 g_F
         for k in range(n_kinks):

@@ -168,9 +168,9 @@ class DaqpBackend:
             # takes it over)
             self._box_iterations = min(settings.max_iter, 5 * n + 10)
         self.first_soft = self.sense.shape[0] if self.explicit_slacks else self.first_position_row
-        self.soft = (not self.box and self.n_rate_rows == 0 and not self.explicit_slacks
-                     and N * nh > 0 and self.n_var <= BOX_KERNEL_LIMIT
-                     and settings.time_limit is None)
+        # (soft rows are general rows: never a box QP)
+        self.soft = (self.n_rate_rows == 0 and not self.explicit_slacks and N * nh > 0
+                     and self.n_var <= BOX_KERNEL_LIMIT and settings.time_limit is None)
         """Whether the QP (simple bounds and soft rows only) is solved by the soft kernel,
         not by DAQP (fixed at construction; tests switch it off to compare with DAQP)."""
         self.sense[self.first_soft:] = _SOFT
@@ -270,17 +270,19 @@ class DaqpBackend:
         ``gradient`` false leaves the condensed linear term to :meth:`refresh_gradient`.
         """
         self._condense(self._buffers.addresses, *self._scalars, gradient)
-        H, A = self.H, self.A
         if self._unit:
             # D H D and A D: the QP in v / d (A's columns are v's)
             scale_condensed(self.H, self.A, self._d, self._Hs, self._As)
-            H, A = self._Hs, self._As
         if self.box or self.soft:
             return  # the feedback's kernel factorises H itself
-        if A.shape[0]:
-            self._model.update(H=H, A=A, bupper=self._upper_prepared)
+        self._hand_matrices()
+
+    def _hand_matrices(self) -> None:
+        """Hand DAQP the prepared H and A (as it solves them) and the unscaled upper bounds."""
+        if self._A_solved.shape[0]:
+            self._model.update(H=self._H_solved, A=self._A_solved, bupper=self._upper_prepared)
         else:  # DAQP refuses an empty A in an update: only simple bounds here
-            self._model.update(H=H, bupper=self._upper_prepared)
+            self._model.update(H=self._H_solved, bupper=self._upper_prepared)
 
     def refresh_gradient(self) -> None:
         """Recompute the condensed linear term (the stage gradients changed, the Hessians not)."""
@@ -296,10 +298,7 @@ class DaqpBackend:
             # rows dependent to rounding): the same QP to DAQP, which the preparation
             # left out
             kernel_iterations, kernel_time = self.iterations, self.solve_time
-            if self.soft:
-                self._model.update(H=self._H_solved, A=self._A_solved, bupper=self._upper_prepared)
-            else:
-                self._model.update(H=self._H_solved, bupper=self._upper_prepared)
+            self._hand_matrices()
             status = self._daqp_feedback(warm_start)
             self.iterations += kernel_iterations
             self.solve_time += kernel_time
