@@ -13,6 +13,14 @@ import numpy as np
 
 from . import _kernels as K
 from .errors import RtiMpcWarning
+from .fused_feedback import (
+    DONE,
+    LAYERS,
+    PLANNER_FAILED,
+    PLANNER_REFUSED,
+    TRACKER_FAILED,
+    FusedFeedback,
+)
 from .geometry import Obstacle, Reference, TrackedObstacle
 from .model import read_state, read_time
 from .multirate import PlanSampler, replan_every
@@ -177,6 +185,8 @@ class Controller:
         # the tracker follows the plan stage by stage, holding its end if it looks further
         self._plan_rows = np.minimum(np.arange(tracker.horizon + 1, dtype=np.int64), n_plan)
         self._x = np.zeros(track_model.nx)
+        self._fused: FusedFeedback | None = None
+        self._fused_tried = False
         self._nu = np.zeros(track_model.nu)
         self._nu_view = self._nu.view()
         self._nu_view.flags.writeable = False
@@ -403,22 +413,49 @@ class Controller:
         t_start = time.perf_counter_ns()
         self._prepared = False
         info = self.info
-        if self._sampler is not None:
-            self._feedback_multirate(info)
+        stop = self._fused_stop(t_start)
+        if stop == LAYERS:
+            if self._sampler is not None:
+                self._feedback_multirate(info)
+            else:
+                self._replan()
+                self._track_plan(info)
+        elif stop == PLANNER_FAILED or stop == PLANNER_REFUSED:
+            self._track_plan(info)  # the re-planner's feedback ended on the layers' path
         else:
-            self._replan()
-            # the plan's states into their columns of the tracker's reference (the rest unweighted)
-            K.place_rows_bound(self._place_buffers.addresses)
-            self.tracker._refresh_plan()
             info.clearance = self.replanner.clearance
             info.replanned = True
-        # its own copy: a tracker reset alone must not forget the input the vehicle has
-        self._nu[:] = self.tracker._feedback_checked(self._x)
-        self._watch_progress(info)
+        if stop == DONE:
+            self._judge_progress(info, *self._fused.progress, stacklevel=4)
+        else:
+            # its own copy: a tracker reset alone must not forget the input the vehicle has
+            self._nu[:] = (self.tracker._clip() if stop >= TRACKER_FAILED
+                           else self.tracker._feedback_checked(self._x))
+            self._watch_progress(info)
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
         return self._nu_view
+
+    def _fused_stop(self, t_start: int) -> int:
+        """The fused feedback's stop (see ``_kernels.fused``) if it runs this sample, else ``LAYERS``."""
+        fused = self._fused
+        if fused is not None:
+            return fused.run(t_start)
+        if self._fused_tried or self.replanner.core._cold or self.tracker.core._cold:
+            return LAYERS
+        # built once both layers are warm: their buffer tables are bound by then
+        self._fused_tried = True
+        self._fused = FusedFeedback.build(self)
+        return LAYERS if self._fused is None else self._fused.run(t_start)
+
+    def _track_plan(self, info: ControllerInfo) -> None:
+        """The re-planner's new plan into the tracker's prepared QP (one re-plan a sample)."""
+        # the plan's states into their columns of the tracker's reference (the rest unweighted)
+        K.place_rows_bound(self._place_buffers.addresses)
+        self.tracker._refresh_plan()
+        info.clearance = self.replanner.clearance
+        info.replanned = True
 
     def _replan(self) -> np.ndarray:
         """The re-planner's feedback on the measurement (its states, for mixed layers)."""
@@ -459,11 +496,17 @@ class Controller:
         if not info.replanned:
             return  # the flag stands until the next re-plan's reference (replan_every > 1)
         recorded = self._recorded
-        self._recorded += 1
         moved, reference_moved, lag = K.record_progress_bound(
             self._progress_buffers.addresses, recorded % self._window, recorded > self._window,
             self._px, self._py,
         )
+        self._judge_progress(info, moved, reference_moved, lag)
+
+    def _judge_progress(self, info: ControllerInfo, moved: float, reference_moved: float,
+                        lag: float, stacklevel: int = 5) -> None:
+        """The stall flag from a sample's progress [m] (``record_progress``'s three numbers)."""
+        recorded = self._recorded
+        self._recorded += 1
         if recorded <= self._window:
             return
         stalled = (reference_moved >= _STALL_MIN_REFERENCE and lag >= _STALL_MIN_LAG
@@ -475,7 +518,7 @@ class Controller:
                 "stalled, typically in front of an obstacle (a wall square across the path "
                 "has no way round: draw it oblique; a small zeta makes the potential a "
                 "barrier: raise it) or pinned by bounds the reference cannot be followed "
-                "within (see ControllerInfo.stalled)", RtiMpcWarning, stacklevel=4,
+                "within (see ControllerInfo.stalled)", RtiMpcWarning, stacklevel=stacklevel,
             )
         info.stalled = stalled
 

@@ -578,12 +578,16 @@ class Replanner:
             self._position[1] = x[py]
             self.cost.set_reference(self._position, self._t)
         core.feedback(x, self.cost)
-        cost = self.cost
+        return self._publish(x)
+
+    def _publish(self, x: np.ndarray) -> np.ndarray:
+        """The solved plan out, from the measurement ``x`` (after the core's feedback)."""
+        px, py = self._position_indices
         # the sides chosen this sample (and the encounter sides) are remembered once per
         # sample (see the kernels); the clearance is of stage 0 of the prediction: where
         # the obstacles are now
         self.clearance = K.publish_plan_bound(
-            self._publish_buffers.addresses, x, self._heading_index, core.heading_offset,
-            cost.preferred_side, px, py,
+            self._publish_buffers.addresses, x, self._heading_index, self.core.heading_offset,
+            self.cost.preferred_side, px, py,
         )
         return self._plan_view

@@ -47,6 +47,8 @@ from .stage_qp import StageQp
 __all__ = ["RtiCore", "StepInfo", "SolverStatus", "Cost"]
 
 _TWO_PI = 2.0 * math.pi
+# an enum member's lookup costs 0.1 us, each time: the hot path's statuses, looked up once
+_SOLVED, _SOLVED_INACCURATE = SolverStatus.SOLVED, SolverStatus.SOLVED_INACCURATE
 
 
 @dataclass(slots=True)
@@ -491,9 +493,9 @@ class RtiCore:
         status = self.backend.feedback(self._warm_start)
         info.iterations, info.qp_time = self.backend.iterations, self.backend.solve_time
         info.rescued = False
-        if status is SolverStatus.SOLVED and not self._accept(False):
-            status = SolverStatus.SOLVED_INACCURATE
-        if status is not SolverStatus.SOLVED and self.rescue is not None:
+        if status is _SOLVED and not self._accept(False):
+            status = _SOLVED_INACCURATE
+        if status is not _SOLVED and self.rescue is not None:
             status, _ = self._rescue(status, False, 0)
         self._advanced_qps += 1
         self._advanced_iterations += info.iterations
@@ -501,7 +503,7 @@ class RtiCore:
         self._advanced_rescued = self._advanced_rescued or info.rescued
         info.status, info.iterations, info.qp_time, info.rescued, info.objective = kept
         info.advanced_status = status
-        if status is SolverStatus.SOLVED:
+        if status is _SOLVED:
             self._linearise(cost)
         else:
             qp.z[:] = self._z_shifted
@@ -591,29 +593,9 @@ class RtiCore:
             # the loop below for one QP (the default sample): its bookkeeping for any count
             # of iterations costs more Python than the QP's own kernels; the same steps
             # (tests/test_reliability.py runs both side by side)
-            backend = self.backend
-            info.fallback = False
-            info.rescued = self._advanced_rescued
-            status = backend.feedback(self._warm_start)
-            info.qp_time = self._advanced_qp_time + backend.solve_time
-            info.qp_count = self._advanced_qps + 1
-            info.iterations = self._advanced_iterations + backend.iterations
-            if status is SolverStatus.SOLVED and not self._accept(self._adaptive):
-                status = SolverStatus.SOLVED_INACCURATE
-            info.status = status
-            if status is not SolverStatus.SOLVED and self.rescue is not None:
-                status, _ = self._rescue(status, True, 0)
-            if status is SolverStatus.SOLVED:
-                info.consecutive_failures = 0
-            else:
-                self._fall_back()
-                if self._adaptive:
-                    self._adapt_damping()
-            self._rescued_last = info.rescued
-            info.steps += 1
-            info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
-            info.total_time = info.preparation_time + info.feedback_time
-            return info
+            status = self.backend.feedback(self._warm_start)
+            accepted = status is _SOLVED and self._accept(self._adaptive)
+            return self._conclude(t_start, status, accepted)
         if cold:
             qp.z[:] = 0.0
             qp.x[:] = qp.x0
@@ -653,19 +635,19 @@ class RtiCore:
             info.iterations += self.backend.iterations
             last = it == iterations - 1
             more = False
-            if status is SolverStatus.SOLVED:
+            if status is _SOLVED:
                 accepted, more = self._take(last, extra)
                 if not accepted:
-                    status = SolverStatus.SOLVED_INACCURATE
+                    status = _SOLVED_INACCURATE
             info.status = status
-            if status is not SolverStatus.SOLVED and self.rescue is not None:
+            if status is not _SOLVED and self.rescue is not None:
                 status, more = self._rescue(status, last, extra)
-            if status is not SolverStatus.SOLVED:
+            if status is not _SOLVED:
                 if it >= planned:
                     # an extra QP is optional: the sample keeps the solution it had, whose
                     # acceptance left the damping's adaptation to the extra QP
                     qp.z[:] = self._z_lin
-                    info.status = SolverStatus.SOLVED
+                    info.status = _SOLVED
                     info.objective = kept_objective
                     self.backend.reset(cold=False)
                     unadapted = True
@@ -686,6 +668,77 @@ class RtiCore:
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         # the re-linearisations inside the feedback count once, in its latency
         info.total_time = info.preparation_time - relinearising + info.feedback_time
+        return info
+
+    def _feedback_made(self, t_start: int, offset: float, kernel_status: int, iterations: int,
+                      solve_time: float, objective: float) -> StepInfo:
+        """The feedback's end, its pinning, solve and acceptance made by the caller's compiled code.
+
+        For the controller's fused feedback (``rti_mpc/fused_feedback.py``), which makes
+        the calls of :meth:`feedback`'s one-QP path itself (the backend's feedback
+        kernel, see ``kernel_call``); only where that path applies (warm, prepared, one
+        QP a sample, no advanced step: ``FusedFeedback.ready``).
+
+        Parameters
+        ----------
+        t_start : int
+            ``time.perf_counter_ns()`` at the feedback's start.
+        offset : float
+            The heading offset the pinning returned [rad].
+        kernel_status, iterations : int
+            The backend kernel's status code and iterations.
+        solve_time : float
+            The kernel's time [s].
+        objective : float
+            The acceptance's result (NaN: refused); ignored if the kernel did not solve.
+        """
+        self._prepared = False
+        self.heading_offset = offset
+        status, by_kernel = self.backend.conclude_kernel(kernel_status, iterations, solve_time,
+                                                         self._warm_start)
+        if status is not _SOLVED:
+            accepted = False
+        elif by_kernel:
+            accepted = not math.isnan(objective)
+            if accepted:
+                self.info.objective = objective
+            else:
+                self.qp.z[:] = self._z_lin
+        else:  # solved by the backend's fallback solver: accepted here, as by feedback
+            accepted = self._accept(self._adaptive)
+        return self._conclude(t_start, status, accepted)
+
+    def _gradient_refreshed(self, stage_cost: float, seconds: float) -> None:
+        """:meth:`refresh_gradient`'s end, its kernels called by the fused feedback."""
+        self.qp.stage_cost = stage_cost
+        self._gradient_pending = False
+        self.info.preparation_time += seconds
+
+    def _conclude(self, t_start: int, status: SolverStatus, accepted: bool) -> StepInfo:
+        """The one-QP feedback's end: the step information, a rescue or the fallback."""
+        backend = self.backend
+        info = self.info
+        info.fallback = False
+        info.rescued = self._advanced_rescued
+        info.qp_time = self._advanced_qp_time + backend.solve_time
+        info.qp_count = self._advanced_qps + 1
+        info.iterations = self._advanced_iterations + backend.iterations
+        if status is _SOLVED and not accepted:
+            status = _SOLVED_INACCURATE
+        info.status = status
+        if status is not _SOLVED and self.rescue is not None:
+            # the warning points where the feedback's caller's would (one frame more here)
+            status, _ = self._rescue(status, True, 0, stacklevel=5)
+        if status is _SOLVED:
+            info.consecutive_failures = 0
+        else:
+            self._fall_back(stacklevel=4)
+            if self._adaptive:
+                self._adapt_damping()
+        self._rescued_last = info.rescued
+        info.steps += 1
+        info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
+        info.total_time = info.preparation_time + info.feedback_time
         return info
 
     def _adapt_damping(self) -> None:
@@ -762,7 +815,8 @@ class RtiCore:
         self.info.objective = objective
         return True
 
-    def _rescue(self, failed: SolverStatus, last: bool, extra: int) -> tuple[SolverStatus, bool]:
+    def _rescue(self, failed: SolverStatus, last: bool, extra: int,
+                stacklevel: int = 4) -> tuple[SolverStatus, bool]:
         """Solve the same stage QP on the rescue backend and accept it as :meth:`_take` does.
 
         Returns the status (``SOLVED`` once accepted, else ``failed``) and whether one more
@@ -774,7 +828,7 @@ class RtiCore:
         status = rescue.feedback(True)
         info.qp_time += rescue.solve_time
         info.iterations += rescue.iterations
-        if status is not SolverStatus.SOLVED:
+        if status is not _SOLVED:
             return failed, False
         accepted, more = self._take(last, extra)
         if not accepted:
@@ -784,15 +838,15 @@ class RtiCore:
         if not self._rescued_last:  # once per streak of rescued steps
             warnings.warn(
                 f"QP {failed.name} ({self.backend.name}): solved by the rescue backend "
-                f"{rescue.name} (see StepInfo.rescued)", RtiMpcWarning, stacklevel=4,
+                f"{rescue.name} (see StepInfo.rescued)", RtiMpcWarning, stacklevel=stacklevel,
             )
         self._rescued_last = True
         # the primary's duals and adapted rho belong to the failed solve
         self.backend.reset(cold=False)
-        info.status = SolverStatus.SOLVED
-        return SolverStatus.SOLVED, more
+        info.status = _SOLVED
+        return _SOLVED, more
 
-    def _fall_back(self) -> None:
+    def _fall_back(self, stacklevel: int = 3) -> None:
         """Keep the linearisation point's inputs, clipped to the bounds, rolled out from x0.
 
         They are the shifted previous solution's (after an advanced step, its solution's).
@@ -806,7 +860,7 @@ class RtiCore:
             # once per streak: a control loop must not drown in warnings, nor miss one
             warnings.warn(
                 f"QP {info.status.name} ({self.backend.name}): fell back to the shifted "
-                "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=3,
+                "previous solution (see StepInfo.fallback)", RtiMpcWarning, stacklevel=stacklevel,
             )
         K.clip_inputs(qp.w, qp.u_lower, qp.u_upper, qp.u_prev, qp.rate_step)
         K.rollout(self._functions, qp.x0, qp.w, self.dt, self._model_offset, qp.x)

@@ -313,6 +313,10 @@ class Tracker:
             self._x_last[:] = x
             self._has_last = True
         core.feedback(x, self.cost)
+        return self._clip()
+
+    def _clip(self) -> np.ndarray:
+        """The input out of the core's solution (after its feedback)."""
         # iterative solvers meet bounds only to their tolerance: clip into the rate band and the box
         K.first_input_bound(self._first_input_buffers.addresses)
         return self._output_view

@@ -225,6 +225,15 @@ def read_vector(eta: object, out: np.ndarray, name: str = "eta",
         Naming ``name``, if the value is not ``len(out)`` finite real numbers of shape (n,).
     """
     n = out.shape[0]
+    if type(eta) is np.ndarray and n == 3 and eta.shape == out.shape and eta.dtype.kind in "fiu":
+        # the hot path's measurement: Python floats (numpy's element reads cost 0.1 us each)
+        a, b, c = eta.tolist()
+        out[0] = a
+        out[1] = b
+        out[2] = c
+        if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+            return out
+        raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
     if isinstance(eta, np.ndarray):
         shape = eta.shape
         real_values = eta.dtype.kind in "fiu"

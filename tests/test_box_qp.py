@@ -216,7 +216,7 @@ def test_a_closed_loop_through_the_box_kernel_is_the_loop_through_daqp(name, ker
 
 @pytest.mark.parametrize("failure", [box_qp.MAX_ITER, box_qp.NOT_CONVEX, box_qp.NON_FINITE])
 @pytest.mark.parametrize("name", ["circle", "supply-circle"])  # the supply vessel: unit scaling
-def test_daqp_takes_over_a_qp_the_kernel_did_not_solve(name, failure, monkeypatch):
+def test_daqp_takes_over_a_qp_the_kernel_did_not_solve(name, failure, monkeypatch, layers_path):
     """Whatever the kernel's failure, DAQP solves the same QP in the same call: the run is
     DAQP's own, and each QP's iterations are the kernel's 7 plus DAQP's."""
     scenario = rti_mpc.load_scenario(name).with_solver(backend="daqp")

@@ -406,7 +406,7 @@ def test_a_closed_loop_through_the_soft_kernel_is_the_loop_through_daqp(
 
 @pytest.mark.parametrize("failure", [soft_qp.MAX_ITER, soft_qp.NOT_CONVEX, soft_qp.NON_FINITE,
                                      soft_qp.DEGENERATE, soft_qp.UNSUPPORTED])
-def test_daqp_takes_over_a_qp_the_soft_kernel_did_not_solve(failure, monkeypatch):
+def test_daqp_takes_over_a_qp_the_soft_kernel_did_not_solve(failure, monkeypatch, layers_path):
     """Whatever the kernel's failure, DAQP solves the same QP in the same call (the
     preparation left DAQP's matrices out): the run is DAQP's own, and each QP's
     iterations are the kernel's 7 plus DAQP's."""

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 import rti_mpc
-from rti_mpc import Controller, Limits, ReplannerSettings, SegmentObstacle, TrackerSettings
+from rti_mpc import (
+    Controller,
+    Limits,
+    ReplannerSettings,
+    SegmentObstacle,
+    SolverSettings,
+    TrackerSettings,
+)
 from rti_mpc.model import euler_step
 
 
@@ -25,22 +32,27 @@ def _run(controller, start, dt, steps):
     return np.array(flags), stall_warnings, x
 
 
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
 @pytest.mark.parametrize("every", [1, 3])
-def test_a_wall_square_across_the_path_is_reported_as_a_stall_once(every):
+def test_a_wall_square_across_the_path_is_reported_as_a_stall_once(every, backend):
     # the documented trap: a segment square across the path is a local minimum; with the
-    # re-planner at every 3rd sample the detector compares at the re-plans
+    # re-planner at every 3rd sample the detector compares at the re-plans (DAQP at every
+    # sample: the fused feedback)
     reference = rti_mpc.WaypointReference(((0.0, 0.0), (20.0, 0.0)), (0.0, 20.0))
     limits = Limits(2.0, 2.0, 1.0)
+    solver = SolverSettings(backend=backend)
     controller = Controller(
         reference, [SegmentObstacle((5.0, -3.0), (5.0, 3.0))],
-        replanner=ReplannerSettings(limits=limits, dt=0.05 * every),
-        tracker=TrackerSettings(limits=limits), vehicle_radius=0.2,
+        replanner=ReplannerSettings(limits=limits, dt=0.05 * every, solver=solver),
+        tracker=TrackerSettings(limits=limits, solver=solver), vehicle_radius=0.2,
     )
     flags, caught, x = _run(controller, [0.0, 0.0, 0.0], 0.05, 300)
+    assert (controller._fused is not None) == (backend == "daqp" and every == 1)
     assert x[0] < 5.0  # held in front of the wall
     assert flags[-1] and flags.sum() > 50
     assert len(caught) == 1
     assert "draw it oblique" in str(caught[0].message)
+    assert caught[0].filename == __file__  # where the step was called
 
 
 @pytest.mark.parametrize("name", ["circle", "polyline"])

@@ -7,7 +7,8 @@ references and obstacles; ``costs`` the Gauss-Newton stage terms; ``encounters``
 the passing-side rule; ``dynamics`` the model over the horizon and the iterate's
 shift; ``sparse`` and ``condense`` write the stage QP into each backend's form;
 ``box_qp`` and ``soft_qp`` solve the dense backend's condensed QPs of bounds only and of
-bounds and soft rows.
+bounds and soft rows; ``fused`` makes a controller's whole feedback phase in one call of
+the others (``rti_mpc/fused_feedback.py``).
 The hot path calls the kernels of many buffers through their bound entry points
 (``*_bound``): the buffers cross as one table of addresses (``buffers``), which
 costs a fraction of unboxing each array.

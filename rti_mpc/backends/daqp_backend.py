@@ -13,6 +13,7 @@ the inputs in their bounds instead: a median of 1 iteration, none capped.
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import daqp
 import numpy as np
@@ -34,7 +35,7 @@ from ..settings import SolverSettings
 from ..stage_qp import StageQp
 from .base import SolverStatus
 
-__all__ = ["DaqpBackend"]
+__all__ = ["DaqpBackend", "KernelCall"]
 
 _SOFT = 8  # DAQP's sense flag of a soft constraint
 _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
@@ -46,6 +47,10 @@ _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
 BOX_KERNEL_LIMIT = 30
 
 # DAQP exit flags (its documentation's "exitflag" table) onto ours
+# an enum member's lookup costs 0.1 us, each time: the hot path's, looked up once
+_SOLVED, _UNSOLVED = SolverStatus.SOLVED, SolverStatus.UNSOLVED
+_KERNEL_SOLVED = box_qp.SOLVED
+
 _STATUS = {
     1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED,  # 2: optimal with soft constraints
     -1: SolverStatus.PRIMAL_INFEASIBLE, -3: SolverStatus.DUAL_INFEASIBLE,
@@ -57,6 +62,24 @@ _BOX_STATUS = {
     box_qp.MAX_ITER: SolverStatus.MAX_ITER_REACHED, box_qp.NOT_CONVEX: SolverStatus.NON_CONVEX,
     box_qp.NON_FINITE: SolverStatus.NON_FINITE_SOLUTION,
 }  # the soft kernel's own two failures (DEGENERATE, UNSUPPORTED) map to UNSOLVED
+
+
+class KernelCall(NamedTuple):
+    """The arguments of a dense backend's feedback kernel (see ``DaqpBackend.kernel_call``)."""
+
+    table: BufferTable
+    """The kernel's buffers (``box_qp.BOX_FEEDBACK_BUFFERS`` or ``soft_qp.SOFT_FEEDBACK_BUFFERS``)."""
+    soft: bool
+    """The soft kernel (else the box kernel)."""
+    first_position_row: int
+    first_soft: int
+    slack_quadratic: float
+    slack_linear: float
+    budget: int
+    """The kernel's iteration budget."""
+    condense_table: BufferTable
+    """The buffers of ``condense.condensed_gradient`` (the refresh of the linear term)."""
+    gradient_slack_linear: float
 
 
 class DaqpBackend:
@@ -292,18 +315,53 @@ class DaqpBackend:
         """Add the measurement's terms, solve, and expand the solution into ``qp.z``."""
         if self.box or self.soft:
             status = self._box_feedback(warm_start) if self.box else self._soft_feedback(warm_start)
-            if status is SolverStatus.SOLVED:
-                return status
-            # the budget spent, H not positive definite, numbers not finite (or, soft,
-            # rows dependent to rounding): the same QP to DAQP, which the preparation
-            # left out
-            kernel_iterations, kernel_time = self.iterations, self.solve_time
-            self._hand_matrices()
-            status = self._daqp_feedback(warm_start)
-            self.iterations += kernel_iterations
-            self.solve_time += kernel_time
-            return status
+            return self._after_kernel(status, warm_start)
         return self._daqp_feedback(warm_start)
+
+    def kernel_call(self) -> KernelCall | None:
+        """The feedback's kernel call as numbers, for a caller that makes it from compiled code.
+
+        None unless the QP is solved by the box or the soft kernel. The caller (the
+        controller's fused feedback) calls ``box_feedback_bound`` or ``soft_feedback_bound``
+        with these arguments after pinning ``qp.x0``, then hands the outcome to
+        :meth:`conclude_kernel`.
+        """
+        if not (self.box or self.soft):
+            return None
+        if self.box:
+            table, budget, first_soft = self._box_buffers, self._box_iterations, 0
+        else:
+            table, budget, first_soft = self._soft_buffers, self._soft_iterations, self.first_soft
+        return KernelCall(table, self.soft, self.first_position_row, first_soft,
+                          self.qp.slack_quadratic, self.qp.slack_linear, budget, self._buffers,
+                          self._scalars[1])
+
+    def conclude_kernel(self, code: int, iterations: int, solve_time: float,
+                        warm_start: bool) -> tuple[SolverStatus, bool]:
+        """Take the outcome of the kernel :meth:`kernel_call` describes, made by the caller.
+
+        Returns the status of the feedback (the kernel's, or DAQP's if the kernel did not
+        solve: then DAQP solves the QP here, as in :meth:`feedback`) and whether the
+        kernel's solution is the one in ``qp.z``.
+        """
+        self.iterations, self.solve_time = iterations, solve_time
+        if code == _KERNEL_SOLVED:
+            return _SOLVED, True
+        return self._after_kernel(_BOX_STATUS.get(code, _UNSOLVED), warm_start), False
+
+    def _after_kernel(self, status: SolverStatus, warm_start: bool) -> SolverStatus:
+        """The kernel's outcome; if it did not solve, DAQP's on the same QP."""
+        if status is _SOLVED:
+            return status
+        # the budget spent, H not positive definite, numbers not finite (or, soft,
+        # rows dependent to rounding): the same QP to DAQP, which the preparation
+        # left out
+        kernel_iterations, kernel_time = self.iterations, self.solve_time
+        self._hand_matrices()
+        status = self._daqp_feedback(warm_start)
+        self.iterations += kernel_iterations
+        self.solve_time += kernel_time
+        return status
 
     def _daqp_feedback(self, warm_start: bool) -> SolverStatus:
         """:meth:`feedback` by DAQP."""
@@ -321,8 +379,8 @@ class DaqpBackend:
         x, fval, exitflag, info = model.solve()
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
         self.iterations = info["iterations"]
-        status = _STATUS.get(exitflag, SolverStatus.UNSOLVED)
-        if status is not SolverStatus.SOLVED:
+        status = _STATUS.get(exitflag, _UNSOLVED)
+        if status is not _SOLVED:
             return status
         if self._unit:
             x = np.multiply(x, self._d, out=self._v)
@@ -342,7 +400,7 @@ class DaqpBackend:
             self._box_iterations,
         )
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
-        return _BOX_STATUS.get(status, SolverStatus.UNSOLVED)
+        return _BOX_STATUS.get(status, _UNSOLVED)
 
     def _soft_feedback(self, warm_start: bool) -> SolverStatus:
         """:meth:`feedback` by the soft kernel (``soft``): one call, DAQP not involved.
@@ -356,7 +414,7 @@ class DaqpBackend:
             self.qp.slack_quadratic, self.qp.slack_linear, self._soft_iterations,
         )
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
-        return _BOX_STATUS.get(status, SolverStatus.UNSOLVED)
+        return _BOX_STATUS.get(status, _UNSOLVED)
 
     def shift_duals(self) -> None:
         """Nothing to shift: the active set is guessed from the shifted primal iterate."""

@@ -34,6 +34,9 @@ from .sparse_form import SparseForm
 __all__ = ["OsqpBackend"]
 
 # OSQP 1.x status values (osqp.SolverStatus) onto ours
+# an enum member's lookup costs 0.1 us, each time: the hot path's, looked up once
+_SOLVED, _UNSOLVED = SolverStatus.SOLVED, SolverStatus.UNSOLVED
+
 _STATUS = {
     1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED_INACCURATE,
     3: SolverStatus.PRIMAL_INFEASIBLE, 4: SolverStatus.PRIMAL_INFEASIBLE_INACCURATE,
@@ -213,8 +216,8 @@ class OsqpBackend:
             result, solution = out.info, out
         self.solve_time = (time.perf_counter_ns() - t0) * 1e-9
         self.iterations = int(result.iter)
-        status = _STATUS.get(int(result.status_val), SolverStatus.UNSOLVED)
-        if status is not SolverStatus.SOLVED:
+        status = _STATUS.get(int(result.status_val), _UNSOLVED)
+        if status is not _SOLVED:
             return status
         x = solution.x
         if self._unit:

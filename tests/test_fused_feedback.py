@@ -1,0 +1,198 @@
+"""The controller's fused feedback (one compiled call) against the layers' own path.
+
+The reference is the same controller with the fused feedback never built: each layer's
+feedback through its Python path, kernel by kernel. The two must give the same numbers
+to the bit (positions, inputs, every step-information field but the times) over whole
+closed loops, on the samples where the compiled call stops early too (a QP its kernel
+does not solve goes to DAQP, a refused solution to the fallback), which are provoked
+here by an iteration budget of 0 and by a negative bound tolerance.
+"""
+
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import rti_mpc
+from rti_mpc._kernels import fused as F
+from rti_mpc.fused_feedback import LAYERS, FusedFeedback, seconds_per_tick
+from rti_mpc.model import euler_step
+
+_TIMES = {"preparation_time", "feedback_time", "total_time", "qp_time"}
+
+
+def _untimed(info):
+    return tuple(value for field, value in
+                 ((f.name, getattr(info, f.name)) for f in dataclasses.fields(info))
+                 if field not in _TIMES)
+
+
+def _scenario(name):
+    if name != "otter-both":
+        return rti_mpc.load_scenario(name)
+    # the Otter in both layers, re-planning every sample: the dynamic model's sizes
+    # (6 states, 2 inputs) through the fused call
+    base = rti_mpc.load_scenario("otter-circle")
+    tracker = base.tracker
+    planner = dataclasses.replace(base.replanner, model=tracker.model, dt=base.dt, R=tracker.R,
+                                  R_delta=tracker.R_delta, limits=tracker.limits)
+    return dataclasses.replace(base, replanner=planner)
+
+
+def _controller(name, fused, **solver):
+    scenario = _scenario(name).with_solver(backend="daqp", **solver)
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    if not fused:
+        controller._fused_tried = True  # never built: the layers' path every sample
+    return scenario, controller
+
+
+def _loop(name, fused, steps=None, split=False, tamper=None, **solver):
+    """Positions, inputs, untimed step information and warnings of a closed loop; the fused runs."""
+    scenario, controller = _controller(name, fused, **solver)
+    runs = []
+    if fused:
+        original = FusedFeedback.run
+
+        def counted(self, t_start):
+            stop = original(self, t_start)
+            runs.append(stop)
+            return stop
+
+        FusedFeedback.run = counted
+    x = np.array(scenario.initial_state, float)
+    rows = []
+    try:
+        for k in range(steps or scenario.steps):
+            if k == 1 and tamper is not None:
+                tamper(controller)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                if split:
+                    controller.prepare(k * scenario.dt)
+                    nu = controller.feedback(x).copy()
+                else:
+                    nu = controller.step(x, k * scenario.dt).copy()
+            info = controller.info
+            rows.append((x.copy(), nu, _untimed(info.replanner), _untimed(info.tracker),
+                         info.clearance, info.stalled, info.replanned,
+                         [str(w.message) for w in caught]))
+            x = controller.tracker.model.step(x, nu, scenario.dt)
+    finally:
+        if fused:
+            FusedFeedback.run = original
+    return rows, runs, controller
+
+
+def _same(a, b):
+    assert len(a) == len(b)
+    for k, (row_a, row_b) in enumerate(zip(a, b)):
+        for item_a, item_b in zip(row_a, row_b):
+            if isinstance(item_a, np.ndarray):
+                np.testing.assert_array_equal(item_a, item_b, err_msg=f"step {k}")
+            elif isinstance(item_a, float) and math.isnan(item_a):
+                assert math.isnan(item_b), f"step {k}"
+            else:
+                assert item_a == item_b, f"step {k}: {item_a} != {item_b}"
+
+
+@pytest.mark.parametrize("name, steps", [("circle", None), ("polyline", None),
+                                         ("otter-both", 150)])
+@pytest.mark.parametrize("split", [False, True])
+def test_the_fused_feedback_is_the_layers_path_to_the_bit(name, steps, split):
+    fused, runs, controller = _loop(name, True, steps=steps, split=split)
+    layers, no_runs, reference = _loop(name, False, steps=steps, split=split)
+    _same(fused, layers)
+    # every sample but the cold first one went through the compiled call, to its end
+    assert len(runs) == len(fused) - 1 and set(runs) == {F.DONE}
+    assert controller._fused is not None and reference._fused is None and not no_runs
+
+
+def _budget_zero(layer, slot):
+    def tamper(controller):
+        backend = getattr(controller, layer).core.backend
+        for attribute in ("_soft_iterations", "_box_iterations"):
+            if hasattr(backend, attribute):
+                setattr(backend, attribute, 0)
+        if controller._fused is not None:
+            controller._fused._params[slot] = 0
+    return tamper
+
+
+def _refusing(layer):
+    def tamper(controller):
+        getattr(controller, layer).core._bound_slack[:] = -1.0
+    return tamper
+
+
+@pytest.mark.parametrize("tamper, stop, share", [
+    (_budget_zero("replanner", F.P_PLANNER + F.LAYER_BUDGET), F.PLANNER_FAILED, 0.5),
+    (_budget_zero("tracker", F.P_TRACKER + F.LAYER_BUDGET), F.TRACKER_FAILED, 0.5),
+    (_refusing("replanner"), F.PLANNER_REFUSED, 1.0),
+    (_refusing("tracker"), F.TRACKER_REFUSED, 1.0),
+], ids=["planner-unsolved", "tracker-unsolved", "planner-refused", "tracker-refused"])
+def test_a_stop_of_the_compiled_call_goes_on_as_the_layers_path(tamper, stop, share):
+    fused, runs, _ = _loop("circle", True, steps=60, tamper=tamper)
+    layers, _, _ = _loop("circle", False, steps=60, tamper=tamper)
+    _same(fused, layers)
+    # the stop was met: an unsolved QP on most of the compiled calls (a budget of 0 lets a
+    # guess that is already optimal through), a refusal on every one (the samples after a
+    # fallback's cold restart take the layers' path)
+    made = [s for s in runs if s != LAYERS]
+    assert len(made) >= 10 and sum(s == stop for s in made) >= share * len(made)
+
+
+def test_the_unsolved_qps_went_to_daqp_and_the_refused_to_the_fallback():
+    _, _, controller = _loop("circle", True, steps=30,
+                             tamper=_budget_zero("replanner", F.P_PLANNER + F.LAYER_BUDGET))
+    assert controller.info.replanner.status is rti_mpc.SolverStatus.SOLVED
+    _, _, controller = _loop("circle", True, steps=30, tamper=_refusing("tracker"))
+    assert controller.info.tracker.fallback and controller.info.tracker.fallback_count >= 28
+
+
+@pytest.mark.parametrize("change", ["osqp", "replan_every", "sqp_iterations", "warm_start"])
+def test_where_the_fused_feedback_does_not_apply_the_layers_path_runs(change):
+    scenario = rti_mpc.load_scenario("circle")
+    if change == "osqp":
+        scenario = scenario.with_solver(backend="osqp")
+    else:
+        scenario = scenario.with_solver(backend="daqp")
+    if change == "replan_every":
+        scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(
+            scenario.replanner, dt=2 * scenario.dt))
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    x = np.array(scenario.initial_state, float)
+    for k in range(6):
+        if k == 3 and change in ("sqp_iterations", "warm_start"):
+            for layer in (controller.replanner, controller.tracker):
+                settings = layer.core.solver_settings
+                layer.core.solver_settings = dataclasses.replace(
+                    settings, **({"sqp_iterations": 2} if change == "sqp_iterations"
+                                 else {"warm_start": not settings.warm_start}))
+        x = euler_step(x, controller.step(x, k * scenario.dt), scenario.dt)
+        if change in ("osqp", "replan_every"):
+            assert controller._fused is None
+        elif k >= 3:
+            assert controller._fused is not None and not controller._fused.ready()
+
+
+def test_the_fused_feedback_reports_the_layers_times():
+    _, _, controller = _loop("circle", True, steps=40)
+    info = controller.info
+    for layer in (info.replanner, info.tracker):
+        assert 0.0 < layer.qp_time < layer.feedback_time < info.feedback_time
+    assert info.replanner.feedback_time + info.tracker.feedback_time <= info.feedback_time * 1.01
+    assert info.tracker.preparation_time > 0.0
+
+
+def test_the_cycle_counter_is_calibrated_against_the_clock():
+    period = seconds_per_tick()
+    assert 1e-11 < period < 1e-8  # a counter of 0.1 to 100 GHz
+    import time
+    t0, c0 = time.perf_counter_ns(), F.now()
+    while time.perf_counter_ns() - t0 < 20_000_000:
+        pass
+    t1, c1 = time.perf_counter_ns(), F.now()
+    assert (c1 - c0) * period == pytest.approx((t1 - t0) * 1e-9, rel=0.02)
