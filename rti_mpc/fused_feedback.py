@@ -173,15 +173,15 @@ class FusedFeedback:
         F.controller_feedback(self._tables, self._params, out, rc.heading_offset,
                               tc.heading_offset, rc.qp.stage_cost, recorded % c._window,
                               recorded > c._window)
-        t_back = time.perf_counter_ns()
         values = out.tolist()
         stop = int(values[F.O_STOP])
         ns = self._seconds_per_tick * 1e9
         t0 = values[F.O_TICKS_START]
         (planner_status, planner_iterations, planner_objective, planner_offset,
          planner_solved) = values[F.O_PLANNER:F.O_PLANNER + 5]
-        # each layer's times as its own feedback would measure them: the re-planner's
-        # without the tracker's part of the call, the tracker's from its refresh's end
+        # each layer's times as its own feedback would measure them, apart: the
+        # re-planner's without the tracker's part of the call (its refresh counts in its
+        # preparation), the tracker's that part and its own bookkeeping
         # (a value the call did not reach this time is the last call's: not read)
         planner_failed = stop == PLANNER_FAILED or stop == PLANNER_REFUSED
         if planner_failed:
@@ -202,7 +202,7 @@ class FusedFeedback:
                                (t_refreshed - values[F.O_TICKS_PLANNER_DONE]) * ns * 1e-9)
         (tracker_status, tracker_iterations, tracker_objective, tracker_offset,
          tracker_solved) = values[F.O_TRACKER:F.O_TRACKER + 5]
-        tc._feedback_made(t_back - int((t_end - t_refreshed) * ns), tracker_offset,
+        tc._feedback_made(time.perf_counter_ns() - int((t_end - t_refreshed) * ns), tracker_offset,
                           int(tracker_status), int(tracker_iterations),
                           (tracker_solved - t_refreshed) * ns * 1e-9, tracker_objective)
         self.progress = tuple(values[F.O_MOVED:F.O_LAG + 1])
