@@ -432,6 +432,8 @@ class Controller:
             self._nu[:] = (self.tracker._clip() if stop >= TRACKER_FAILED
                            else self.tracker._feedback_checked(self._x))
             self._watch_progress(info)
+            if self._fused is None:
+                self._build_fused()
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
@@ -440,14 +442,18 @@ class Controller:
     def _fused_stop(self, t_start: int) -> int:
         """The fused feedback's stop (see ``_kernels.fused``) if it runs this sample, else ``LAYERS``."""
         fused = self._fused
-        if fused is not None:
-            return fused.run(t_start)
+        return LAYERS if fused is None else fused.run(t_start)
+
+    def _build_fused(self) -> None:
+        """The fused feedback, once both layers are warm (their buffer tables bound).
+
+        At the end of the first (cold) sample's feedback, whose time already carries the
+        cold start and the JIT: the build compiles (or loads) the compiled call too.
+        """
         if self._fused_tried or self.replanner.core._cold or self.tracker.core._cold:
-            return LAYERS
-        # built once both layers are warm: their buffer tables are bound by then
+            return
         self._fused_tried = True
         self._fused = FusedFeedback.build(self)
-        return LAYERS if self._fused is None else self._fused.run(t_start)
 
     def _track_plan(self, info: ControllerInfo) -> None:
         """The re-planner's new plan into the tracker's prepared QP (one re-plan a sample)."""

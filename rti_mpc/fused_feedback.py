@@ -22,9 +22,11 @@ feedback.
 
 from __future__ import annotations
 
+import platform
 import time
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from . import _kernels as K
@@ -45,10 +47,23 @@ TRACKER_FAILED, TRACKER_REFUSED = F.TRACKER_FAILED, F.TRACKER_REFUSED
 
 _CALIBRATION_NS = 5_000_000
 _SECONDS_PER_TICK: list[float] = []  # once per process
+_CYCLE_COUNTER_MACHINES = ("x86_64", "amd64")
+# a layer's rescue or fallback warning points at the code that called the controller's
+# step or feedback: the frames from the function that warns (the core's _rescue or
+# _fall_back, _conclude, _feedback_made, run, Controller._fused_stop and _feedback_checked,
+# step or feedback) up to it
+_CALLER = 8
 
 
 def seconds_per_tick() -> float:
-    """The cycle counter's period [s], measured once per process (0.0: no counter)."""
+    """The cycle counter's period [s], measured once per process (0.0: none to use).
+
+    x86-64 only (its time-stamp counter, readable from user code): older LLVMs lower
+    the counter on AArch64 to a register Linux keeps from user code (the process would
+    die of SIGILL), and where it is readable it runs at tens of MHz.
+    """
+    if platform.machine().lower() not in _CYCLE_COUNTER_MACHINES:
+        return 0.0
     if not _SECONDS_PER_TICK:
         F.now()  # compiled (or loaded) before it is timed
         t0, c0 = time.perf_counter_ns(), F.now()
@@ -102,16 +117,14 @@ class FusedFeedback:
         for first, call, core in ((F.P_PLANNER, planner_call, rc), (F.P_TRACKER, tracker_call, tc)):
             # the KernelCall's numbers first (its order), then the core's
             params[first:first + 6] = call[1:7]
-            params[first + F.LAYER_WARM] = core._warm_start
             params[first + F.LAYER_ADAPT] = core._adaptive
             params[first + F.LAYER_HEADING] = heading
-        params[F.P_PREFERRED_SIDE] = planner.cost.preferred_side
         params[F.P_POSITION_X], params[F.P_POSITION_Y] = px, py
         params[F.P_SPEED_U] = tracker.cost._speed_u
         params[F.P_SPEED_V] = tracker.cost._speed_v
         self._params = params
         self._out = np.zeros(F.O_COUNT)
-        self._constants = (rc._warm_start, tc._warm_start, planner.cost.preferred_side)
+        self._take_constants((rc._warm_start, tc._warm_start, planner.cost.preferred_side))
         self._cores = (rc, tc)
         self._planner_cost = planner.cost
         self.progress = (0.0, 0.0, 0.0)
@@ -139,18 +152,37 @@ class FusedFeedback:
         period = seconds_per_tick()
         if period <= 0.0:
             return None
-        return cls(c, planner_call, tracker_call, period)
+        fused = cls(c, planner_call, tracker_call, period)
+        fused._compile()
+        return fused
+
+    def _compile(self) -> None:
+        """Compile (or load from numba's cache) the call for its arguments, without making it."""
+        rc, tc = self._cores
+        arguments = (self._tables, self._params, self._out, rc.heading_offset, tc.heading_offset,
+                     rc.qp.stage_cost, 0, False)
+        F.controller_feedback.compile(tuple(numba.typeof(a) for a in arguments))
 
     def ready(self) -> bool:
         """Whether this sample's feedback is the fused one (both layers' one-QP path, warm)."""
         rc, tc = self._cores
-        # RtiCore.fused_ready of both, inline: this is on the latency
-        return (rc._prepared and tc._prepared and not (rc._cold or tc._cold)
+        # inline: this is on the latency
+        if not (rc._prepared and tc._prepared and not (rc._cold or tc._cold)
                 and rc._single_qp and tc._single_qp and tc._gradient_pending
                 and not (rc._gradient_pending or rc._advanced_qps or tc._advanced_qps
-                         or tc._advanced_step)
-                and self._constants == (rc._warm_start, tc._warm_start,
-                                        self._planner_cost.preferred_side))
+                         or tc._advanced_step)):
+            return False
+        constants = (rc._warm_start, tc._warm_start, self._planner_cost.preferred_side)
+        if constants != self._constants:  # set anew since the build: the call takes them
+            self._take_constants(constants)
+        return True
+
+    def _take_constants(self, constants: tuple[bool, bool, float]) -> None:
+        """The layers' warm-start flags and the re-planner's preferred side into the params."""
+        p = self._params
+        (p[F.P_PLANNER + F.LAYER_WARM], p[F.P_TRACKER + F.LAYER_WARM],
+         p[F.P_PREFERRED_SIDE]) = constants
+        self._constants = constants
 
     def run(self, t_start: int) -> int:
         """The feedback from the measurement in ``controller._x``, from ``t_start`` [ns] on.
@@ -192,7 +224,7 @@ class FusedFeedback:
             planner_start = t_start + int((t_end - values[F.O_TICKS_PLANNER_DONE]) * ns)
         rc._feedback_made(planner_start, planner_offset, int(planner_status),
                           int(planner_iterations), (planner_solved - t0) * ns * 1e-9,
-                          planner_objective)
+                          planner_objective, _CALLER)
         if planner_failed:
             planner._publish(c._x)
             return stop
@@ -202,8 +234,9 @@ class FusedFeedback:
                                (t_refreshed - values[F.O_TICKS_PLANNER_DONE]) * ns * 1e-9)
         (tracker_status, tracker_iterations, tracker_objective, tracker_offset,
          tracker_solved) = values[F.O_TRACKER:F.O_TRACKER + 5]
-        tc._feedback_made(time.perf_counter_ns() - int((t_end - t_refreshed) * ns), tracker_offset,
-                          int(tracker_status), int(tracker_iterations),
-                          (tracker_solved - t_refreshed) * ns * 1e-9, tracker_objective)
+        tc._feedback_made(time.perf_counter_ns() - int((t_end - t_refreshed) * ns),
+                          tracker_offset, int(tracker_status), int(tracker_iterations),
+                          (tracker_solved - t_refreshed) * ns * 1e-9, tracker_objective,
+                          _CALLER)
         self.progress = tuple(values[F.O_MOVED:F.O_LAG + 1])
         return stop

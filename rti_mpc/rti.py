@@ -671,7 +671,7 @@ class RtiCore:
         return info
 
     def _feedback_made(self, t_start: int, offset: float, kernel_status: int, iterations: int,
-                      solve_time: float, objective: float) -> StepInfo:
+                       solve_time: float, objective: float, stacklevel: int) -> StepInfo:
         """The feedback's end, its pinning, solve and acceptance made by the caller's compiled code.
 
         For the controller's fused feedback (``rti_mpc/fused_feedback.py``), which makes
@@ -691,6 +691,9 @@ class RtiCore:
             The kernel's time [s].
         objective : float
             The acceptance's result (NaN: refused); ignored if the kernel did not solve.
+        stacklevel : int
+            Where a rescue's or a fallback's warning points (``warnings.warn``'s, from
+            the function that warns, one frame below :meth:`_conclude`).
         """
         self._prepared = False
         self.heading_offset = offset
@@ -706,7 +709,7 @@ class RtiCore:
                 self.qp.z[:] = self._z_lin
         else:  # solved by the backend's fallback solver: accepted here, as by feedback
             accepted = self._accept(self._adaptive)
-        return self._conclude(t_start, status, accepted)
+        return self._conclude(t_start, status, accepted, stacklevel)
 
     def _gradient_refreshed(self, stage_cost: float, seconds: float) -> None:
         """:meth:`refresh_gradient`'s end, its kernels called by the fused feedback."""
@@ -714,8 +717,12 @@ class RtiCore:
         self._gradient_pending = False
         self.info.preparation_time += seconds
 
-    def _conclude(self, t_start: int, status: SolverStatus, accepted: bool) -> StepInfo:
-        """The one-QP feedback's end: the step information, a rescue or the fallback."""
+    def _conclude(self, t_start: int, status: SolverStatus, accepted: bool,
+                  stacklevel: int | None = None) -> StepInfo:
+        """The one-QP feedback's end: the step information, a rescue or the fallback.
+
+        ``stacklevel``: where their warnings point (None: where the SQP loop's do).
+        """
         backend = self.backend
         info = self.info
         info.fallback = False
@@ -727,12 +734,12 @@ class RtiCore:
             status = _SOLVED_INACCURATE
         info.status = status
         if status is not _SOLVED and self.rescue is not None:
-            # the warning points where the feedback's caller's would (one frame more here)
-            status, _ = self._rescue(status, True, 0, stacklevel=5)
+            # the warning points where the SQP loop's does (one frame more here)
+            status, _ = self._rescue(status, True, 0, stacklevel=stacklevel or 5)
         if status is _SOLVED:
             info.consecutive_failures = 0
         else:
-            self._fall_back(stacklevel=4)
+            self._fall_back(stacklevel=stacklevel or 4)
             if self._adaptive:
                 self._adapt_damping()
         self._rescued_last = info.rescued

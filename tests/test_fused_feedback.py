@@ -10,6 +10,9 @@ here by an iteration budget of 0 and by a negative bound tolerance.
 
 import dataclasses
 import math
+import os
+import platform
+import time
 import warnings
 
 import numpy as np
@@ -152,7 +155,7 @@ def test_the_unsolved_qps_went_to_daqp_and_the_refused_to_the_fallback():
     assert controller.info.tracker.fallback and controller.info.tracker.fallback_count >= 28
 
 
-@pytest.mark.parametrize("change", ["osqp", "replan_every", "sqp_iterations", "warm_start"])
+@pytest.mark.parametrize("change", ["osqp", "replan_every", "sqp_iterations"])
 def test_where_the_fused_feedback_does_not_apply_the_layers_path_runs(change):
     scenario = rti_mpc.load_scenario("circle")
     if change == "osqp":
@@ -165,17 +168,43 @@ def test_where_the_fused_feedback_does_not_apply_the_layers_path_runs(change):
     controller = rti_mpc.Controller.from_scenario(scenario)
     x = np.array(scenario.initial_state, float)
     for k in range(6):
-        if k == 3 and change in ("sqp_iterations", "warm_start"):
+        if k == 3 and change == "sqp_iterations":
             for layer in (controller.replanner, controller.tracker):
-                settings = layer.core.solver_settings
-                layer.core.solver_settings = dataclasses.replace(
-                    settings, **({"sqp_iterations": 2} if change == "sqp_iterations"
-                                 else {"warm_start": not settings.warm_start}))
+                layer.core.solver_settings = dataclasses.replace(layer.core.solver_settings,
+                                                                 sqp_iterations=2)
         x = euler_step(x, controller.step(x, k * scenario.dt), scenario.dt)
         if change in ("osqp", "replan_every"):
             assert controller._fused is None
         elif k >= 3:
             assert controller._fused is not None and not controller._fused.ready()
+
+
+def _cold_warm_starts(controller):
+    # the warm start switched off in both layers: the compiled call takes it at once
+    for layer in (controller.replanner, controller.tracker):
+        layer.core.solver_settings = dataclasses.replace(layer.core.solver_settings,
+                                                         warm_start=False)
+
+
+def test_settings_set_anew_reach_the_compiled_call():
+    fused, runs, _ = _loop("circle", True, steps=80, tamper=_cold_warm_starts)
+    layers, _, _ = _loop("circle", False, steps=80, tamper=_cold_warm_starts)
+    _same(fused, layers)
+    assert set(runs) == {F.DONE} and len(runs) == 79
+
+
+def test_a_fallback_s_warning_points_at_the_controller_s_caller():
+    scenario, controller = _controller("circle", True)
+    x = np.array(scenario.initial_state, float)
+    for k in range(4):
+        if k == 2:
+            controller.tracker.core._bound_slack[:] = -1.0
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            x = euler_step(x, controller.step(x, k * scenario.dt), scenario.dt)
+        if k == 2:
+            assert controller.info.tracker.fallback
+            assert [w.filename for w in caught] == [__file__], [str(w.message) for w in caught]
 
 
 def test_the_fused_feedback_reports_the_layers_times():
@@ -189,10 +218,31 @@ def test_the_fused_feedback_reports_the_layers_times():
 
 def test_the_cycle_counter_is_calibrated_against_the_clock():
     period = seconds_per_tick()
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        # no counter to trust: no fused feedback
+        assert period == 0.0
+        _, _, controller = _loop("circle", True, steps=3)
+        assert controller._fused is None
+        return
     assert 1e-11 < period < 1e-8  # a counter of 0.1 to 100 GHz
-    import time
     t0, c0 = time.perf_counter_ns(), F.now()
     while time.perf_counter_ns() - t0 < 20_000_000:
         pass
     t1, c1 = time.perf_counter_ns(), F.now()
     assert (c1 - c0) * period == pytest.approx((t1 - t0) * 1e-9, rel=0.02)
+
+
+def test_a_newer_kernel_module_renews_the_compiled_call_s_cache(tmp_path):
+    # numba checks a cached function against its own file: the call's file must be newer
+    # than the kernels' it holds copies of, or it would run the old ones
+    here, other = tmp_path / "fused.py", tmp_path / "box_qp.py"
+    here.write_text("")
+    other.write_text("")
+    os.utime(here, (1000.0, 1000.0))
+    os.utime(other, (2000.0, 2000.0))
+    F.renew_cache_if_stale(here)
+    assert here.stat().st_mtime > 2000.0
+    os.utime(here, (3000.0, 3000.0))
+    F.renew_cache_if_stale(here)  # already the newest: left as it is
+    assert here.stat().st_mtime == 3000.0
+    F.renew_cache_if_stale(tmp_path / "missing" / "fused.py")  # nothing to stamp: no error
