@@ -13,7 +13,9 @@ with one model for both layers, a re-plan every sample and no disturbance estima
 and on each sample where both layers take their one-QP path (warm, one QP a sample, no
 advanced step); any other sample takes the layers' path. A QP its kernel does not
 solve, or a solution the acceptance refuses, ends the compiled call there, and the
-layers' path goes on from that point (DAQP, a rescue, the fallback).
+layers' path goes on from that point (DAQP, a rescue, the fallback). It is built at the
+end of the first sample (the cold start), and takes each layer's kernel and iteration
+budget as its backend had them then (``DaqpBackend.box``, ``soft``: construction's).
 
 The kernel's times come from the processor's cycle counter, calibrated against
 ``time.perf_counter_ns`` once per process; without a cycle counter there is no fused
@@ -26,7 +28,6 @@ import platform
 import time
 from typing import TYPE_CHECKING
 
-import numba
 import numpy as np
 
 from . import _kernels as K
@@ -158,10 +159,7 @@ class FusedFeedback:
 
     def _compile(self) -> None:
         """Compile (or load from numba's cache) the call for its arguments, without making it."""
-        rc, tc = self._cores
-        arguments = (self._tables, self._params, self._out, rc.heading_offset, tc.heading_offset,
-                     rc.qp.stage_cost, 0, False)
-        F.controller_feedback.compile(tuple(numba.typeof(a) for a in arguments))
+        F.compile_controller_feedback(self._tables, self._params, self._out)
 
     def ready(self) -> bool:
         """Whether this sample's feedback is the fused one (both layers' one-QP path, warm)."""

@@ -111,6 +111,8 @@ def test_the_fused_feedback_is_the_layers_path_to_the_bit(name, steps, split):
     # every sample but the cold first one went through the compiled call, to its end
     assert len(runs) == len(fused) - 1 and set(runs) == {F.DONE}
     assert controller._fused is not None and reference._fused is None and not no_runs
+    # compiled at the build for the very types of the calls: no compile in a latency
+    assert len(F.controller_feedback.signatures) == 1
 
 
 def _budget_zero(layer, slot):

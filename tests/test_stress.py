@@ -1,8 +1,8 @@
 """Issue 10's stress criteria on a fast subset of the stress set (bench/stress/run.py).
 
 Three scenes, shortened where the failure shows early, on the Euler plant, both backends:
-the real-time loop against the converged loop (30 SQP iterations, eps 1e-7) on each of
-issue 10's criteria. A criterion that the library fails today is marked
+the real-time loop against the converged loop (30 SQP iterations, eps 1e-7, on DAQP: see
+CONVERGED_BACKEND) on each of issue 10's criteria. A criterion that the library fails today is marked
 ``xfail(strict=True)`` with what was measured, so the lead sees exactly what breaks, and
 the mark turns into a failure (XPASS strict) the moment a fix makes it pass: then remove
 the mark. The full set (eight scenes, two plants) is ``python bench/stress/run.py``.
@@ -64,12 +64,21 @@ KNOWN_FAILURES = {
 _ROWS: dict[tuple[str, str], dict] = {}
 
 
+# The converged loop is DAQP's for both backends here (the bench's table runs each
+# backend's own): its QPs are solved exactly, where OSQP's converged loop (eps 1e-7) took
+# 80 s of dense_field's 160 steps against DAQP's 0.5 s, and it is the more converged of the
+# two (measured on these steps: the two converged loops within 1e-4 m on the hairpin and
+# 0.15 and 0.28 m on fast_reference and dense_field, their RMS errors within 1 and 2 %, the
+# same yaw flips; test_converged_loops_of_both_backends_agree holds the cheap two).
+CONVERGED_BACKEND = "daqp"
+
+
 def _row(scene: str, backend: str) -> dict:
     """One (scene, backend) of the runner on the Euler plant, computed once per session."""
     key = (scene, backend)
     if key not in _ROWS:
         _ROWS[key] = run.evaluate(scene, SCENES / f"{scene}.toml", backend, "euler",
-                                  steps=SUBSET[scene])
+                                  steps=SUBSET[scene], converged_backend=CONVERGED_BACKEND)
     return _ROWS[key]
 
 
@@ -105,6 +114,21 @@ def test_converged_reference_is_trustworthy() -> None:
             conv = _row(scene, backend)["conv"]
             assert conv["replanner_fallback_pct"] == 0.0 and conv["tracker_fallback_pct"] == 0.0
             assert conv["collision_steps"] == 0
+
+
+@pytest.mark.parametrize("scene, tolerance, rms_ratio", [("hairpin", 1e-3, 0.001),
+                                                         ("fast_reference", 0.3, 0.02)])
+def test_converged_loops_of_both_backends_agree(scene: str, tolerance: float,
+                                                rms_ratio: float) -> None:
+    # the yardstick above: OSQP's own converged loop would hold its rows to nearly the same
+    # numbers (the 0.15 m measured on fast_reference is on a reference twice as fast as the
+    # vehicle can go, which the converged loops trail by an RMS of 5.6 m)
+    base = rti_mpc.load_scenario(str(SCENES / f"{scene}.toml"))
+    loops = [run.run_one(run.converged(run.with_solver(base, backend=b)), "euler", SUBSET[scene])
+             for b in BACKENDS]
+    assert np.abs(loops[0].states - loops[1].states).max() < tolerance
+    rms = [run.measure(loop)["rms_m"] for loop in loops]
+    assert abs(rms[0] / rms[1] - 1.0) < rms_ratio
 
 
 def test_scaled_copy_is_the_same_problem() -> None:

@@ -297,11 +297,13 @@ def judge(rt: dict[str, Any], conv: dict[str, Any], scaled_dev: float) -> dict[s
 
 
 def evaluate(name: str, path: Path, backend: str, plant: str, quick: bool = False,
-             steps: int | None = None, advanced_step: bool = False) -> dict[str, Any]:
+             steps: int | None = None, advanced_step: bool = False,
+             converged_backend: str | None = None) -> dict[str, Any]:
     """Every run and criterion of one (scene, backend, plant).
 
     ``advanced_step`` gives the real-time (and scaled) loop's re-planner
-    ``SolverSettings.advanced_step``; the converged loop is plain SQP either way.
+    ``SolverSettings.advanced_step``; the converged loop is plain SQP either way, on
+    ``converged_backend`` (default: ``backend``).
     """
     base = with_solver(rti_mpc.load_scenario(str(path)), backend=backend)
     if advanced_step:
@@ -309,10 +311,12 @@ def evaluate(name: str, path: Path, backend: str, plant: str, quick: bool = Fals
     if steps is None:
         steps = max(60, int(QUICK_FRACTION * base.steps)) if quick else base.steps
     row: dict[str, Any] = dict(scene=name, backend=backend, plant=plant, steps=steps,
-                               advanced_step=advanced_step)
+                               advanced_step=advanced_step,
+                               converged_backend=converged_backend or backend)
     t0 = time.perf_counter()
     rt = run_one(base, plant, steps)
-    conv = run_one(converged(base), plant, steps)
+    reference = base if converged_backend is None else with_solver(base, backend=converged_backend)
+    conv = run_one(converged(reference), plant, steps)
     big = run_one(scaled(base), plant, steps)
     size = scene_size(base, steps)
     deviation = np.hypot(*(big.states[:, :2] / SCALE - rt.states[:, :2]).T)

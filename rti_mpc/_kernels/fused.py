@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 
 from llvmlite import ir
-from numba import njit, types
+from numba import njit, typeof, types
 from numba.extending import intrinsic
 
 from .box_qp import SOLVED, box_feedback_bound
@@ -65,8 +65,9 @@ def renew_cache_if_stale(here: Path) -> None:
 
 renew_cache_if_stale(Path(__file__))
 
-__all__ = ["controller_feedback", "ticks", "now", "PIN_BUFFERS", "COPY_BUFFERS", "DONE",
-           "PLANNER_FAILED", "PLANNER_REFUSED", "TRACKER_FAILED", "TRACKER_REFUSED"]
+__all__ = ["controller_feedback", "compile_controller_feedback", "ticks", "now", "PIN_BUFFERS",
+           "COPY_BUFFERS", "DONE", "PLANNER_FAILED", "PLANNER_REFUSED", "TRACKER_FAILED",
+           "TRACKER_REFUSED"]
 
 PIN_BUFFERS = "f1 f1 f1"
 """The buffers of a layer's pinning: the measurement, the QP's x0 and the predicted
@@ -209,3 +210,9 @@ def controller_feedback(tables, params, out, planner_offset, tracker_offset, pla
     out[O_MOVED], out[O_REFERENCE_MOVED], out[O_LAG] = record_progress_bound(
         _table(tables, p, T_PROGRESS), progress_row, progress_full, px, py)
     out[O_TICKS_END] = ticks()
+
+
+def compile_controller_feedback(tables, params, out) -> None:
+    """Compile (or load from the cache) :func:`controller_feedback` for these arrays, without calling it."""
+    controller_feedback.compile((typeof(tables), typeof(params), typeof(out), types.float64,
+                                 types.float64, types.float64, types.int64, types.boolean))
