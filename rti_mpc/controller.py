@@ -432,7 +432,7 @@ class Controller:
             self._nu[:] = (self.tracker._clip() if stop >= TRACKER_FAILED
                            else self.tracker._feedback_checked(self._x))
             self._watch_progress(info)
-            if self._fused is None:
+            if not self._fused_tried:
                 self._build_fused()
         info.steps += 1
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
@@ -450,7 +450,7 @@ class Controller:
         At the end of the first (cold) sample's feedback, whose time already carries the
         cold start and the JIT: the build compiles (or loads) the compiled call too.
         """
-        if self._fused_tried or self.replanner.core._cold or self.tracker.core._cold:
+        if self.replanner.core._cold or self.tracker.core._cold:
             return
         self._fused_tried = True
         self._fused = FusedFeedback.build(self)

@@ -46,11 +46,11 @@ _UNIT_RANGE = (1e-2, 1e2)  # input bound magnitudes DAQP solves with as they are
 # and 6-8 us at 60, where DAQP's interface alone costs more
 BOX_KERNEL_LIMIT = 30
 
-# DAQP exit flags (its documentation's "exitflag" table) onto ours
 # an enum member's lookup costs 0.1 us, each time: the hot path's, looked up once
 _SOLVED, _UNSOLVED = SolverStatus.SOLVED, SolverStatus.UNSOLVED
 _KERNEL_SOLVED = box_qp.SOLVED
 
+# DAQP exit flags (its documentation's "exitflag" table) onto ours
 _STATUS = {
     1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED,  # 2: optimal with soft constraints
     -1: SolverStatus.PRIMAL_INFEASIBLE, -3: SolverStatus.DUAL_INFEASIBLE,

@@ -33,10 +33,10 @@ from .sparse_form import SparseForm
 
 __all__ = ["OsqpBackend"]
 
-# OSQP 1.x status values (osqp.SolverStatus) onto ours
 # an enum member's lookup costs 0.1 us, each time: the hot path's, looked up once
 _SOLVED, _UNSOLVED = SolverStatus.SOLVED, SolverStatus.UNSOLVED
 
+# OSQP 1.x status values (osqp.SolverStatus) onto ours
 _STATUS = {
     1: SolverStatus.SOLVED, 2: SolverStatus.SOLVED_INACCURATE,
     3: SolverStatus.PRIMAL_INFEASIBLE, 4: SolverStatus.PRIMAL_INFEASIBLE_INACCURATE,
