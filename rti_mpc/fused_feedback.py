@@ -91,18 +91,13 @@ class FusedFeedback:
         heading = rc._heading
         self._controller = c
         self._seconds_per_tick = period
-        self._owned = (
-            K.BufferTable(F.PIN_BUFFERS, c._x, rc.qp.x0, rc.qp.x[0]),
-            K.BufferTable(F.PIN_BUFFERS, c._x, tc.qp.x0, tc.qp.x[0]),
-            K.BufferTable(F.COPY_BUFFERS, tracker._output, c._nu),
-        )
         tables = [None] * F.TABLES
-        for first, pin, call, core in ((F.T_PLANNER, self._owned[0], planner_call, rc),
-                                       (F.T_TRACKER, self._owned[1], tracker_call, tc)):
-            tables[first + F.LAYER_PIN] = pin
+        for first, call, core in ((F.T_PLANNER, planner_call, rc), (F.T_TRACKER, tracker_call, tc)):
+            tables[first + F.LAYER_PIN] = K.BufferTable(F.PIN_BUFFERS, c._x, core.qp.x0,
+                                                        core.qp.x[0])
             tables[first + F.LAYER_SOLVE] = call.table
             tables[first + F.LAYER_ACCEPT] = core._accept_buffers
-        tables[F.T_COPY] = self._owned[2]
+        tables[F.T_COPY] = K.BufferTable(F.COPY_BUFFERS, tracker._output, c._nu)
         tables[F.T_PUBLISH] = planner._publish_buffers
         tables[F.T_PLACE] = c._place_buffers
         tables[F.T_TRACKER_STAGE] = tracker.cost._stage_buffers

@@ -225,15 +225,6 @@ def read_vector(eta: object, out: np.ndarray, name: str = "eta",
         Naming ``name``, if the value is not ``len(out)`` finite real numbers of shape (n,).
     """
     n = out.shape[0]
-    if type(eta) is np.ndarray and n == 3 and eta.shape == out.shape and eta.dtype.kind in "fiu":
-        # the hot path's measurement: Python floats (numpy's element reads cost 0.1 us each)
-        a, b, c = eta.tolist()
-        out[0] = a
-        out[1] = b
-        out[2] = c
-        if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
-            return out
-        raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
     if isinstance(eta, np.ndarray):
         shape = eta.shape
         real_values = eta.dtype.kind in "fiu"
@@ -245,10 +236,12 @@ def read_vector(eta: object, out: np.ndarray, name: str = "eta",
     if not real_values:
         raise ValueError(f"{name}: expected {_COUNT_WORDS.get(n, n)} real numbers {what}, got {eta!r}")
     if n == 3:
-        out[0] = eta[0]  # type: ignore[index]
-        out[1] = eta[1]  # type: ignore[index]
-        out[2] = eta[2]  # type: ignore[index]
-        finite = math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])
+        # the hot path's measurement, as Python floats: numpy's element reads cost 0.1 us each
+        a, b, c = eta.tolist() if isinstance(eta, np.ndarray) else eta  # type: ignore[misc]
+        out[0] = a
+        out[1] = b
+        out[2] = c
+        finite = math.isfinite(a) and math.isfinite(b) and math.isfinite(c)
     else:
         out[:] = eta  # type: ignore[index]
         finite = all(map(math.isfinite, out.tolist()))  # a fifth of np.isfinite's cost here

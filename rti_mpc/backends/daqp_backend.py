@@ -78,8 +78,8 @@ class KernelCall(NamedTuple):
     budget: int
     """The kernel's iteration budget."""
     condense_table: BufferTable
-    """The buffers of ``condense.condensed_gradient`` (the refresh of the linear term)."""
-    gradient_slack_linear: float
+    """The buffers of ``condense.condensed_gradient`` (the refresh of the linear term, with
+    ``slack_linear``)."""
 
 
 class DaqpBackend:
@@ -333,8 +333,7 @@ class DaqpBackend:
         else:
             table, budget, first_soft = self._soft_buffers, self._soft_iterations, self.first_soft
         return KernelCall(table, self.soft, self.first_position_row, first_soft,
-                          self.qp.slack_quadratic, self.qp.slack_linear, budget, self._buffers,
-                          self._scalars[1])
+                          self.qp.slack_quadratic, self.qp.slack_linear, budget, self._buffers)
 
     def conclude_kernel(self, code: int, iterations: int, solve_time: float,
                         warm_start: bool) -> tuple[SolverStatus, bool]:
