@@ -413,7 +413,8 @@ class Controller:
         t_start = time.perf_counter_ns()
         self._prepared = False
         info = self.info
-        stop = self._fused_stop(t_start)
+        fused = self._fused
+        stop = LAYERS if fused is None else fused.run(t_start)
         if stop == LAYERS:
             if self._sampler is not None:
                 self._feedback_multirate(info)
@@ -426,7 +427,7 @@ class Controller:
             info.clearance = self.replanner.clearance
             info.replanned = True
         if stop == DONE:
-            self._judge_progress(info, *self._fused.progress, stacklevel=4)
+            self._judge_progress(info, *fused.progress, stacklevel=4)
         else:
             # its own copy: a tracker reset alone must not forget the input the vehicle has
             self._nu[:] = (self.tracker._clip() if stop >= TRACKER_FAILED
@@ -438,11 +439,6 @@ class Controller:
         info.feedback_time = (time.perf_counter_ns() - t_start) * 1e-9
         info.total_time = info.feedback_time + self._t_prepare * 1e-9
         return self._nu_view
-
-    def _fused_stop(self, t_start: int) -> int:
-        """The fused feedback's stop (see ``_kernels.fused``) if it runs this sample, else ``LAYERS``."""
-        fused = self._fused
-        return LAYERS if fused is None else fused.run(t_start)
 
     def _build_fused(self) -> None:
         """The fused feedback, once both layers are warm (their buffer tables bound).

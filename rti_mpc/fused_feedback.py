@@ -51,9 +51,9 @@ _SECONDS_PER_TICK: list[float] = []  # once per process
 _CYCLE_COUNTER_MACHINES = ("x86_64", "amd64")
 # a layer's rescue or fallback warning points at the code that called the controller's
 # step or feedback: the frames from the function that warns (the core's _rescue or
-# _fall_back, _conclude, _feedback_made, run, Controller._fused_stop and _feedback_checked,
-# step or feedback) up to it
-_CALLER = 8
+# _fall_back, _conclude, _feedback_made, run, Controller._feedback_checked, step or
+# feedback) up to it
+_CALLER = 7
 
 
 def seconds_per_tick() -> float:
