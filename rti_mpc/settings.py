@@ -125,6 +125,8 @@ class SolverSettings:
         OSQP solution polishing (slower, more accurate active set).
     rho : float
         OSQP's initial ADMM step size.
+    relaxation : float
+        OSQP's relaxation parameter (its ``alpha``), in (0, 2).
     input_regularization : float
         Levenberg-Marquardt weight on the change of the free inputs from their
         linearisation point; it vanishes at a converged solution, so it damps the
@@ -240,6 +242,7 @@ class SolverSettings:
     time_limit: float | None = None
     polishing: bool = False
     rho: float = 0.1
+    relaxation: float = 1.6
     input_regularization: float = 0.0
     slack_weight: float = 1e4
     slack_weight_linear: float = 1e3
@@ -280,6 +283,11 @@ class SolverSettings:
         object.__setattr__(self, "bound_tolerance", positive(
             f"{owner}.bound_tolerance", self.bound_tolerance, allow_inf=True))
         object.__setattr__(self, "rho", positive(f"{owner}.rho", self.rho))
+        relaxation = positive(f"{owner}.relaxation", self.relaxation)
+        if relaxation >= 2.0:  # ADMM's over-relaxation converges for 0 < alpha < 2 only
+            raise ValueError(f"{owner}.relaxation: expected a number in (0, 2), got "
+                             f"{self.relaxation!r}")
+        object.__setattr__(self, "relaxation", relaxation)
         for name in ("input_regularization", "slack_weight", "slack_weight_linear"):
             object.__setattr__(self, name, non_negative(f"{owner}.{name}", getattr(self, name)))
         if self.slack_weight == 0 and self.slack_weight_linear == 0:

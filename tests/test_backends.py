@@ -276,6 +276,20 @@ def test_each_backend_reports_its_name():
         assert abs(nu[0] - 1.0) < 0.1
 
 
+def test_the_osqp_settings_reach_osqp_and_stay_through_a_cold_reset():
+    settings = SolverSettings(rho=0.2, relaxation=1.3, eps_abs=1e-5, eps_rel=2e-5, max_iter=77,
+                              scaling=3, polishing=True)
+    tracker = Tracker(TrackerSettings(solver=settings))
+    backend = tracker.core.backend
+    for _ in range(2):
+        got = backend._solver._solver.get_settings()  # OSQP's own copy
+        assert (got.rho, got.alpha, got.eps_abs, got.eps_rel, got.max_iter, got.scaling,
+                got.polishing) == (0.2, 1.3, 1e-5, 2e-5, 77, 3, 1)
+        # the settings chosen here, not OSQP's defaults (deterministic runs)
+        assert (got.adaptive_rho_interval, got.check_termination) == (25, 5)
+        backend.reset(cold=True)  # a new OSQP instance
+
+
 @pytest.mark.parametrize("mode, backend", [("time", "daqp"), ("path", "daqp")])
 def test_a_repeated_prepare_does_not_shift_twice(mode, backend):
     scenario = rti_mpc.load_scenario("polyline").with_solver(backend=backend)

@@ -272,6 +272,8 @@ def _cases():
               "slack_weight_linear"):
         spec.append(("SolverSettings", f, _NON_NEGATIVE_BAD))
     spec.append(("SolverSettings", "rho", _POSITIVE_BAD + [("None", None)]))
+    spec.append(("SolverSettings", "relaxation",
+                 _POSITIVE_BAD + [("None", None), ("two", 2.0), ("above-two", 2.5)]))
     spec.append(("SolverSettings", "linearisation_tolerance", _POSITIVE_BAD + [("None", None)]))
     # inf switches the check off: valid
     spec.append(("SolverSettings", "bound_tolerance",

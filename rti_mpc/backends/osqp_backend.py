@@ -4,7 +4,7 @@ The default backend. Settings, chosen from measurements (see the README):
 ``adaptive_rho_interval = 25`` and ``check_termination = 5`` make runs
 deterministic (OSQP's default adapts rho on measured time); polishing is off
 (it costs a second factorisation per step); the tolerances, iteration cap, rho,
-equilibration passes (none by default: the unit-scaled QP needs none, and OSQP
+relaxation, equilibration passes (none by default: the unit-scaled QP needs none, and OSQP
 redoes them at every matrix update) and time budget come from
 :class:`~rti_mpc.SolverSettings`.
 """
@@ -54,7 +54,7 @@ class OsqpBackend:
     qp : StageQp
         The stage QP, holding a nominal linearisation (the set-up needs real numbers).
     settings : SolverSettings
-        Tolerances, iteration cap, rho, polishing, time limit.
+        Tolerances, iteration cap, rho, relaxation, polishing, time limit.
     """
 
     name = "osqp"
@@ -156,7 +156,8 @@ class OsqpBackend:
         solver.setup(
             P, q, A, lower, upper,
             verbose=False, eps_abs=s.eps_abs, eps_rel=s.eps_rel, max_iter=s.max_iter,
-            polishing=s.polishing, rho=s.rho, warm_starting=True, scaling=s.scaling,
+            polishing=s.polishing, rho=s.rho, alpha=s.relaxation, warm_starting=True,
+            scaling=s.scaling,
             adaptive_rho_interval=25, check_termination=5,
             time_limit=1e10 if s.time_limit is None else s.time_limit,
         )
