@@ -5,11 +5,14 @@ weights) is solved again exactly by DAQP, and the first free inputs are compared
 normalised by the input bounds. The adaptive damping is switched off, because it
 changes the Levenberg-Marquardt weights right after each solve.
 
-Measured at the default settings (OSQP, eps 1e-4, unit scaling, no equilibration, 2-core
-VM, 2026-12-21): median 1.5e-4 to 8e-4 (re-planner) and 1.2e-2 to 2.4e-2 (tracker) of the
-bound; 98th percentile 11-12 % (re-planner) and 8-10 % (tracker); the largest single step
-85 % (re-planner, circle, the yaw rate beside an obstacle). With OSQP's 10 equilibration
-passes (the default until then): medians 1.2e-4 to 1.7e-3 and 1.3e-2 to 2.5e-2, 98th
+Measured at the default settings (OSQP, eps 1e-4, unit scaling, no equilibration,
+relaxation 1.5, 2-core VM, 2026-12-21): median 1.0e-4 to 1.7e-3 (re-planner) and 1.6e-2 to
+2.7e-2 (tracker) of the bound; 98th percentile 9-11 % (re-planner) and 9-12 % (tracker); the
+largest single step 38 % (re-planner, circle, beside an obstacle; the tracker's 37 %, polyline).
+At OSQP's own relaxation (1.6, the default until then): medians 1.5e-4 to 8e-4 and 1.2e-2 to
+2.4e-2, 98th percentiles 11-12 % and 8-10 %, the largest single step 85 % (re-planner,
+circle, the yaw rate beside an obstacle). With OSQP's 10 equilibration
+passes too (the default before that): medians 1.2e-4 to 1.7e-3 and 1.3e-2 to 2.5e-2, 98th
 percentiles 7-10 % and 10-12 %, the largest step 30 %. In SI units with 10 passes
 (``unit_scaling = False``, the first release) the same runs gave medians 1e-4 to 1e-3 and 8e-3 to 1e-2, 98th
 percentiles 1-5 % and 4-10 %: the unit-free QP is the slightly less accurate one on the

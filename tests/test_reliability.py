@@ -8,9 +8,10 @@ checks its own outcome.
 
 Faults are injected through the solver's public settings: ``max_iter=1`` (OSQP
 stops after one iteration, MAX_ITER_REACHED) or ``time_limit=1e-6`` (TIME_LIMIT_
-REACHED), either at construction (``dataclasses.replace`` on a built-in
-scenario's layer settings) or for chosen steps only, through OSQP's public
-``update_settings`` on the OSQP instance of the layer core's backend.
+REACHED), each with tolerances out of reach (``UNREACHABLE``), either at
+construction (``dataclasses.replace`` on a built-in scenario's layer settings) or for
+chosen steps only, through OSQP's public ``update_settings`` on the OSQP instance of the
+layer core's backend.
 """
 
 from __future__ import annotations
@@ -367,12 +368,19 @@ def test_controller_refuses_mismatched_layers(circle):
 
 # ================================================================ fault injection
 
+# OSQP stopped after one iteration. Its tolerances are put out of reach too: a warm start
+# one iteration from the solution can land in OSQP's "inaccurate" band (10x the
+# tolerances), which it reports as SOLVED_INACCURATE instead
+UNREACHABLE = dict(eps_abs=1e-12, eps_rel=1e-12)
+MAX_ITER_FAULT = dict(max_iter=1, **UNREACHABLE)
+
 # the faults hit OSQP and its rescue alike (rescue=None): the fallback is under test here;
 # test_the_rescue_backend_solves_what_osqp_fails_on covers the rescue
 FAULTS = [
-    pytest.param(dict(max_iter=1, rescue=None), SolverStatus.MAX_ITER_REACHED, id="max_iter=1"),
-    pytest.param(dict(time_limit=1e-6, rescue=None), SolverStatus.TIME_LIMIT_REACHED,
-                 id="time_limit=1e-6"),
+    pytest.param(dict(MAX_ITER_FAULT, rescue=None), SolverStatus.MAX_ITER_REACHED,
+                 id="max_iter=1"),
+    pytest.param(dict(time_limit=1e-6, **UNREACHABLE, rescue=None),
+                 SolverStatus.TIME_LIMIT_REACHED, id="time_limit=1e-6"),
 ]
 
 
@@ -447,7 +455,8 @@ def _set_fault(ctrl: Controller, layer: str, fault: dict | None) -> None:
         core.rescue = core._healthy_rescue if fault is None else None
         if fault is None:
             settings = core._healthy_settings
-            backend._solver.update_settings(max_iter=DEFAULT_MAX_ITER, time_limit=1e10)
+            backend._solver.update_settings(max_iter=DEFAULT_MAX_ITER, time_limit=1e10,
+                                            eps_abs=settings.eps_abs, eps_rel=settings.eps_rel)
         else:
             settings = dataclasses.replace(core._healthy_settings, **fault)
             backend._solver.update_settings(**{k: v for k, v in fault.items() if k != "rescue"})
@@ -498,7 +507,7 @@ def test_tracker_fallback_is_the_shifted_previous_input(name):
         eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits), scenario.dt)
     held = np.clip(ctrl.tracker.core.w_solution[1], -scenario.limits.upper, scenario.limits.upper)
     assert np.any(held != 0.0)
-    _set_fault(ctrl, "tracker", dict(max_iter=1))
+    _set_fault(ctrl, "tracker", MAX_ITER_FAULT)
     for f in range(1, limit + 4):
         n = 40 + f - 1
         nu = step_ok(ctrl, eta, n * scenario.dt, scenario.limits)
@@ -519,7 +528,7 @@ def test_replanner_fallback_plan_is_the_rollout_of_the_shifted_inputs(name):
     for n in range(30):
         eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits), scenario.dt)
     w = ctrl.replanner.core.w_solution.copy()
-    _set_fault(ctrl, "replanner", dict(max_iter=1))
+    _set_fault(ctrl, "replanner", MAX_ITER_FAULT)
     step_ok(ctrl, eta, 30 * scenario.dt, scenario.limits)
     assert ctrl.info.replanner.fallback
     shifted = np.vstack([w[1:], w[-1:]])
@@ -546,7 +555,7 @@ def test_cold_restart_after_max_consecutive_failures(layer, failures, cold):
 
     def inject(n, ctrl):
         if n == k:
-            _set_fault(ctrl, layer, dict(max_iter=1))
+            _set_fault(ctrl, layer, MAX_ITER_FAULT)
         elif n == k + failures:
             _set_fault(ctrl, layer, None)
 
@@ -708,10 +717,11 @@ def test_two_overlapping_obstacles_on_the_path(name):
 # after the core redesign, which rounds in a different order: 1.05e-6 here, where the
 # first release happened to stay under 1e-6). So the comparison with the plain run
 # allows 1e-5, still five orders below the 0.2-0.8 of a core that lets the branch
-# matter; the rounding itself is pinned down tightly by comparing with a run that
-# measures exactly ``(psi + 2 pi k) - 2 pi k`` (observed <= 1.1e-9 on both scenarios).
+# matter; the rounding itself is pinned down by comparing with a run that measures
+# exactly ``(psi + 2 pi k) - 2 pi k`` (observed <= 1.1e-9 on both scenarios at OSQP's own
+# relaxation, 1.6; at 1.5, the default since, 1.9e-10 on the circle and 1.1e-8 on the polyline).
 BRANCH_TOL = 1e-5
-ROUNDING_TOL = 1e-8
+ROUNDING_TOL = 1e-7
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -800,7 +810,7 @@ def test_a_failure_streak_warns_once():
     eta = np.array(scenario.initial_state)
     for n in range(20):
         eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits), scenario.dt)
-    _set_fault(ctrl, "tracker", dict(max_iter=1))
+    _set_fault(ctrl, "tracker", MAX_ITER_FAULT)
     with pytest.warns(rti_mpc.RtiMpcWarning, match="fell back to the shifted previous") as caught:
         for n in range(20, 24):
             eta = euler_step(eta, step_ok(ctrl, eta, n * scenario.dt, scenario.limits),
@@ -823,7 +833,7 @@ def test_the_rescue_backend_solves_what_osqp_fails_on(name):
     daqp_replanner = dataclasses.replace(
         scenario.replanner, solver=dataclasses.replace(scenario.replanner.solver, backend="daqp"))
     reference = Controller.from_scenario(dataclasses.replace(scenario, replanner=daqp_replanner))
-    faulty.replanner.core.backend._solver.update_settings(max_iter=1)
+    faulty.replanner.core.backend._solver.update_settings(**MAX_ITER_FAULT)
     eta = np.array(scenario.initial_state, dtype=float)
     for n in range(120):
         t = n * scenario.dt
@@ -842,7 +852,7 @@ def test_the_rescue_backend_solves_what_osqp_fails_on(name):
 def test_a_streak_of_rescued_steps_warns_once():
     scenario = rti_mpc.load_scenario("circle")
     controller = Controller.from_scenario(scenario)
-    controller.replanner.core.backend._solver.update_settings(max_iter=1)
+    controller.replanner.core.backend._solver.update_settings(**MAX_ITER_FAULT)
     eta = np.array(scenario.initial_state, dtype=float)
     with pytest.warns(rti_mpc.RtiMpcWarning) as caught:
         for n in range(30):
@@ -958,7 +968,7 @@ SHORT_PATH_CASES = [
     pytest.param("polyline", None, "osqp", dict(max_iter=25), id="osqp-capped-rescued"),
     # capped OSQP without a rescue: solved QPs among refused and failed ones, which fall
     # back, every second failure in a row a cold restart
-    pytest.param("circle", None, "osqp", dict(max_iter=200, rescue=None,
+    pytest.param("circle", None, "osqp", dict(max_iter=150, rescue=None,
                                               max_consecutive_failures=2),
                  id="osqp-capped-fallback-cold"),
     # a bound tolerance no iterative solution meets: solved QPs refused, then rescued
