@@ -129,14 +129,16 @@ class SolverSettings:
         OSQP's relaxation parameter (its ``alpha``), in (0, 2): 1.5, below OSQP's own
         1.6, because the warm-started QPs of consecutive samples then meet OSQP's
         termination check (every 5th iteration) sooner. Measured on the 2-core VM
-        (2026-12-21, closed loops of both values stepped alternately in one process):
-        the OSQP circle's step 89 -> 76 us (0.85x; the re-planner's mean iterations 11.5
-        -> 8.8, the tracker's 8.5 -> 6.4), the polyline's 81 -> 80 us (0.98x); the
-        accuracy against the exactly solved QP unchanged (``tests/test_accuracy.py``);
-        every stress criterion held on OSQP (``bench/results/stress.md``). 1.4 was as
-        fast on the circle and 0.92x on the polyline but rescued twice as many tracker
-        QPs on the stress scenes dense_field and long_horizon (to 25 % of their
-        samples); 1.8 took 2-3 times the iterations.
+        (2026-12-21, closed loops of both values stepped alternately in one process, 20
+        rounds): the OSQP circle's step 0.86x (the re-planner's mean iterations 11.5 ->
+        8.8, the tracker's 8.5 -> 6.4), the polyline's 0.93x, the feedback latency 0.77x
+        and 0.89x; the accuracy against the exactly solved QP as before
+        (``tests/test_accuracy.py``); every stress criterion held on OSQP
+        (``bench/results/stress.md``; the numbers in the README). 1.4 was as fast on
+        the circle and a little faster on the polyline (0.92x against 1.5's 0.98x in
+        another run, 8 rounds) but rescued twice as many tracker QPs on the stress scenes
+        dense_field and long_horizon (to 25 % of their samples); 1.8 took 2-3 times the
+        iterations.
     input_regularization : float
         Levenberg-Marquardt weight on the change of the free inputs from their
         linearisation point; it vanishes at a converged solution, so it damps the

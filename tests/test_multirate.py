@@ -70,9 +70,8 @@ def test_every_sample_is_the_controller_before_this_feature(name):
 
     Recorded before the unit-free QP became the default: the SI-unit QP, equilibrated by
     OSQP (10 passes) with OSQP's own relaxation (1.6), without the bound check of "solved"
-    inputs, is put back. The circle
-    (OSQP) is the recording to the bit; otter-circle (DAQP) to 1e-9 of each field's
-    largest value, because the dense backend's condensing has summed in another order
+    inputs, is put back. The circle (OSQP) is the recording to the bit; otter-circle (DAQP)
+    to 1e-9 of each field's largest value, because the dense backend's condensing has summed in another order
     since (a backward recursion for the Hessian: 2e-13 m and 5e-11 N apart over the whole
     run when it came in).
     """
