@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 
 from .models import Model, kinematic_model
-from .validation import count, flag, non_negative, positive, vector
+from .validation import count, flag, non_negative, positive, real, vector
 
 __all__ = [
     "Limits",
@@ -126,7 +126,8 @@ class SolverSettings:
     rho : float
         OSQP's initial ADMM step size.
     relaxation : float
-        OSQP's relaxation parameter (its ``alpha``), in (0, 2): 1.5, below OSQP's own
+        OSQP's relaxation parameter (its ``alpha``), in (0, 2), for ``backend = "osqp"``
+        and an OSQP rescue (not ``"qpsolvers:osqp"``): 1.5, below OSQP's own
         1.6, because the warm-started QPs of consecutive samples then meet OSQP's
         termination check (every 5th iteration) sooner. Measured on the 2-core VM
         (2026-12-21, closed loops of both values stepped alternately in one process, 20
@@ -135,10 +136,10 @@ class SolverSettings:
         and 0.89x; the accuracy against the exactly solved QP as before
         (``tests/test_accuracy.py``); every stress criterion held on OSQP
         (``bench/results/stress.md``; the numbers in the README). 1.4 was as fast on
-        the circle and a little faster on the polyline (0.92x against 1.5's 0.98x in
-        another run, 8 rounds) but rescued twice as many tracker QPs on the stress scenes
-        dense_field and long_horizon (to 25 % of their samples); 1.8 took 2-3 times the
-        iterations.
+        the circle and 0.94x of 1.5's step on the polyline (another run, 8 rounds), but
+        rescued twice as many tracker QPs on the stress scenes dense_field and
+        long_horizon (25 % of their samples on the Euler plant, against 11-14 %); 1.8
+        took 2-3 times the iterations.
     input_regularization : float
         Levenberg-Marquardt weight on the change of the free inputs from their
         linearisation point; it vanishes at a converged solution, so it damps the
@@ -188,11 +189,12 @@ class SolverSettings:
         a tenth of it (measured on OSQP at eps 1e-4: 14 % with a reference 50 m away
         and 0.1 m/s bounds). The default, 0.1 %, also catches some of OSQP's ordinary
         inaccuracy, which the rescue then solves exactly: on the stress scenes
-        dense_field and long_horizon OSQP's QPs are rescued at 5-12 % of the samples in
-        each layer (``bench/results/stress.md``); at 1 % the trackers are never rescued
-        and dense_field's re-planner at under 1 % (long_horizon's stays at 8-12 %, its
-        iteration cap), with the criteria alike but for lawnmower's yaw flips on OSQP
-        (8 against the converged loop's 6).
+        dense_field and long_horizon OSQP's QPs are rescued at up to 14 % of the samples
+        in a layer (``bench/results/stress.md``: dense_field's re-planner 11 %, the
+        trackers 6-14 %, long_horizon's re-planner under 1 %); measured earlier, at 1 %
+        the trackers were never rescued and dense_field's re-planner at under 1 %
+        (long_horizon's stayed at 8-12 %, its iteration cap), with the criteria alike
+        but for lawnmower's yaw flips on OSQP (8 against the converged loop's 6).
     extra_iterations : int
         QPs a sample may add after its ``sqp_iterations`` when the last solution strays
         from the model: the layer is linearised again at that solution and the QP solved
@@ -254,7 +256,6 @@ class SolverSettings:
     time_limit: float | None = None
     polishing: bool = False
     rho: float = 0.1
-    relaxation: float = 1.5
     input_regularization: float = 0.0
     slack_weight: float = 1e4
     slack_weight_linear: float = 1e3
@@ -268,6 +269,7 @@ class SolverSettings:
     extra_iterations: int = 0
     linearisation_tolerance: float = 0.01
     advanced_step: bool = False
+    relaxation: float = 1.5
 
     def __post_init__(self) -> None:
         owner = "SolverSettings"
@@ -295,8 +297,8 @@ class SolverSettings:
         object.__setattr__(self, "bound_tolerance", positive(
             f"{owner}.bound_tolerance", self.bound_tolerance, allow_inf=True))
         object.__setattr__(self, "rho", positive(f"{owner}.rho", self.rho))
-        relaxation = positive(f"{owner}.relaxation", self.relaxation)
-        if relaxation >= 2.0:  # ADMM's over-relaxation converges for 0 < alpha < 2 only
+        relaxation = real(f"{owner}.relaxation", self.relaxation)
+        if not 0.0 < relaxation < 2.0:  # ADMM's relaxation converges for 0 < alpha < 2 only
             raise ValueError(f"{owner}.relaxation: expected a number in (0, 2), got "
                              f"{self.relaxation!r}")
         object.__setattr__(self, "relaxation", relaxation)

@@ -287,7 +287,9 @@ def test_the_osqp_settings_reach_osqp_and_stay_through_a_cold_reset():
                 got.polishing) == (0.2, 1.3, 1e-5, 2e-5, 77, 3, 1)
         # the settings chosen here, not OSQP's defaults (deterministic runs)
         assert (got.adaptive_rho_interval, got.check_termination) == (25, 5)
-        backend.reset(cold=True)  # a new OSQP instance
+        old = backend._solver
+        backend.reset(cold=True)
+        assert backend._solver is not old  # a new OSQP instance, set up anew
 
 
 @pytest.mark.parametrize("mode, backend", [("time", "daqp"), ("path", "daqp")])

@@ -719,7 +719,9 @@ def test_two_overlapping_obstacles_on_the_path(name):
 # allows 1e-5, still five orders below the 0.2-0.8 of a core that lets the branch
 # matter; the rounding itself is pinned down by comparing with a run that measures
 # exactly ``(psi + 2 pi k) - 2 pi k`` (observed <= 1.1e-9 on both scenarios at OSQP's own
-# relaxation, 1.6; at 1.5, the default since, 1.9e-10 on the circle and 1.1e-8 on the polyline).
+# relaxation, 1.6). At 1.5, the default since, that comparison is looser on the polyline:
+# 1e-11 over 40 samples, then growing to 1.1e-8 over the last ten, as the closed loop
+# amplifies it (the plain comparison reads 8e-9 there); 1.9e-10 on the circle.
 BRANCH_TOL = 1e-5
 ROUNDING_TOL = 1e-7
 
@@ -968,7 +970,9 @@ SHORT_PATH_CASES = [
     pytest.param("polyline", None, "osqp", dict(max_iter=25), id="osqp-capped-rescued"),
     # capped OSQP without a rescue: solved QPs among refused and failed ones, which fall
     # back, every second failure in a row a cold restart
-    pytest.param("circle", None, "osqp", dict(max_iter=150, rescue=None,
+    # (the cap is tuned to the relaxation: at 1.5, 200 is never reached, and at 1.6 150
+    # fails every QP; the case asserts that it meets solved QPs, fallbacks and restarts)
+    pytest.param("circle", None, "osqp", dict(max_iter=150, rescue=None, relaxation=1.5,
                                               max_consecutive_failures=2),
                  id="osqp-capped-fallback-cold"),
     # a bound tolerance no iterative solution meets: solved QPs refused, then rescued
@@ -1010,6 +1014,7 @@ def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, adapt, backend, cha
     drift[:2] = 0.002  # m per sample: a current the models do not know
     eta = np.array(scenario.initial_state, dtype=float)
     branches = set()
+    restarts = 0  # samples whose failures made the re-planner restart cold at the next
     for n in range(min(scenario.steps, 300)):
         nu, said = _step_recording_warnings(short, eta, n * scenario.dt)
         nu_loop, said_loop = _step_recording_warnings(loop, eta, n * scenario.dt)
@@ -1021,6 +1026,7 @@ def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, adapt, backend, cha
                 x, y = getattr(a, f), getattr(b, f)
                 assert x == y or (x != x and y != y), (n, f, x, y)  # NaN: a fallback's objective
             branches.add((a.fallback, a.rescued, a.qp_count))
+        restarts += short.replanner.core._cold
         eta = plant.step(eta, nu, scenario.dt) + drift
     assert np.array_equal(short.tracker._estimate, loop.tracker._estimate)
     # each case reaches what it is there for
@@ -1028,6 +1034,9 @@ def test_the_one_qp_feedback_is_the_loop_s_one_qp_case(name, adapt, backend, cha
         assert any(fallback or rescued for fallback, rescued, _ in branches), branches
     if changes.get("rescue", "daqp") is None:
         assert any(fallback for fallback, _, _ in branches), branches
+        assert any(not fallback and not rescued for fallback, rescued, _ in branches), branches
+    if changes.get("max_consecutive_failures"):
+        assert restarts > 0
     if changes.get("advanced_step"):  # the preparation's QP counts in the step's
         assert any(count == 2 for _, _, count in branches), branches
     if adapt is _multirate:
