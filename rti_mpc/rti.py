@@ -702,11 +702,7 @@ class RtiCore:
         if status is not _SOLVED:
             accepted = False
         elif by_kernel:
-            accepted = not math.isnan(objective)
-            if accepted:
-                self.info.objective = objective
-            else:
-                self.qp.z[:] = self._z_lin
+            accepted = self._accepted(objective)
         else:  # solved by the backend's fallback solver: accepted here, as by feedback
             accepted = self._accept(self._adaptive)
         return self._conclude(t_start, status, accepted, stacklevel)
@@ -814,10 +810,14 @@ class RtiCore:
         the fallback then starts from.
         """
         qp = self.qp
-        objective = K.accept_solution_bound(self._accept_buffers.addresses, qp.stage_cost,
-                                            qp.slack_quadratic, qp.slack_linear, adapt)
+        return self._accepted(K.accept_solution_bound(
+            self._accept_buffers.addresses, qp.stage_cost, qp.slack_quadratic, qp.slack_linear,
+            adapt))
+
+    def _accepted(self, objective: float) -> bool:
+        """The acceptance's outcome: its objective kept, or (NaN, refused) the iterate replaced."""
         if math.isnan(objective):
-            qp.z[:] = self._z_lin
+            self.qp.z[:] = self._z_lin
             return False
         self.info.objective = objective
         return True
