@@ -54,6 +54,16 @@ _CYCLE_COUNTER_MACHINES = ("x86_64", "amd64")
 # _fall_back, _conclude, _feedback_made, run, Controller._feedback_checked, step or
 # feedback) up to it
 _CALLER = 7
+# the order of the compiled call's out, which run() unpacks in one statement
+_OUT_ORDER = (
+    *(F.O_PLANNER + k for k in range(5)), *(F.O_TRACKER + k for k in range(5)), F.O_STOP,
+    F.O_TRACKER_STAGE_COST, F.O_CLEARANCE, F.O_MOVED, F.O_REFERENCE_MOVED, F.O_LAG,
+    F.O_TICKS_START, F.O_TICKS_PLANNER_DONE, F.O_TICKS_REFRESHED, F.O_TICKS_END)
+_LAYER_ORDER = (F.LAYER_STATUS, F.LAYER_ITERATIONS, F.LAYER_OBJECTIVE, F.LAYER_OFFSET,
+                F.LAYER_SOLVED_TICKS)
+if _OUT_ORDER != tuple(range(F.O_COUNT)) or _LAYER_ORDER != tuple(range(5)):
+    raise ImportError("rti_mpc._kernels.fused: its out layout is not the one "
+                      "FusedFeedback.run unpacks")
 
 
 def seconds_per_tick() -> float:
@@ -116,8 +126,6 @@ class FusedFeedback:
             params[first + F.LAYER_ADAPT] = core._adaptive
             params[first + F.LAYER_HEADING] = heading
         params[F.P_POSITION_X], params[F.P_POSITION_Y] = px, py
-        params[F.P_SPEED_U] = tracker.cost._speed_u
-        params[F.P_SPEED_V] = tracker.cost._speed_v
         self._params = params
         self._out = np.zeros(F.O_COUNT)
         self._take_constants((rc._warm_start, tc._warm_start, planner.cost.preferred_side))
@@ -191,19 +199,19 @@ class FusedFeedback:
         if not self.ready():
             return LAYERS
         c = self._controller
-        planner, tracker = c.replanner, c.tracker
-        rc, tc = planner.core, tracker.core
-        out = self._out
+        rc, tc = self._cores
         recorded = c._recorded
-        F.controller_feedback(self._tables, self._params, out, rc.heading_offset,
+        F.controller_feedback(self._tables, self._params, self._out, rc.heading_offset,
                               tc.heading_offset, rc.qp.stage_cost, recorded % c._window,
                               recorded > c._window)
-        values = out.tolist()
-        stop = int(values[F.O_STOP])
+        # one statement for the whole of out (in _OUT_ORDER): on the latency, each read
+        # of an entry by its index costs as much as the arithmetic around it
+        (planner_status, planner_iterations, planner_objective, planner_offset, planner_solved,
+         tracker_status, tracker_iterations, tracker_objective, tracker_offset, tracker_solved,
+         stop, tracker_stage_cost, clearance, moved, reference_moved, lag,
+         t0, t_planner_done, t_refreshed, t_end) = self._out.tolist()
+        stop = int(stop)
         ns = self._seconds_per_tick * 1e9
-        t0 = values[F.O_TICKS_START]
-        (planner_status, planner_iterations, planner_objective, planner_offset,
-         planner_solved) = values[F.O_PLANNER:F.O_PLANNER + 5]
         # each layer's times as its own feedback would measure them, apart: the
         # re-planner's without the tracker's part of the call (its refresh counts in its
         # preparation), the tracker's that part and its own bookkeeping
@@ -212,24 +220,20 @@ class FusedFeedback:
         if planner_failed:
             planner_start = t_start  # the call ended in the re-planner's part
         else:
-            t_end = values[F.O_TICKS_END] if stop == DONE else values[F.O_TRACKER
-                                                                      + F.LAYER_SOLVED_TICKS]
-            planner_start = t_start + int((t_end - values[F.O_TICKS_PLANNER_DONE]) * ns)
+            if stop != DONE:
+                t_end = tracker_solved
+            planner_start = t_start + int((t_end - t_planner_done) * ns)
         rc._feedback_made(planner_start, planner_offset, int(planner_status),
                           int(planner_iterations), (planner_solved - t0) * ns * 1e-9,
                           planner_objective, _CALLER)
         if planner_failed:
-            planner._publish(c._x)
+            c.replanner._publish(c._x)
             return stop
-        planner.clearance = values[F.O_CLEARANCE]
-        t_refreshed = values[F.O_TICKS_REFRESHED]
-        tc._gradient_refreshed(values[F.O_TRACKER_STAGE_COST],
-                               (t_refreshed - values[F.O_TICKS_PLANNER_DONE]) * ns * 1e-9)
-        (tracker_status, tracker_iterations, tracker_objective, tracker_offset,
-         tracker_solved) = values[F.O_TRACKER:F.O_TRACKER + 5]
+        c.replanner.clearance = clearance
+        tc._gradient_refreshed(tracker_stage_cost, (t_refreshed - t_planner_done) * ns * 1e-9)
         tc._feedback_made(time.perf_counter_ns() - int((t_end - t_refreshed) * ns),
                           tracker_offset, int(tracker_status), int(tracker_iterations),
                           (tracker_solved - t_refreshed) * ns * 1e-9, tracker_objective,
                           _CALLER)
-        self.progress = tuple(values[F.O_MOVED:F.O_LAG + 1])
+        self.progress = (moved, reference_moved, lag)
         return stop

@@ -126,6 +126,14 @@ class Cost(Protocol):
     def linearise(self, core: "RtiCore") -> float:
         """Fill the core's stage terms at its linearisation point; return the cost."""
 
+    def linearise_gradient(self, core: "RtiCore") -> float:
+        """:meth:`linearise` after new data that leave the stage Hessians as they are.
+
+        Only :meth:`RtiCore.refresh_gradient` calls it (a cost that is never refreshed
+        needs none): fill the stage gradients, keep the Hessians the last
+        :meth:`linearise` wrote, and return the cost.
+        """
+
 
 class RtiCore:
     """Stage QP, backend and buffers of one MPC layer.
@@ -550,7 +558,7 @@ class RtiCore:
             # the preparation's advanced step used the old data: made anew with the new
             self._advance_anew(cost)
         else:
-            self.qp.stage_cost = cost.linearise(self)
+            self.qp.stage_cost = cost.linearise_gradient(self)
             self.backend.refresh_gradient()
             if self._advanced_step:
                 self._advance(cost)

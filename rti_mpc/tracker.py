@@ -69,6 +69,18 @@ class TrackingCost:
             self._speed_v, 0.0, 1.0, math.inf,
         )
 
+    def linearise_gradient(self, core: RtiCore) -> float:
+        """:meth:`linearise` after new reference data: the gradients and the cost, the Hessians kept.
+
+        The reference enters the residuals linearly, so the Hessians (the weights) are the
+        ones the last :meth:`linearise` wrote; only the stage gradients are rewritten, to the
+        bit what :meth:`linearise` would write.
+        """
+        if self._bound_core is not core:
+            self._bind(core)
+            return self.linearise(core)
+        return K.stage_gradient_bound(self._stage_buffers.addresses, self._heading)
+
     def _bind(self, core: RtiCore) -> None:
         """The kernel's buffer table for the core this cost linearises for."""
         self._stage_buffers = K.BufferTable(

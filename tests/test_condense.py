@@ -20,7 +20,9 @@ from rti_mpc._kernels.condense import (
     CONDENSE_BUFFERS,
     condense,
     condensed_gradient,
+    condensed_gradient_by_size,
     condensing_kernels,
+    guess_active_set,
     scale_condensed,
     scale_measurement,
 )
@@ -235,6 +237,21 @@ def test_the_unrolled_kernels_are_the_generic_ones_to_the_bit(nx, nu, nh):
     assert condensing_kernels(4, 1) == (condense, condensed_gradient)  # no copy: the generic one
 
 
+@pytest.mark.parametrize("nx, nu", [(3, 3), (6, 2), (6, 3), (4, 1)])
+def test_the_refresh_for_compiled_callers_is_the_generic_one_to_the_bit(nx, nu):
+    """``condensed_gradient_by_size`` (the fused feedback's: it picks the unrolled copy by the
+    table's sizes) writes the generic refresh's f0 bit for bit, and the reference's."""
+    rng = np.random.default_rng(nx * 10 + nu)
+    qp = _random_qp(rng, 12, 4, nx, nu, 1)
+    generic = _condensed(qp, 1e4, 10.0, False, unrolled=False)
+    picked = {name: value.copy() for name, value in generic.items()}
+    qp["stage_gradient"] = rng.normal(size=qp["stage_gradient"].shape)
+    condensed_gradient(_buffers(qp, generic), 10.0)
+    condensed_gradient_by_size(_buffers(qp, picked), 10.0)
+    np.testing.assert_array_equal(picked["f0"], generic["f0"])
+    _close(picked["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
+
+
 def test_the_scaled_copies_are_the_qp_in_scaled_variables():
     """``scale_condensed`` and ``scale_measurement`` against D H D, A D, D f and the bounds / d."""
     rng = np.random.default_rng(4)
@@ -284,3 +301,42 @@ def test_any_size_condenses_to_the_states_eliminated_by_hand(N, data):
     _close(got["A"][n_rate:], ref["rows"])
     _close(got["lower0"][n_var + n_rate:], ref["row_lower"])
     _close(got["Bx"], ref["Bx"])
+
+
+@pytest.mark.parametrize("explicit", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_warm_start_guess_marks_what_is_active_at_the_shifted_solution(seed, explicit):
+    """``guess_active_set`` against the products ``A [w; s]`` taken by numpy, flag by flag.
+
+    Each simple bound and row is placed exactly at its lower or upper bound, within the
+    guess's tolerance of one, or well inside; soft rows keep DAQP's soft flag (8).
+    """
+    rng = np.random.default_rng(seed)
+    n_free, nu, n_stages, n_rows = 3, 2, 4, 3
+    w, slack = rng.normal(size=(n_free, nu)), rng.uniform(0.0, 1.0, (n_stages, n_rows))
+    point = np.concatenate([w.ravel(), slack.ravel()]) if explicit else w.ravel()
+    n_var, m = point.size, 10
+    A = rng.normal(size=(m, n_var))
+    A[rng.random(A.shape) < 0.3] = 0.0  # the rows' zeros are skipped: a row reads few inputs
+    values = np.concatenate([point, A @ point])
+    # 0 inside, 1 at the lower bound, 2 at the upper, 3 within the tolerance of the lower
+    where = rng.permutation(np.arange(n_var + m) % 4)
+    lower, upper = values - 1.0, values + 1.0
+    lower[where == 1], upper[where == 2] = values[where == 1], values[where == 2]
+    lower[where == 3] = values[where == 3] - 1e-10
+    lower[::5], upper[1::5] = -INF, INF  # unbounded sides are never active
+    first_soft = n_var + 4
+    sense = np.full(n_var + m, -1, np.int32)
+    guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, sense)
+    tolerance = 1e-9 * (1.0 + np.abs(values))  # the products' rounding, far below the guess's
+    at_lower = (lower > -INF) & (values <= lower + 1e-9 + tolerance)
+    at_upper = ~at_lower & (upper < INF) & (values >= upper - 1e-9 - tolerance)
+    expected = np.where(at_lower, 3, np.where(at_upper, 1, 0)) | np.where(
+        np.arange(n_var + m) >= first_soft, 8, 0)
+    np.testing.assert_array_equal(sense, expected)
+    assert np.count_nonzero(expected & 3 == 3) >= 2 and np.count_nonzero(expected & 3 == 1) >= 2
+    # the bounds alone (the soft kernel's guess): the rows' entries are not written
+    bounds_only = np.full(n_var + m, -1, np.int32)
+    guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, bounds_only, False)
+    np.testing.assert_array_equal(bounds_only[:n_var], expected[:n_var])
+    np.testing.assert_array_equal(bounds_only[n_var:], -1)

@@ -29,6 +29,7 @@ from rti_mpc import (
     Tracker,
     TrackerSettings,
 )
+from rti_mpc import _kernels as K
 
 RTOL = 1e-10
 SEEDS = (0, 1, 2)
@@ -512,3 +513,36 @@ def test_a_model_pattern_that_misses_an_entry_is_caught_by_check_jacobians():
         jacobians=kinematic_jacobians, a_pattern=narrow,
     )
     assert check_jacobians(model, [0.0, 0.0, 0.3], [1.0, 0.2, 0.1], 0.1) == math.inf
+
+
+@pytest.mark.parametrize("nx, nu, heading", [(3, 3, 2), (6, 2, 2), (4, 1, -1)])
+def test_the_gradient_only_refresh_writes_the_full_kernels_gradients_and_no_hessian(nx, nu,
+                                                                                     heading):
+    """``stage_gradient`` (a tracker's refresh after a new plan) against
+    ``stage_gauss_newton`` without obstacles on the same data: the gradients and the cost
+    to the bit (headings far off the reference's branch, so the wrap is exercised), and
+    not one write to the Hessians."""
+    rng = np.random.default_rng(nx + nu)
+    N, Nc = 8, 3
+    x_lin, ref = rng.normal(size=(N + 1, nx)), rng.normal(size=(N + 1, nx))
+    if heading >= 0:
+        x_lin[:, heading] += rng.uniform(-12.0, 12.0, N + 1)
+    w_lin = rng.normal(size=(Nc, nu))
+    state_weight, input_weight = rng.uniform(0.0, 3.0, (N + 1, nx)), rng.uniform(0.0, 1.0, nu)
+    no_obstacles = (np.zeros((N + 1, 0, 2)), np.zeros((N + 1, 0, 2)), np.zeros(0),
+                    np.zeros(0, dtype=bool))
+    hessian, gradient = np.zeros((N, nx + nu, nx + nu)), np.zeros((N, nx + nu))
+    cost = K.stage_gauss_newton(x_lin, w_lin, ref, state_weight, input_weight, heading, 0, 1,
+                                -1, -1, *no_obstacles, 0.0, 1.0, math.inf, hessian, gradient)
+    untouched = np.full_like(hessian, np.nan)
+    refreshed = np.full_like(gradient, 7.0)
+    refreshed_cost = K.stage_gradient(x_lin, w_lin, ref, state_weight, input_weight, heading,
+                                      untouched, refreshed)
+    np.testing.assert_array_equal(refreshed, gradient)
+    assert refreshed_cost == cost
+    assert np.isnan(untouched).all()
+    # the reference enters linearly: the Hessians were the weights, whatever the reference
+    expected = np.zeros_like(hessian)
+    for k in range(N):
+        expected[k] = np.diag(2.0 * np.concatenate([state_weight[k + 1], input_weight]))
+    np.testing.assert_array_equal(hessian, expected)

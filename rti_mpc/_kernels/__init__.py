@@ -25,6 +25,8 @@ from .costs import (
     gauss_newton_value,
     stage_gauss_newton,
     stage_gauss_newton_bound,
+    stage_gradient,
+    stage_gradient_bound,
 )
 from .dynamics import (
     SHIFT_AND_LINEARISE_BUFFERS,
@@ -76,7 +78,8 @@ from .sparse import fill_sparse
 
 __all__ = [
     "BufferTable", "CLEARANCE_HALFSPACES_BUFFERS", "STAGE_GAUSS_NEWTON_BUFFERS",
-    "clearance_halfspaces_bound", "stage_gauss_newton_bound", "ACCEPT_SOLUTION_BUFFERS",
+    "clearance_halfspaces_bound", "stage_gauss_newton_bound", "stage_gradient_bound",
+    "ACCEPT_SOLUTION_BUFFERS",
     "accept_solution_bound", "SHIFT_AND_LINEARISE_BUFFERS", "shift_and_linearise_bound",
     "PUBLISH_PLAN_BUFFERS", "publish_plan_bound", "FIRST_INPUT_BUFFERS", "first_input_bound",
     "PLACE_ROWS_BUFFERS", "place_rows_bound", "RECORD_PROGRESS_BUFFERS", "record_progress_bound",
@@ -89,5 +92,5 @@ __all__ = [
     "obstacle_stage_positions", "path_reference_time", "first_input", "pin_measurement",
     "place_rows", "publish_plan", "record_progress", "sample_plan", "potential_shape", "reference_fill",
     "reference_point", "rollout",
-    "shift_and_linearise", "shift_duals", "stage_gauss_newton", "wrap_angle",
+    "shift_and_linearise", "shift_duals", "stage_gauss_newton", "stage_gradient", "wrap_angle",
 ]

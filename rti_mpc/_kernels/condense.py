@@ -463,6 +463,26 @@ _UNROLLED = {
 }
 
 
+@njit(cache=True)
+def condensed_gradient_by_size(buffers, slack_linear):
+    """:func:`condensed_gradient` through the copy unrolled for the table's sizes, if there is one.
+
+    For a caller in compiled code, which cannot take the kernel :func:`condensing_kernels`
+    picks in Python (the controller's fused feedback): the same choice, made from the
+    sizes in the table (the states of ``x_lin``, its row 0; the inputs of ``w_lin``, row
+    1), and so the same numbers to the bit. Every copy is compiled into the caller.
+    """
+    nx, nu = buffers[0, 2], buffers[1, 2]
+    if nx == 3 and nu == 3:
+        _gradient_3x3(buffers, slack_linear)
+    elif nx == 6 and nu == 2:
+        _gradient_6x2(buffers, slack_linear)
+    elif nx == 6 and nu == 3:
+        _gradient_6x3(buffers, slack_linear)
+    else:
+        condensed_gradient(buffers, slack_linear)
+
+
 def condensing_kernels(nx: int, nu: int) -> tuple[Any, Any]:
     """:func:`condense` and :func:`condensed_gradient` for a model of ``nx`` states and ``nu`` inputs.
 
@@ -530,33 +550,47 @@ def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w
 
 
 @njit(cache=True)
-def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense):
+def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense, rows=True):
     """DAQP's warm start: mark the constraints active at the warm-start point.
 
     ``sense`` (n + m,) gets 3 (active at the lower bound), 1 (active at the upper
     bound) or 0 per simple bound and general row, from the shifted previous
     solution ``[w, s]`` (``s`` only where the slacks are variables); entries from
     ``first_soft`` on are soft rows and keep DAQP's soft flag (8). DAQP corrects a
-    wrong guess itself; a good one saves most iterations.
+    wrong guess itself; a good one saves most iterations. With ``rows`` false only the
+    simple bounds' n entries are written (for a solver that reads no more of it: the
+    rows' products are most of the guess's time).
     """
     n_free, nu = w.shape
     n_w = n_free * nu
     n_stages, n_rows = slack.shape
     n_var = lower.shape[0] - A.shape[0]
-    for i in range(n_var + A.shape[0]):
+    explicit_slacks = n_var > n_w
+    for i in range(n_var + A.shape[0] if rows else n_var):
         if i < n_var:
             if i < n_w:
                 value = w[i // nu, i % nu]
             else:
                 value = slack[(i - n_w) // n_rows, (i - n_w) % n_rows]
         else:
+            # a row's product in nested loops: an index split by division per entry cost
+            # the re-planner's guess half its time (36 rows of 6)
             value = 0.0
             r = i - n_var
-            for m in range(n_var):
-                a = A[r, m]
-                if a != 0.0:
-                    value += a * (w[m // nu, m % nu] if m < n_w
-                                  else slack[(m - n_w) // n_rows, (m - n_w) % n_rows])
+            m = 0
+            for j in range(n_free):
+                for q in range(nu):
+                    a = A[r, m]
+                    if a != 0.0:
+                        value += a * w[j, q]
+                    m += 1
+            if explicit_slacks:
+                for k in range(n_stages):
+                    for o in range(n_rows):
+                        a = A[r, m]
+                        if a != 0.0:
+                            value += a * slack[k, o]
+                        m += 1
         flag = 8 if i >= first_soft else 0
         if lower[i] > -INF and value <= lower[i] + tolerance:
             sense[i] = flag | 3
@@ -568,17 +602,18 @@ def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense):
 
 @njit(cache=True)
 def condensed_measurement(f0, F, lower0, Bx, x0, first_position_row, f, lower, warm, w, slack, A,
-                          upper, first_soft, soft_flag, sense):
+                          upper, first_soft, soft_flag, sense, rows=True):
     """:func:`condensed_feedback`, then the warm start's active set (or none), in one call.
 
     Cold (``warm`` false), every constraint starts inactive and the soft rows from
-    ``first_soft`` on keep ``soft_flag``.
+    ``first_soft`` on keep ``soft_flag``. With ``rows`` false the general rows' entries
+    of ``sense`` are left as they are (see :func:`guess_active_set`).
     """
     condensed_feedback(f0, F, lower0, Bx, x0, first_position_row, f, lower)
     if warm:
-        guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, sense)
+        guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, sense, rows)
     else:
-        for i in range(sense.shape[0]):
+        for i in range(sense.shape[0] if rows else lower.shape[0] - A.shape[0]):
             sense[i] = soft_flag if i >= first_soft else 0
 
 

@@ -31,6 +31,29 @@ def _add_upper(H, a, b, value):
         H[b, a] += value
 
 
+@njit(cache=True, inline="always")
+def _tracking_terms(x_lin, u, ref, state_weight, input_weight, heading_index, k, H, g, cost,
+                    hessian):
+    """Stage k's tracking terms added into ``g`` (and ``H`` if ``hessian``); ``cost`` plus theirs."""
+    nx = x_lin.shape[1]
+    for i in range(nx):
+        e = x_lin[k, i] - ref[k, i]
+        if i == heading_index:
+            e = wrap_angle(e)
+        wx = state_weight[k, i]
+        if hessian:
+            H[i, i] += 2.0 * wx
+        g[i] += 2.0 * wx * e
+        cost += wx * e * e
+    for i in range(u.shape[0]):
+        wu = input_weight[i]
+        if hessian:
+            H[nx + i, nx + i] += 2.0 * wu
+        g[nx + i] += 2.0 * wu * u[i]
+        cost += wu * u[i] * u[i]
+    return cost
+
+
 @njit(cache=True)
 def stage_gauss_newton(
     x_lin, w_lin, ref, state_weight, input_weight, heading_index, position_x, position_y,
@@ -64,19 +87,8 @@ def stage_gauss_newton(
         H[:, :] = 0.0
         g[:] = 0.0
         u = w_lin[min(k - 1, last)]
-        for i in range(nx):
-            e = x_lin[k, i] - ref[k, i]
-            if i == heading_index:
-                e = wrap_angle(e)
-            wx = state_weight[k, i]
-            H[i, i] += 2.0 * wx
-            g[i] += 2.0 * wx * e
-            cost += wx * e * e
-        for i in range(nu):
-            wu = input_weight[i]
-            H[nx + i, nx + i] += 2.0 * wu
-            g[nx + i] += 2.0 * wu * u[i]
-            cost += wu * u[i] * u[i]
+        cost = _tracking_terms(x_lin, u, ref, state_weight, input_weight, heading_index, k, H, g,
+                               cost, True)
         if use_obstacles:
             px, py = x_lin[k, position_x], x_lin[k, position_y]
             for o in range(obs_radius.shape[0]):
@@ -116,6 +128,27 @@ def stage_gauss_newton(
         for a in range(nz):
             for b in range(a + 1, nz):
                 H[b, a] = H[a, b]
+    return cost
+
+
+@njit(cache=True)
+def stage_gradient(x_lin, w_lin, ref, state_weight, input_weight, heading_index, stage_hessian,
+                   stage_gradient):
+    """:func:`stage_gauss_newton`'s gradients and cost without obstacles, its Hessians not written.
+
+    For a refresh after new reference data, which leave the tracking terms' Hessians (the
+    weights) as the last :func:`stage_gauss_newton` wrote them: the same gradients and
+    cost to the bit, without the Hessians' writes, which cost most of that kernel's time
+    (``stage_hessian`` is neither read nor written: the shared body's Hessian argument).
+    """
+    n_stages = x_lin.shape[0] - 1
+    last = w_lin.shape[0] - 1
+    cost = 0.0
+    for k in range(1, n_stages + 1):
+        g = stage_gradient[k - 1]
+        g[:] = 0.0
+        cost = _tracking_terms(x_lin, w_lin[min(k - 1, last)], ref, state_weight, input_weight,
+                               heading_index, k, stage_hessian[k - 1], g, cost, False)
     return cost
 
 
@@ -235,6 +268,15 @@ def stage_gauss_newton_bound(buffers, heading_index, position_x, position_y, spe
         floats3(buffers, 5), floats3(buffers, 6), floats1(buffers, 7), flags1(buffers, 8),
         s_obs, zeta, obstacle_range, floats3(buffers, 9), floats2(buffers, 10),
     )
+
+
+@njit(cache=True)
+def stage_gradient_bound(buffers, heading_index):
+    """:func:`stage_gradient` on a table of :func:`stage_gauss_newton_bound`'s (obstacles unread)."""
+    check_layout(buffers, _STAGE_GAUSS_NEWTON_ID)
+    return stage_gradient(floats2(buffers, 0), floats2(buffers, 1), floats2(buffers, 2),
+                          floats2(buffers, 3), floats1(buffers, 4), heading_index,
+                          floats3(buffers, 9), floats2(buffers, 10))
 
 
 CLEARANCE_HALFSPACES_BUFFERS = "f2 f2 f3 f3 f1 b1 f1 f1 f1 f3 f2"

@@ -31,8 +31,8 @@ from numba.extending import intrinsic
 
 from .box_qp import SOLVED, box_feedback_bound
 from .buffers import check_layout, floats1, layout_id
-from .condense import condensed_gradient
-from .costs import stage_gauss_newton_bound
+from .condense import condensed_gradient_by_size
+from .costs import stage_gradient_bound
 from .phases import (
     accept_solution_bound,
     first_input_bound,
@@ -96,7 +96,7 @@ TABLES = 13
 (LAYER_SOFT, LAYER_FIRST_POSITION_ROW, LAYER_FIRST_SOFT, LAYER_SLACK_QUADRATIC,
  LAYER_SLACK_LINEAR, LAYER_BUDGET, LAYER_WARM, LAYER_ADAPT, LAYER_HEADING) = range(9)
 P_PLANNER, P_TRACKER = 0, 9
-P_PREFERRED_SIDE, P_POSITION_X, P_POSITION_Y, P_SPEED_U, P_SPEED_V, P_TABLES = range(18, 24)
+P_PREFERRED_SIDE, P_POSITION_X, P_POSITION_Y, P_TABLES = range(18, 22)
 P_COUNT = P_TABLES + TABLES + 1  # the table starts, and the end of the last
 
 # out: each layer's outcome (a block each: the cycle counter after its solve last), then
@@ -193,11 +193,11 @@ def controller_feedback(tables, params, out, planner_offset, tracker_offset, pla
         out[O_PLANNER + LAYER_OFFSET], p[P_PREFERRED_SIDE], px, py)
     out[O_TICKS_PLANNER_DONE] = ticks()
     place_rows_bound(_table(tables, p, T_PLACE))
-    stage_cost = stage_gauss_newton_bound(
-        _table(tables, p, T_TRACKER_STAGE), int(p[P_TRACKER + LAYER_HEADING]), px, py,
-        int(p[P_SPEED_U]), int(p[P_SPEED_V]), 0.0, 1.0, math.inf)
+    stage_cost = stage_gradient_bound(_table(tables, p, T_TRACKER_STAGE),
+                                      int(p[P_TRACKER + LAYER_HEADING]))
     out[O_TRACKER_STAGE_COST] = stage_cost
-    condensed_gradient(_table(tables, p, T_TRACKER_GRADIENT), p[P_TRACKER + LAYER_SLACK_LINEAR])
+    condensed_gradient_by_size(_table(tables, p, T_TRACKER_GRADIENT),
+                               p[P_TRACKER + LAYER_SLACK_LINEAR])
     out[O_TICKS_REFRESHED] = ticks()
     stop = _layer(tables, p, T_TRACKER, P_TRACKER, out, O_TRACKER, tracker_offset, stage_cost)
     if stop != DONE:

@@ -379,7 +379,8 @@ def soft_feedback(f0, F, H, lower0, upper0, Bx, A, A_solved, d, e, x0, warm, fir
 
     What the DAQP path does, through the same kernels: the measurement's terms and the
     warm start's bounds from the shifted inputs ``w`` (:func:`condensed_measurement`
-    into ``f``, ``lower``, ``sense``); the QP in ``v / d`` (:func:`scale_measurement`
+    into ``f``, ``lower`` and the bounds' entries of ``sense``: the rows' are DAQP's
+    alone, which gets them anew if it takes the QP over); the QP in ``v / d`` (:func:`scale_measurement`
     into ``f_s``, ``lower_s``, ``upper_s``, with ``e`` the bounds' scales: ``d``, then
     ones for the rows, which keep their units; ``H`` and ``A_solved`` are already
     ``D H D`` and ``A D``, ``d`` ones for none); then :func:`solve_soft_qp` on the rows
@@ -390,8 +391,9 @@ def soft_feedback(f0, F, H, lower0, upper0, Bx, A, A_solved, d, e, x0, warm, fir
     written) and the iterations.
     """
     n = f0.shape[0]
+    # the rows' states come from the start itself (solve_soft_qp): the guess is the bounds'
     condensed_measurement(f0, F, lower0, Bx, x0, first_position_row, f, lower, warm, w, slack,
-                          A, upper0, first_soft, 8, sense)
+                          A, upper0, first_soft, 8, sense, False)
     scale_measurement(f, lower, upper0, d, e, f_s, lower_s, upper_s)
     for i in range(first_soft, upper_s.shape[0]):
         if upper_s[i] < INF:
