@@ -549,6 +549,23 @@ def expand_condensed(v, x0, dyn_A, dyn_B, dyn_c, A, lower, first_position_row, w
     linear_rollout(x0, w_out, dyn_A, dyn_B, dyn_c, x_out)
 
 
+@njit(cache=True, inline="always")
+def _add_row_product(A, r, first, block, value):
+    """``value`` plus row ``r`` of ``A``, from column ``first`` on, times ``block`` read row-major.
+
+    In nested loops: an index split by division per entry cost the re-planner's guess half
+    its time (36 rows of 6). Zeros of the row are skipped (most rows read few inputs).
+    """
+    m = first
+    for j in range(block.shape[0]):
+        for q in range(block.shape[1]):
+            a = A[r, m]
+            if a != 0.0:
+                value += a * block[j, q]
+            m += 1
+    return value
+
+
 @njit(cache=True)
 def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense, rows=True):
     """DAQP's warm start: mark the constraints active at the warm-start point.
@@ -573,24 +590,10 @@ def guess_active_set(w, slack, A, lower, upper, first_soft, tolerance, sense, ro
             else:
                 value = slack[(i - n_w) // n_rows, (i - n_w) % n_rows]
         else:
-            # a row's product in nested loops: an index split by division per entry cost
-            # the re-planner's guess half its time (36 rows of 6)
-            value = 0.0
             r = i - n_var
-            m = 0
-            for j in range(n_free):
-                for q in range(nu):
-                    a = A[r, m]
-                    if a != 0.0:
-                        value += a * w[j, q]
-                    m += 1
+            value = _add_row_product(A, r, 0, w, 0.0)
             if explicit_slacks:
-                for k in range(n_stages):
-                    for o in range(n_rows):
-                        a = A[r, m]
-                        if a != 0.0:
-                            value += a * slack[k, o]
-                        m += 1
+                value = _add_row_product(A, r, n_w, slack, value)
         flag = 8 if i >= first_soft else 0
         if lower[i] > -INF and value <= lower[i] + tolerance:
             sense[i] = flag | 3
