@@ -235,16 +235,20 @@ def read_vector(eta: object, out: np.ndarray, name: str = "eta",
         raise ValueError(f"{name}: expected shape ({n},) {what}, got shape {shape}")
     if not real_values:
         raise ValueError(f"{name}: expected {_COUNT_WORDS.get(n, n)} real numbers {what}, got {eta!r}")
-    if n == 3:
-        # the hot path's measurement, as Python floats: numpy's element reads cost 0.1 us each
-        a, b, c = eta.tolist() if isinstance(eta, np.ndarray) else eta  # type: ignore[misc]
-        out[0] = a
-        out[1] = b
-        out[2] = c
-        finite = math.isfinite(a) and math.isfinite(b) and math.isfinite(c)
-    else:
-        out[:] = eta  # type: ignore[index]
-        finite = all(map(math.isfinite, out.tolist()))  # a fifth of np.isfinite's cost here
+    try:
+        if n == 3:
+            # the hot path's measurement, as Python floats: numpy's element reads cost 0.1 us
+            # each
+            a, b, c = eta.tolist() if isinstance(eta, np.ndarray) else eta  # type: ignore[misc]
+            out[0] = a
+            out[1] = b
+            out[2] = c
+            finite = math.isfinite(a) and math.isfinite(b) and math.isfinite(c)
+        else:
+            out[:] = eta  # type: ignore[index]
+            finite = all(map(math.isfinite, out.tolist()))  # a fifth of np.isfinite's cost here
+    except OverflowError:  # an integer too large for a float (10**400): not finite either
+        raise ValueError(f"{name}: expected finite numbers, got {eta!r}") from None
     if not finite:
         raise ValueError(f"{name}: expected finite numbers, got {out.tolist()}")
     return out

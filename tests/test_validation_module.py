@@ -185,6 +185,18 @@ def test_read_vector_accepts_exactly_its_size_of_finite_numbers(size, name, what
             read_vector(given_value, out, name, what)
 
 
+@pytest.mark.parametrize("size", [3, 6])
+@pytest.mark.parametrize("huge", [10**400, -10**400], ids=["plus", "minus"])
+@pytest.mark.parametrize("kind", [list, tuple])
+def test_read_vector_refuses_an_integer_too_large_for_a_float_as_not_finite(size, huge, kind):
+    """Python's integers have no bound: one beyond float range is refused as a ValueError
+    naming the value, as inf is, not numpy's OverflowError."""
+    values = [1.0] * size
+    values[size // 2] = huge
+    with pytest.raises(ValueError, match=r"^eta: expected finite numbers"):
+        read_vector(kind(values), np.zeros(size), "eta", "state")
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.one_of(st.booleans(), st.text(max_size=2), st.complex_numbers()),
                 min_size=1, max_size=3), st.integers(0, 2))
