@@ -20,7 +20,6 @@ from rti_mpc._kernels.condense import (
     CONDENSE_BUFFERS,
     condense,
     condensed_gradient,
-    condensed_gradient_by_size,
     condensing_kernels,
     guess_active_set,
     scale_condensed,
@@ -235,21 +234,6 @@ def test_the_unrolled_kernels_are_the_generic_ones_to_the_bit(nx, nu, nh):
     gradient_sized(_buffers(qp, sized), 10.0)
     np.testing.assert_array_equal(sized["f0"], generic["f0"])
     assert condensing_kernels(4, 1) == (condense, condensed_gradient)  # no copy: the generic one
-
-
-@pytest.mark.parametrize("nx, nu", [(3, 3), (6, 2), (6, 3), (4, 1)])
-def test_the_refresh_for_compiled_callers_is_the_generic_one_to_the_bit(nx, nu):
-    """``condensed_gradient_by_size`` (the fused feedback's: it picks the unrolled copy by the
-    table's sizes) writes the generic refresh's f0 bit for bit, and the reference's."""
-    rng = np.random.default_rng(nx * 10 + nu)
-    qp = _random_qp(rng, 12, 4, nx, nu, 1)
-    generic = _condensed(qp, 1e4, 10.0, False, unrolled=False)
-    picked = {name: value.copy() for name, value in generic.items()}
-    qp["stage_gradient"] = rng.normal(size=qp["stage_gradient"].shape)
-    condensed_gradient(_buffers(qp, generic), 10.0)
-    condensed_gradient_by_size(_buffers(qp, picked), 10.0)
-    np.testing.assert_array_equal(picked["f0"], generic["f0"])
-    _close(picked["f0"], _reference(qp, 1e4, 10.0, False)["f0"])
 
 
 def test_the_scaled_copies_are_the_qp_in_scaled_variables():

@@ -463,26 +463,6 @@ _UNROLLED = {
 }
 
 
-@njit(cache=True)
-def condensed_gradient_by_size(buffers, slack_linear):
-    """:func:`condensed_gradient` through the copy unrolled for the table's sizes, if there is one.
-
-    For a caller in compiled code, which cannot take the kernel :func:`condensing_kernels`
-    picks in Python (the controller's fused feedback): the same choice, made from the
-    sizes in the table (the states of ``x_lin``, its row 0; the inputs of ``w_lin``, row
-    1), and so the same numbers to the bit. Every copy is compiled into the caller.
-    """
-    nx, nu = buffers[0, 2], buffers[1, 2]
-    if nx == 3 and nu == 3:
-        _gradient_3x3(buffers, slack_linear)
-    elif nx == 6 and nu == 2:
-        _gradient_6x2(buffers, slack_linear)
-    elif nx == 6 and nu == 3:
-        _gradient_6x3(buffers, slack_linear)
-    else:
-        condensed_gradient(buffers, slack_linear)
-
-
 def condensing_kernels(nx: int, nu: int) -> tuple[Any, Any]:
     """:func:`condense` and :func:`condensed_gradient` for a model of ``nx`` states and ``nu`` inputs.
 

@@ -31,7 +31,7 @@ from numba.extending import intrinsic
 
 from .box_qp import SOLVED, box_feedback_bound
 from .buffers import check_layout, floats1, layout_id
-from .condense import condensed_gradient_by_size
+from .condense import condensed_gradient
 from .costs import stage_gradient_bound
 from .phases import (
     accept_solution_bound,
@@ -196,8 +196,7 @@ def controller_feedback(tables, params, out, planner_offset, tracker_offset, pla
     stage_cost = stage_gradient_bound(_table(tables, p, T_TRACKER_STAGE),
                                       int(p[P_TRACKER + LAYER_HEADING]))
     out[O_TRACKER_STAGE_COST] = stage_cost
-    condensed_gradient_by_size(_table(tables, p, T_TRACKER_GRADIENT),
-                               p[P_TRACKER + LAYER_SLACK_LINEAR])
+    condensed_gradient(_table(tables, p, T_TRACKER_GRADIENT), p[P_TRACKER + LAYER_SLACK_LINEAR])
     out[O_TICKS_REFRESHED] = ticks()
     stop = _layer(tables, p, T_TRACKER, P_TRACKER, out, O_TRACKER, tracker_offset, stage_cost)
     if stop != DONE:
