@@ -126,14 +126,6 @@ class Cost(Protocol):
     def linearise(self, core: "RtiCore") -> float:
         """Fill the core's stage terms at its linearisation point; return the cost."""
 
-    def linearise_gradient(self, core: "RtiCore") -> float:
-        """:meth:`linearise` after new data that leave the stage Hessians as they are.
-
-        Only :meth:`RtiCore.refresh_gradient` calls it (a cost that is never refreshed
-        needs none): fill the stage gradients, keep the Hessians the last
-        :meth:`linearise` wrote, and return the cost.
-        """
-
 
 class RtiCore:
     """Stage QP, backend and buffers of one MPC layer.
@@ -549,7 +541,11 @@ class RtiCore:
         Parameters
         ----------
         cost : Cost
-            The layer's cost, its new data set.
+            The layer's cost, its new data set. If it has a method
+            ``linearise_gradient(core) -> float``, that is called instead of
+            ``linearise``: it fills the stage gradients alone, the Hessians kept as the
+            last ``linearise`` wrote them, and returns the cost (the tracker's, whose
+            Hessians are its weights).
         """
         if self._cold or not self._prepared:
             return
@@ -558,7 +554,10 @@ class RtiCore:
             # the preparation's advanced step used the old data: made anew with the new
             self._advance_anew(cost)
         else:
-            self.qp.stage_cost = cost.linearise_gradient(self)
+            # a cost may write the gradients alone (the Hessians are the last linearise's)
+            linearise_gradient = getattr(cost, "linearise_gradient", None)
+            self.qp.stage_cost = (cost.linearise(self) if linearise_gradient is None
+                                  else linearise_gradient(self))
             self.backend.refresh_gradient()
             if self._advanced_step:
                 self._advance(cost)

@@ -297,7 +297,11 @@ class Tracker:
             raise ValueError(
                 f"eta_plan: expected shape {self.cost.reference.shape}, got {np.shape(eta_plan)}"
             )
-        if not K.all_finite(np.asarray(eta_plan, dtype=float).reshape(-1)):
+        try:
+            values = np.asarray(eta_plan, dtype=float).reshape(-1)
+        except (TypeError, ValueError, OverflowError) as error:  # a string, a complex, 10**400
+            raise ValueError(f"eta_plan: expected real numbers ({error})") from None
+        if not K.all_finite(values):
             raise ValueError("eta_plan: expected finite numbers")
         self.cost.reference[:] = eta_plan
 

@@ -299,7 +299,10 @@ def read_time(t: object, previous: float = -math.inf) -> float:
     """
     if not is_real(t):
         raise ValueError(f"t: expected a number of seconds, got {t!r}")
-    value = float(t)  # type: ignore[arg-type]
+    try:
+        value = float(t)  # type: ignore[arg-type]
+    except OverflowError:  # an integer too large for a float (10**400): not finite either
+        raise ValueError("t: expected a finite time, got an integer too large for a float") from None
     if not math.isfinite(value):
         raise ValueError(f"t: expected a finite time, got {value}")
     if value < previous:

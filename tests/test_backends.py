@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 
 import dense_qp
 import numpy as np
@@ -386,6 +387,28 @@ def test_a_late_plan_through_failed_qps_rescues_fallbacks_and_cold_restarts(resc
             paths["fallback"] += direct.info.fallback
     # the paths were taken (else this test would check nothing new)
     assert paths["rescued" if rescue else "fallback"] >= 5
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_cost_without_a_gradient_only_linearisation_is_refreshed_through_linearise(backend):
+    """``RtiCore.refresh_gradient`` takes a cost's ``linearise_gradient`` where it has one
+    (the tracker's) and its full ``linearise`` otherwise: both make the same QP, to the bit,
+    and the same feedback."""
+    settings = TrackerSettings(solver=SolverSettings(backend=backend))
+    x = np.array([0.0, 0.1, 0.0])
+    trackers = Tracker(settings), Tracker(settings)
+    for tracker in trackers:
+        tracker.step(x, _moving_plan(0))
+        tracker.prepare(_moving_plan(0), plan_follows=True)
+        tracker.cost.reference[:] = _moving_plan(1)
+    full_only = types.SimpleNamespace(linearise=trackers[1].cost.linearise)
+    trackers[0].core.refresh_gradient(trackers[0].cost)
+    trackers[1].core.refresh_gradient(full_only)
+    with_gradient, with_full = (t.core.qp for t in trackers)
+    np.testing.assert_array_equal(with_gradient.cost_g, with_full.cost_g)
+    np.testing.assert_array_equal(with_gradient.cost_H, with_full.cost_H)
+    assert with_gradient.stage_cost == with_full.stage_cost
+    np.testing.assert_array_equal(trackers[0].feedback(x), trackers[1].feedback(x))
 
 
 def test_a_refused_late_plan_keeps_the_prepared_one():

@@ -20,6 +20,7 @@ from rti_mpc._kernels.condense import (
     CONDENSE_BUFFERS,
     condense,
     condensed_gradient,
+    condensed_measurement,
     condensing_kernels,
     guess_active_set,
     scale_condensed,
@@ -324,3 +325,13 @@ def test_the_warm_start_guess_marks_what_is_active_at_the_shifted_solution(seed,
     guess_active_set(w, slack, A, lower, upper, first_soft, 1e-9, bounds_only, False)
     np.testing.assert_array_equal(bounds_only[:n_var], expected[:n_var])
     np.testing.assert_array_equal(bounds_only[n_var:], -1)
+    # cold (no warm start), through condensed_measurement: the bounds start inactive, the
+    # rows' entries are all written (soft flag from first_soft on) or, without rows, left
+    f0, F, Bx, x0 = np.zeros(n_var), np.zeros((n_var, 3)), np.zeros((m, 3)), np.zeros(3)
+    for rows, rows_expected in ((True, np.where(np.arange(n_var, n_var + m) >= first_soft, 8, 0)),
+                                (False, np.full(m, -1))):
+        cold = np.full(n_var + m, -1, np.int32)
+        condensed_measurement(f0, F, lower, Bx, x0, n_var, np.zeros(n_var), lower.copy(), False,
+                              w, slack, A, upper, first_soft, 8, cold, rows)
+        np.testing.assert_array_equal(cold[:n_var], 0)
+        np.testing.assert_array_equal(cold[n_var:], rows_expected)

@@ -541,6 +541,16 @@ def test_the_gradient_only_refresh_writes_the_full_kernels_gradients_and_no_hess
     np.testing.assert_array_equal(refreshed, gradient)
     assert refreshed_cost == cost
     assert np.isnan(untouched).all()
+    # both against the tracking cost written out in numpy: sum_k ||x_k - ref_k||^2_W
+    # (the heading error wrapped) + ||u_{k-1}||^2_R, and its gradient in [x_k, u_{k-1}]
+    error = x_lin[1:] - ref[1:]
+    if heading >= 0:
+        error[:, heading] = (error[:, heading] + math.pi) % (2.0 * math.pi) - math.pi
+    inputs = w_lin[np.minimum(np.arange(N), Nc - 1)]
+    expected_cost = np.sum(state_weight[1:] * error**2) + np.sum(input_weight * inputs**2)
+    expected_gradient = np.hstack([2.0 * state_weight[1:] * error, 2.0 * input_weight * inputs])
+    np.testing.assert_allclose(refreshed, expected_gradient, rtol=1e-12, atol=1e-12)
+    assert refreshed_cost == pytest.approx(expected_cost, rel=1e-12)
     # the reference enters linearly: the Hessians were the weights, whatever the reference
     expected = np.zeros_like(hessian)
     for k in range(N):

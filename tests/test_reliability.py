@@ -600,6 +600,25 @@ def test_tracker_refuses_a_non_finite_plan_and_carries_on(bad, where):
     assert tracker.info.qp_count == settings.solver.sqp_iterations
 
 
+@pytest.mark.parametrize("bad, why", [(10**400, "int too large"), ("1.0x", "could not convert"),
+                                      (1j, "complex")], ids=["huge-int", "string", "complex"])
+def test_tracker_refuses_a_plan_entry_that_is_no_real_number_and_carries_on(bad, why):
+    """A plan given as nested lists with an entry no float can hold is refused as a
+    ValueError naming ``eta_plan`` (not numpy's OverflowError or TypeError); the tracker
+    then steps on with a valid plan."""
+    settings = TrackerSettings()
+    tracker = Tracker(settings)
+    plan = np.zeros((settings.horizon + 1, 3))
+    plan[:, 0] = np.linspace(0.0, 0.45, settings.horizon + 1)
+    tracker.step(np.zeros(3), plan)
+    poisoned: list[list[object]] = plan.tolist()
+    poisoned[2][1] = bad
+    with pytest.raises(ValueError, match=rf"^eta_plan: expected real numbers \(.*{why}"):
+        tracker.step(np.zeros(3), poisoned)
+    assert_bounded(tracker.step(np.zeros(3), plan), settings.limits)
+    assert tracker.info.status is SolverStatus.SOLVED and not tracker.info.fallback
+
+
 @pytest.mark.parametrize("rate", [False, True], ids=["box", "box+rate"])
 @pytest.mark.parametrize("nu_prev", [[5.0, 5.0, 5.0], [1e300, 0, 0]], ids=["outside-box", "huge"])
 def test_tracker_with_a_wild_previous_input_stays_bounded(rate, nu_prev):

@@ -430,3 +430,34 @@ def test_a_soft_row_with_an_upper_bound_goes_to_daqp(soft_kernel_statuses):
     assert soft_kernel_statuses == [soft_qp.UNSUPPORTED]
     got = layer.core.qp.z
     assert np.max(np.abs(got - expected)) <= 1e-6 * max(1.0, float(np.abs(expected).max()))
+
+
+def test_the_soft_kernel_reads_no_rows_entry_of_the_warm_start_guess():
+    """The soft kernel's guess writes only the bounds' entries of ``sense`` (the rows' states
+    come from its start): garbage in the rows' entries changes nothing of its solution,
+    iterations or status, and the bounds' entries are written anew."""
+    scenario = rti_mpc.load_scenario("circle").with_solver(backend="daqp")
+    controller = rti_mpc.Controller.from_scenario(scenario)
+    x = np.array(scenario.initial_state, float)
+    for n in range(40):  # near the first obstacle: clearance rows in play
+        x = controller.tracker.model.step(x, controller.step(x, n * scenario.dt), scenario.dt)
+    core = controller.replanner.core
+    backend, qp = core.backend, core.qp
+    core.prepare(controller.replanner.cost, controller._nu)
+    qp.x0[:] = x
+    saved = qp.z.copy(), qp.x.copy()
+    outcomes = []
+    for garbage in (None, 3, 11):
+        qp.z[:], qp.x[:] = saved
+        if garbage is not None:
+            backend.sense[backend.n_var:] = garbage
+            backend.sense[: backend.n_var] = -5
+        status = backend.feedback(True)
+        outcomes.append((status, backend.iterations, qp.z.copy(), qp.x.copy()))
+        assert np.all(np.isin(backend.sense[: backend.n_var], [0, 1, 3]))  # written anew
+    assert backend.soft and backend.n_var < backend.sense.shape[0]  # rows to spoil
+    assert outcomes[0][0] is rti_mpc.SolverStatus.SOLVED
+    for status, iterations, z, states in outcomes[1:]:
+        assert (status, iterations) == outcomes[0][:2]
+        np.testing.assert_array_equal(z, outcomes[0][2])
+        np.testing.assert_array_equal(states, outcomes[0][3])

@@ -218,6 +218,12 @@ def test_read_time_accepts_finite_times_not_before_the_previous(t, previous):
             read_time(t, previous)
 
 
+@pytest.mark.parametrize("t", [10**400, -10**400], ids=["plus", "minus"])
+def test_read_time_refuses_an_integer_too_large_for_a_float(t):
+    with pytest.raises(ValueError, match=r"^t: expected a finite time, got an integer too large"):
+        read_time(t)
+
+
 @pytest.mark.parametrize("t", ["1", True, 1j, None, [0.0]], ids=repr)
 def test_read_time_refuses_non_numbers(t):
     with pytest.raises(ValueError, match=r"^t: expected a number of seconds"):
