@@ -135,7 +135,7 @@ class SolverSettings:
         8.8, the tracker's 8.5 -> 6.4), the polyline's 0.93x, the feedback latency 0.77x
         and 0.89x; the accuracy against the exactly solved QP as before
         (``tests/test_accuracy.py``); every stress criterion held on OSQP
-        (``bench/results/stress.md``; the numbers in the README). 1.4 was as fast on
+        (``bench/results/stress.md``; the numbers in ``docs/performance-notes.md``). 1.4 was as fast on
         the circle and 0.94x of 1.5's step on the polyline (another run, 8 rounds), but
         rescued twice as many tracker QPs on the stress scenes dense_field and
         long_horizon (25 % of their samples on the Euler plant, against 11-14 %); 1.8
@@ -158,8 +158,8 @@ class SolverSettings:
         ``unit_scaling`` the QP is already in units near one, and on the stress scenes
         no passes held every criterion where 1, 4 and 10 passes each missed one or two,
         at 0.73-0.75x the step time of 10 on the built-ins (the latency unchanged);
-        the re-planner is somewhat less accurate, the tracker as accurate (see the
-        README).
+        the re-planner is somewhat less accurate, the tracker as accurate (see
+        ``docs/performance-notes.md``).
     unit_scaling : bool
         Solve in scaled variables instead of SI units. OSQP gets positions (and
         clearance slacks) measured in the layer's length scale (the way covered over the
