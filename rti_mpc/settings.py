@@ -135,8 +135,9 @@ class SolverSettings:
         8.8, the tracker's 8.5 -> 6.4), the polyline's 0.93x, the feedback latency 0.77x
         and 0.89x; the accuracy against the exactly solved QP as before
         (``tests/test_accuracy.py``); every stress criterion held on OSQP
-        (``bench/results/stress.md``; the numbers in ``docs/performance-notes.md``). 1.4 was as fast on
-        the circle and 0.94x of 1.5's step on the polyline (another run, 8 rounds), but
+        (``bench/results/stress.md``; the numbers in ``docs/performance-notes.md``).
+        1.4 was as fast on the circle and 0.94x of 1.5's step on the polyline (another
+        run, 8 rounds), but
         rescued twice as many tracker QPs on the stress scenes dense_field and
         long_horizon (25 % of their samples on the Euler plant, against 11-14 %); 1.8
         took 2-3 times the iterations.

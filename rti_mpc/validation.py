@@ -237,8 +237,7 @@ def read_vector(eta: object, out: np.ndarray, name: str = "eta",
         raise ValueError(f"{name}: expected {_COUNT_WORDS.get(n, n)} real numbers {what}, got {eta!r}")
     try:
         if n == 3:
-            # the hot path's measurement, as Python floats: numpy's element reads cost 0.1 us
-            # each
+            # the hot path's measurement as Python floats: a numpy element read costs 0.1 us
             a, b, c = eta.tolist() if isinstance(eta, np.ndarray) else eta  # type: ignore[misc]
             out[0] = a
             out[1] = b

@@ -380,10 +380,11 @@ def soft_feedback(f0, F, H, lower0, upper0, Bx, A, A_solved, d, e, x0, warm, fir
     What the DAQP path does, through the same kernels: the measurement's terms and the
     warm start's bounds from the shifted inputs ``w`` (:func:`condensed_measurement`
     into ``f``, ``lower`` and the bounds' entries of ``sense``: the rows' are DAQP's
-    alone, which gets them anew if it takes the QP over); the QP in ``v / d`` (:func:`scale_measurement`
-    into ``f_s``, ``lower_s``, ``upper_s``, with ``e`` the bounds' scales: ``d``, then
-    ones for the rows, which keep their units; ``H`` and ``A_solved`` are already
-    ``D H D`` and ``A D``, ``d`` ones for none); then :func:`solve_soft_qp` on the rows
+    alone, which gets them anew if it takes the QP over); the QP in ``v / d``
+    (:func:`scale_measurement` into ``f_s``, ``lower_s``, ``upper_s``, with ``e`` the
+    bounds' scales: ``d``, then ones for the rows, which keep their units; ``H`` and
+    ``A_solved`` are already ``D H D`` and ``A D``, ``d`` ones for none); then
+    :func:`solve_soft_qp` on the rows
     from ``first_soft`` (every general row: the kernel takes no hard ones) and the
     solution expanded into ``w``, ``slack`` and ``x_out`` (:func:`expand_finite`, with
     the unscaled ``A``). Returns the status (``UNSUPPORTED`` if a soft row has a finite
