@@ -76,8 +76,7 @@ class TrackingCost:
         ones the last :meth:`linearise` wrote; only the stage gradients are rewritten, to the
         bit what :meth:`linearise` would write.
         """
-        if self._bound_core is not core:
-            self._bind(core)
+        if self._bound_core is not core:  # no linearise for this core yet: it binds
             return self.linearise(core)
         return K.stage_gradient_bound(self._stage_buffers.addresses, self._heading)
 
