@@ -518,7 +518,9 @@ class ReplannerSettings(_LayerSettings):
         travel), the constraint normal is tilted to this angle toward the side the
         plan already leans to (left when exactly centred), so the plan passes on one
         side instead of stalling in front of it. This applies where the nearest
-        point is a point, a circle's centre or a segment's end; a segment lying
+        point is a point, a circle's centre or a segment's end, but not at the end of
+        a segment that runs on across the way toward that side (the tilted half-plane
+        would admit its far part: the tangent one stays there); a segment lying
         square across the path (nearest point inside it) is not tilted, since that
         would cut into it: it is a local minimum even for the converged NLP, and
         the vehicle stops in front of it, clear of it. With the tilt active the

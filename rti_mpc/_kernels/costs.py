@@ -152,6 +152,17 @@ def stage_gradient(x_lin, w_lin, ref, state_weight, input_weight, heading_index,
     return cost
 
 
+@njit(cache=True, inline="always")
+def _keeps_segment_out(nx, ny, cx, cy, ax, ay, bx, by):
+    """Whether segment ``a b`` lies behind the plane through ``c`` with normal ``n``.
+
+    Both ends on the obstacle's side (``n . (end - c) <= 0``, ``c`` its nearest point):
+    then no point of the segment, inflated by the row's right-hand side, is feasible for
+    the row; a point or a circle's centre (``a == b == c``) always is.
+    """
+    return nx * (ax - cx) + ny * (ay - cy) <= 0.0 and nx * (bx - cx) + ny * (by - cy) <= 0.0
+
+
 @njit(cache=True)
 def clearance_halfspaces(
     x_lin, ref, position_x, position_y, heading_index, obs_a, obs_b, obs_radius, obs_active,
@@ -166,10 +177,12 @@ def clearance_halfspaces(
     point is a point or a segment end, the normal is tilted to that angle toward the
     side the plan already leans to (left when exactly centred), so the plan slides
     past on one side instead of stopping in front; not where the reference has stopped
-    (a goal: nothing to pass). The travel direction is the
-    reference's, else the plan's, else the heading (state ``heading_index``, -1 for
-    none: then +x). Inactive obstacles get a zero row with ``rhs = -INF``. ``obs_a``,
-    ``obs_b`` (N+1, n_obs, 2) are the segment ends per stage (stage k reads row k).
+    (a goal: nothing to pass), and not where the tilted half-plane would hold part of a
+    segment (one running on across the way toward that side from its end). The travel
+    direction is the reference's, else the plan's, else the heading (state
+    ``heading_index``, -1 for none: then +x). Inactive obstacles get a zero row with
+    ``rhs = -INF``. ``obs_a``, ``obs_b`` (N+1, n_obs, 2) are the segment ends per stage
+    (stage k reads row k).
 
     ``side_memory`` (n_obs,) is the side each obstacle was passed on in the previous
     call (+1 left, -1 right, 0 none); a stage where the tilt acts takes that side
@@ -238,13 +251,18 @@ def clearance_halfspaces(
                         side = remembered
                     else:
                         side = 1.0 if lateral >= 0.0 else -1.0
-                    if chosen.shape[0] and chosen[o] == 0.0:
-                        chosen[o] = side
-                    tilted_any += 1
                     lateral = side * sin_tilt
                     along = -math.sqrt(1.0 - lateral * lateral)
-                    nx = along * tx + lateral * lx
-                    ny = along * ty + lateral * ly
+                    tilt_x = along * tx + lateral * lx
+                    tilt_y = along * ty + lateral * ly
+                    # a segment running on across the way toward that side would lie partly
+                    # on the tilted row's feasible side: there the tangent row stays
+                    if _keeps_segment_out(tilt_x, tilt_y, cx, cy, obs_a[k, o, 0], obs_a[k, o, 1],
+                                          obs_b[k, o, 0], obs_b[k, o, 1]):
+                        if chosen.shape[0] and chosen[o] == 0.0:
+                            chosen[o] = side
+                        tilted_any += 1
+                        nx, ny = tilt_x, tilt_y
             normals[k - 1, o, 0] = nx
             normals[k - 1, o, 1] = ny
             rhs[k - 1, o] = obs_radius[o] + margin + nx * cx + ny * cy
