@@ -558,14 +558,15 @@ def _expected_halfspace(p, travel, a, b, radius, margin, sin_tilt):
     angle = math.atan2(normal @ left, normal @ back)
     limit = math.asin(sin_tilt)
     at_end = s in (0.0, 1.0)
-    ends = []
+    reach = 0.0  # how far the segment's far end lies on the tilted row's feasible side
     if sin_tilt > 0 and at_end and abs(angle) < limit:
         turned = limit if angle >= 0 else -limit
         tilted = math.cos(turned) * back + math.sin(turned) * left
-        ends = [tilted @ (end - nearest) for end in (a, b)]
-        if max(ends) <= 0:
+        far, near = (b, a) if s == 0.0 else (a, b)
+        reach = float(tilted @ (far - near))
+        if reach <= 0:
             normal = tilted
-    return normal, radius + margin + normal @ nearest, (s, angle, limit, at_end, ends)
+    return normal, radius + margin + normal @ nearest, (s, angle, limit, at_end, reach)
 
 
 coordinate = st.floats(-20.0, 20.0)
@@ -618,11 +619,11 @@ def test_clearance_normals_follow_the_documented_tilt_rule(cases, margin, sin_ti
             if not active[o]:
                 assert np.array_equal(normals[k - 1, o], [0.0, 0.0]) and rhs[k - 1, o] == -K.INF
                 continue
-            normal, bound, (s, angle, limit, at_end, ends) = _expected_halfspace(
+            normal, bound, (s, angle, limit, at_end, reach) = _expected_halfspace(
                 x_lin[k, :2], travel, obs_a[o], obs_b[o], radius[o], margin, sin_tilt)
             # cases on a threshold could go either way in rounding: keep clear of them
             assume(abs(abs(angle) - limit) > SAFE and (at_end or SAFE < s < 1 - SAFE))
-            assume(all(e == 0.0 or abs(e) > SAFE for e in ends))
+            assume(reach == 0.0 or abs(reach) > SAFE)
             # exactly centred (the left rule) is a rounding matter here: the test below pins it
             assume(abs(angle) > SAFE and abs(abs(angle) - math.pi) > SAFE)
             assume(np.linalg.norm(x_lin[k, :2] - (obs_a[o] + s * (obs_b[o] - obs_a[o]))) > 1e-6)
@@ -646,8 +647,9 @@ def test_clearance_tilt_turns_a_dead_ahead_point_to_the_left():
     np.testing.assert_allclose(rhs[0, 0], 0.6 - 3 * math.sqrt(3) / 2, atol=1e-15)
 
 
+@pytest.mark.parametrize("near_end_first", [True, False])
 @pytest.mark.parametrize("across, tilted", [(1.4, False), (1.2, True), (-1.4, True)])
-def test_the_tilt_never_turns_a_row_into_a_segment(across, tilted):
+def test_the_tilt_never_turns_a_row_into_a_segment(across, tilted, near_end_first):
     # a wall's end 1 m ahead, 0.1 rad to the right: the plan leans left of it, so the tilt
     # turns the normal 0.35 rad to the left. A wall running on from the end across the way
     # to the left at 1.4 rad would then lie partly on the row's feasible side (its far part
@@ -660,22 +662,47 @@ def test_the_tilt_never_turns_a_row_into_a_segment(across, tilted):
     other = end + 3.0 * np.array([math.cos(across), math.sin(across)])
     normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
     chosen = np.zeros(1)
-    count = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([end], x_lin), staged([other], x_lin),
+    first, second = (end, other) if near_end_first else (other, end)  # nearest at s = 0 or 1
+    count = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([first], x_lin),
+                                   staged([second], x_lin),
                                    np.array([0.3]), np.array([True]), 0.1, math.sin(0.35),
                                    np.zeros(1), chosen, np.zeros(0), normals, rhs)
     normal = normals[0, 0]
     turned = np.array([-math.cos(0.35), math.sin(0.35)])
     if tilted:
         assert count == 1 and chosen[0] == 1.0
-        np.testing.assert_allclose(normal, turned, atol=1e-15)
+        np.testing.assert_allclose(normal, turned, atol=1e-12)
     else:
         assert count == 0 and chosen[0] == 0.0
-        np.testing.assert_allclose(normal, -end, atol=1e-15)  # the tangent plane
+        np.testing.assert_allclose(normal, -end, atol=1e-12)  # the tangent plane
     # either way no point of the wall is feasible for the row (its inflated radius 0.3 m)
     wall = end + np.linspace(0.0, 1.0, 301)[:, None] * (other - end)
     assert np.all(wall @ normal + 0.3 < rhs[0, 0])
     # what the refused tilt would have admitted
     assert tilted or np.any(wall @ turned + 0.3 >= 0.4 + turned @ end)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-20.0, 20.0), st.floats(-20.0, 20.0), st.floats(0.5, 5.0), st.floats(0.1, 4.0),
+       st.floats(-0.3, 0.3))
+def test_a_wall_running_away_ahead_is_tilted_at_either_end(x, y, distance, length, offset):
+    # travel +x; the wall's near end ``distance`` ahead (``offset`` rad off the line of sight),
+    # the wall running straight away along the travel: the tilted row keeps it out, so the
+    # tilt acts whichever end the segment lists first (its nearest point at s = 0 or s = 1,
+    # where a + 1 * (b - a) is b only up to rounding)
+    x_lin = np.zeros((2, 3))
+    x_lin[1, :2] = (x, y)
+    ref = np.zeros((2, 3))
+    ref[1, 0] = 0.1
+    near = np.array([x, y]) + distance * np.array([math.cos(offset), math.sin(offset)])
+    far = near + np.array([length, 0.0])
+    for first, second in ((near, far), (far, near)):
+        normals, rhs = np.zeros((1, 1, 2)), np.zeros((1, 1))
+        count = K.clearance_halfspaces(x_lin, ref, 0, 1, 2, staged([first], x_lin),
+                                       staged([second], x_lin), np.array([0.3]), np.array([True]),
+                                       0.1, math.sin(0.35), np.zeros(1), np.zeros(1), np.zeros(0),
+                                       normals, rhs)
+        assert count == 1
 
 
 def _dead_ahead(memory, ref_moves=True, chosen=None):

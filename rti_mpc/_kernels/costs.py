@@ -153,14 +153,17 @@ def stage_gradient(x_lin, w_lin, ref, state_weight, input_weight, heading_index,
 
 
 @njit(cache=True, inline="always")
-def _keeps_segment_out(nx, ny, cx, cy, ax, ay, bx, by):
-    """Whether segment ``a b`` lies behind the plane through ``c`` with normal ``n``.
+def _keeps_segment_out(nx, ny, s, ax, ay, bx, by):
+    """Whether segment ``a b`` lies behind the plane with normal ``n`` through its nearest end.
 
-    Both ends on the obstacle's side (``n . (end - c) <= 0``, ``c`` its nearest point):
-    then no point of the segment, inflated by the row's right-hand side, is feasible for
-    the row; a point or a circle's centre (``a == b == c``) always is.
+    The nearest end is ``s`` (0: a, 1: b); behind: the other end on the obstacle's side.
+    Then no point of the segment, inflated by its radius plus the margin, is feasible for
+    the row. Taken from the ends themselves, not from the nearest point (``a + s (b - a)``
+    is ``b`` only up to rounding); a point or a circle's centre (``a == b``) passes.
     """
-    return nx * (ax - cx) + ny * (ay - cy) <= 0.0 and nx * (bx - cx) + ny * (by - cy) <= 0.0
+    if s <= 0.0:
+        return nx * (bx - ax) + ny * (by - ay) <= 0.0
+    return nx * (ax - bx) + ny * (ay - by) <= 0.0
 
 
 @njit(cache=True)
@@ -195,10 +198,10 @@ def clearance_halfspaces(
     ``side_rule`` (n_obs,) is the side an encounter rule enforces per obstacle (see
     ``encounters.encounter_sides``; 0 none, shape (0,) for no rule): such an obstacle's
     normal is tilted to that side wherever the obstacle is ahead and the normal lies
-    inside the cone or on the other side, so a plan that has drifted to the wrong side
-    is led back around rather than kept there by the plain tangent row. Writes
-    ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns how many
-    (stage, obstacle) pairs were tilted.
+    inside the cone or on the other side (but for the segment rule above), so a plan
+    that has drifted to the wrong side is led back around rather than kept there by the
+    plain tangent row. Writes ``normals`` (N, n_obs, 2) and ``rhs`` (N, n_obs); returns
+    how many (stage, obstacle) pairs were tilted.
     """
     n_stages = x_lin.shape[0] - 1
     tilted_any = 0
@@ -257,7 +260,7 @@ def clearance_halfspaces(
                     tilt_y = along * ty + lateral * ly
                     # a segment running on across the way toward that side would lie partly
                     # on the tilted row's feasible side: there the tangent row stays
-                    if _keeps_segment_out(tilt_x, tilt_y, cx, cy, obs_a[k, o, 0], obs_a[k, o, 1],
+                    if _keeps_segment_out(tilt_x, tilt_y, s, obs_a[k, o, 0], obs_a[k, o, 1],
                                           obs_b[k, o, 0], obs_b[k, o, 1]):
                         if chosen.shape[0] and chosen[o] == 0.0:
                             chosen[o] = side
