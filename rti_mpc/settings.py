@@ -137,10 +137,9 @@ class SolverSettings:
         (``tests/test_accuracy.py``); every stress criterion held on OSQP
         (``bench/results/stress.md``; the numbers in ``docs/performance-notes.md``).
         1.4 was as fast on the circle and 0.94x of 1.5's step on the polyline (another
-        run, 8 rounds), but
-        rescued twice as many tracker QPs on the stress scenes dense_field and
-        long_horizon (25 % of their samples on the Euler plant, against 11-14 %); 1.8
-        took 2-3 times the iterations.
+        run, 8 rounds), but rescued twice as many tracker QPs on the stress scenes
+        dense_field and long_horizon (25 % of their samples on the Euler plant, against
+        11-14 %); 1.8 took 2-3 times the iterations.
     input_regularization : float
         Levenberg-Marquardt weight on the change of the free inputs from their
         linearisation point; it vanishes at a converged solution, so it damps the

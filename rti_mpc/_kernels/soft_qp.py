@@ -384,12 +384,11 @@ def soft_feedback(f0, F, H, lower0, upper0, Bx, A, A_solved, d, e, x0, warm, fir
     (:func:`scale_measurement` into ``f_s``, ``lower_s``, ``upper_s``, with ``e`` the
     bounds' scales: ``d``, then ones for the rows, which keep their units; ``H`` and
     ``A_solved`` are already ``D H D`` and ``A D``, ``d`` ones for none); then
-    :func:`solve_soft_qp` on the rows
-    from ``first_soft`` (every general row: the kernel takes no hard ones) and the
-    solution expanded into ``w``, ``slack`` and ``x_out`` (:func:`expand_finite`, with
-    the unscaled ``A``). Returns the status (``UNSUPPORTED`` if a soft row has a finite
-    upper bound; ``NON_FINITE`` if the solution is not finite, and then nothing is
-    written) and the iterations.
+    :func:`solve_soft_qp` on the rows from ``first_soft`` (every general row: the kernel
+    takes no hard ones) and the solution expanded into ``w``, ``slack`` and ``x_out``
+    (:func:`expand_finite`, with the unscaled ``A``). Returns the status
+    (``UNSUPPORTED`` if a soft row has a finite upper bound; ``NON_FINITE`` if the
+    solution is not finite, and then nothing is written) and the iterations.
     """
     n = f0.shape[0]
     # the rows' states come from the start itself (solve_soft_qp): the guess is the bounds'
