@@ -17,7 +17,7 @@ from .fused_feedback import (
     DONE,
     LAYERS,
     PLANNER_FAILED,
-    PLANNER_REFUSED,
+    PLANNER_STALLED,
     TRACKER_FAILED,
     FusedFeedback,
 )
@@ -421,7 +421,7 @@ class Controller:
             else:
                 self._replan()
                 self._track_plan(info)
-        elif stop == PLANNER_FAILED or stop == PLANNER_REFUSED:
+        elif PLANNER_FAILED <= stop <= PLANNER_STALLED:
             self._track_plan(info)  # the re-planner's feedback ended on the layers' path
         else:
             info.clearance = self.replanner.clearance

@@ -12,8 +12,9 @@ It applies where both layers' QPs go to the dense backend's box or soft kernel
 with one model for both layers, a re-plan every sample and no disturbance estimate,
 and on each sample where both layers take their one-QP path (warm, one QP a sample, no
 advanced step); any other sample takes the layers' path. A QP its kernel does not
-solve, or a solution the acceptance refuses, ends the compiled call there, and the
-layers' path goes on from that point (DAQP, a rescue, the fallback). It is built at the
+solve, a solution the acceptance refuses, or one whose plan stalls, ends the compiled
+call there, and the layers' path goes on from that point (DAQP, a rescue, the fallback,
+the stalled plan's second QP). It is built at the
 end of the first sample (the cold start), and takes each layer's kernel and iteration
 budget as its backend had them then (``DaqpBackend.box``, ``soft``: construction's).
 
@@ -38,13 +39,15 @@ if TYPE_CHECKING:  # pragma: no cover
     from .controller import Controller
 
 __all__ = ["FusedFeedback", "LAYERS", "DONE", "PLANNER_FAILED", "PLANNER_REFUSED",
-           "TRACKER_FAILED", "TRACKER_REFUSED"]
+           "PLANNER_STALLED", "TRACKER_FAILED", "TRACKER_REFUSED", "TRACKER_STALLED"]
 
 # where a feedback stopped: LAYERS, not run (the layers' path made it all), else the
 # compiled call's stop
 LAYERS = -1
 DONE, PLANNER_FAILED, PLANNER_REFUSED = F.DONE, F.PLANNER_FAILED, F.PLANNER_REFUSED
-TRACKER_FAILED, TRACKER_REFUSED = F.TRACKER_FAILED, F.TRACKER_REFUSED
+PLANNER_STALLED = F.PLANNER_STALLED
+TRACKER_FAILED, TRACKER_REFUSED, TRACKER_STALLED = (F.TRACKER_FAILED, F.TRACKER_REFUSED,
+                                                    F.TRACKER_STALLED)
 
 _CALIBRATION_NS = 5_000_000
 _SECONDS_PER_TICK: list[float] = []  # once per process
@@ -52,7 +55,7 @@ _CYCLE_COUNTER_MACHINES = ("x86_64", "amd64")
 # a layer's rescue or fallback warning points at the code that called the controller's
 # step or feedback: the frames from the function that warns (the core's _rescue or
 # _fall_back, _conclude, _feedback_made, run, Controller._feedback_checked, step or
-# feedback) up to it
+# feedback) up to it (a stalled plan's second QP adds the core's _iterate)
 _CALLER = 7
 # the order of the compiled call's out, which run() unpacks in one statement
 _OUT_ORDER = (
@@ -107,6 +110,7 @@ class FusedFeedback:
                                                         core.qp.x[0])
             tables[first + F.LAYER_SOLVE] = call.table
             tables[first + F.LAYER_ACCEPT] = core._accept_buffers
+            tables[first + F.LAYER_STALL] = core._stall_buffers
         tables[F.T_COPY] = K.BufferTable(F.COPY_BUFFERS, tracker._output, c._nu)
         tables[F.T_PUBLISH] = planner._publish_buffers
         tables[F.T_PLACE] = c._place_buffers
@@ -125,12 +129,14 @@ class FusedFeedback:
             params[first:first + 6] = call[1:7]
             params[first + F.LAYER_ADAPT] = core._adaptive
             params[first + F.LAYER_HEADING] = heading
+            params[first + F.LAYER_STAGE_WAY] = core._stage_way
         params[F.P_POSITION_X], params[F.P_POSITION_Y] = px, py
         self._params = params
         self._out = np.zeros(F.O_COUNT)
-        self._take_constants((rc._warm_start, tc._warm_start, planner.cost.preferred_side))
         self._cores = (rc, tc)
+        self._costs = (planner.cost, tracker.cost)
         self._planner_cost = planner.cost
+        self._take_constants(self._current_constants())
         self.progress = (0.0, 0.0, 0.0)
         """The last fused sample's progress [m]: moved, reference moved, lag (``record_progress``)."""
 
@@ -144,7 +150,8 @@ class FusedFeedback:
         tracker_call = getattr(tc.backend, "kernel_call", lambda: None)()
         if (planner_call is None or tracker_call is None or c._sampler is not None
                 or not c._same_models or tracker._gain > 0.0
-                or getattr(tracker.cost, "_bound_core", None) is not tc):
+                or getattr(tracker.cost, "_bound_core", None) is not tc
+                or rc._stall_buffers is None or tc._stall_buffers is None):
             return None
         # the kernel takes one set of indices for both layers
         px, py = c._px, c._py
@@ -173,16 +180,22 @@ class FusedFeedback:
                 and not (rc._gradient_pending or rc._advanced_qps or tc._advanced_qps
                          or tc._advanced_step)):
             return False
-        constants = (rc._warm_start, tc._warm_start, self._planner_cost.preferred_side)
+        constants = (rc._warm_start, tc._warm_start, self._planner_cost.preferred_side,
+                     rc._stall_check, tc._stall_check)
         if constants != self._constants:  # set anew since the build: the call takes them
             self._take_constants(constants)
         return True
 
-    def _take_constants(self, constants: tuple[bool, bool, float]) -> None:
-        """The layers' warm-start flags and the re-planner's preferred side into the params."""
+    def _current_constants(self) -> tuple[bool, bool, float, float, float]:
+        rc, tc = self._cores
+        return (rc._warm_start, tc._warm_start, self._planner_cost.preferred_side,
+                rc._stall_check, tc._stall_check)
+
+    def _take_constants(self, constants: tuple[bool, bool, float, float, float]) -> None:
+        """The layers' warm-start flags, the preferred side and the stall shares into the params."""
         p = self._params
-        (p[F.P_PLANNER + F.LAYER_WARM], p[F.P_TRACKER + F.LAYER_WARM],
-         p[F.P_PREFERRED_SIDE]) = constants
+        (p[F.P_PLANNER + F.LAYER_WARM], p[F.P_TRACKER + F.LAYER_WARM], p[F.P_PREFERRED_SIDE],
+         p[F.P_PLANNER + F.LAYER_STALL_SHARE], p[F.P_TRACKER + F.LAYER_STALL_SHARE]) = constants
         self._constants = constants
 
     def run(self, t_start: int) -> int:
@@ -216,7 +229,7 @@ class FusedFeedback:
         # re-planner's without the tracker's part of the call (its refresh counts in its
         # preparation), the tracker's that part and its own bookkeeping
         # (a value the call did not reach this time is the last call's: not read)
-        planner_failed = stop == PLANNER_FAILED or stop == PLANNER_REFUSED
+        planner_failed = PLANNER_FAILED <= stop <= PLANNER_STALLED
         if planner_failed:
             planner_start = t_start  # the call ended in the re-planner's part
         else:
@@ -225,7 +238,7 @@ class FusedFeedback:
             planner_start = t_start + int((t_end - t_planner_done) * ns)
         rc._feedback_made(planner_start, planner_offset, int(planner_status),
                           int(planner_iterations), (planner_solved - t0) * ns * 1e-9,
-                          planner_objective, _CALLER)
+                          planner_objective, _CALLER, self._costs[0], stop == PLANNER_STALLED)
         if planner_failed:
             c.replanner._publish(c._x)
             return stop
@@ -234,6 +247,6 @@ class FusedFeedback:
         tc._feedback_made(time.perf_counter_ns() - int((t_end - t_refreshed) * ns),
                           tracker_offset, int(tracker_status), int(tracker_iterations),
                           (tracker_solved - t_refreshed) * ns * 1e-9, tracker_objective,
-                          _CALLER)
+                          _CALLER, self._costs[1], stop == TRACKER_STALLED)
         self.progress = (moved, reference_moved, lag)
         return stop

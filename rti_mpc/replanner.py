@@ -388,7 +388,7 @@ class Replanner:
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, self.cost.n_halfspaces, settings.rate_limits, settings.damping,
             settings.adaptive_damping,
-            settings.length_scale,
+            settings.length_scale, stage_reference=self.cost.reference,
         )
         self._x = np.zeros(model.nx)
         self._u_prev = self.core.qp.u_prev  # the core's: its preparation copies nothing

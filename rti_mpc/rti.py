@@ -63,8 +63,8 @@ class StepInfo:
         Backend iterations summed over the step's QPs.
     qp_count : int
         QPs solved in the step: ``sqp_iterations`` (1 for a real-time iteration), plus
-        any extra iterations (``SolverSettings.extra_iterations``), plus the advanced
-        step's in the preparation (``SolverSettings.advanced_step``).
+        any extra iterations (``SolverSettings.extra_iterations``, ``stall_iterations``),
+        plus the advanced step's in the preparation (``SolverSettings.advanced_step``).
     objective : float
         Gauss-Newton model of the layer's cost at the step's solution.
     preparation_time : float
@@ -159,6 +159,11 @@ class RtiCore:
         ``settings.length_scale``): the OSQP backend measures positions in it (unit-free
         solving), and its share of one sample, ``length_scale / horizon``, is the way
         ``SolverSettings.linearisation_tolerance`` is a share of.
+    stage_reference : ndarray, shape (N+1, nx), optional
+        The layer's reference over the horizon, which the layer writes before each
+        feedback (the re-planner its reference poses, the tracker the plan it follows):
+        ``SolverSettings.stall_iterations`` compares the plan's advance with its way.
+        None (default): no stall is ever seen.
     disturbance : bool, optional
         Predict with ``f(x, u) + d``: the constant :attr:`disturbance` d, which the layer
         writes (an estimate of what its model leaves out), enters every stage's
@@ -181,6 +186,7 @@ class RtiCore:
         adaptive_damping: bool = False,
         length_scale: float = 1.0,
         disturbance: bool = False,
+        stage_reference: np.ndarray | None = None,
     ) -> None:
         if not isinstance(model, Model):
             raise ValueError(f"model: expected a Model, got {type(model).__name__}")
@@ -229,6 +235,7 @@ class RtiCore:
         # the length scale is the horizon's way at the speed bound: a share of one sample's
         self._defect_limit = (solver.linearisation_tolerance * float(length_scale)
                               / max(self.horizon, 1))
+        self._stage_way = float(length_scale) / max(self.horizon, 1)
         # a "solved" input may miss its box or rate band by this much, in its own unit: a
         # share of its bound (of 1 where it has no finite, non-zero one)
         # (input_scales are positive, so an infinite tolerance gives no check, never NaN)
@@ -256,6 +263,16 @@ class RtiCore:
             self._last_first_input, self._last_change, self._chatter_threshold, self._damping,
             self._lm_base, qp.u_lower, qp.u_upper, qp.rate_step, self._bound_slack,
         )
+        self._stall_buffers: K.BufferTable | None = None
+        if stage_reference is not None:
+            if (not isinstance(stage_reference, np.ndarray)
+                    or stage_reference.shape != qp.x.shape or stage_reference.dtype != np.float64):
+                raise ValueError(f"stage_reference: expected a float64 array of shape "
+                                 f"{qp.x.shape}, got {getattr(stage_reference, 'shape', None)}")
+            self._stall_buffers = K.BufferTable(K.PLAN_STALL_BUFFERS, qp.x, stage_reference)
+            self._stall_addresses = self._stall_buffers.addresses
+        self._stall_px, self._stall_py = qp.position_indices
+        self._take_stall_settings(solver)
         self.info = StepInfo()
         self._nominal()
         self.backend = make_backend(qp, solver)
@@ -331,8 +348,17 @@ class RtiCore:
         self._solver_settings = settings
         # one QP a sample, the real-time iteration's common case: the feedback's short path
         self._single_qp = settings.sqp_iterations == 1 and settings.extra_iterations == 0
+        self._take_stall_settings(settings)
         self._warm_start = settings.warm_start
         self._advanced_step = settings.advanced_step
+
+    def _take_stall_settings(self, settings: SolverSettings) -> None:
+        """The stall check's budget and share; none without a stage reference to judge by."""
+        judged = getattr(self, "_stall_buffers", None) is not None
+        self._stall_iterations = settings.stall_iterations if judged else 0
+        self._stall_share = settings.stall_share
+        # what the fused feedback checks: the share, 0 for no check
+        self._stall_check = settings.stall_share if self._stall_iterations > 0 else 0.0
 
     def _nominal(self) -> None:
         """The stage QP at rest at the origin, with no cost: what a backend is set up on."""
@@ -496,7 +522,7 @@ class RtiCore:
         if status is _SOLVED and not self._accept(False):
             status = _SOLVED_INACCURATE
         if status is not _SOLVED and self.rescue is not None:
-            status, _ = self._rescue(status, False, 0)
+            status, _, _ = self._rescue(status, False, 0, 0)
         self._advanced_qps += 1
         self._advanced_iterations += info.iterations
         self._advanced_qp_time += info.qp_time
@@ -572,7 +598,8 @@ class RtiCore:
         x0 : ndarray, shape (nx,)
             Measured state (heading on any branch).
         cost : Cost
-            The layer's cost (used again only for extra SQP iterations or a cold start).
+            The layer's cost (used again only for extra SQP iterations, a stalled plan's
+            second QP or a cold start).
 
         Returns
         -------
@@ -601,8 +628,9 @@ class RtiCore:
             # of iterations costs more Python than the QP's own kernels; the same steps
             # (tests/test_reliability.py runs both side by side)
             status = self.backend.feedback(self._warm_start)
-            accepted = status is _SOLVED and self._accept(self._adaptive)
-            return self._conclude(t_start, status, accepted)
+            stalled = status is _SOLVED and self._stall_iterations > 0 and self._stalls()
+            accepted = status is _SOLVED and self._accept(self._adaptive and not stalled)
+            return self._conclude(t_start, status, accepted, cost=cost, stalled=stalled)
         if cold:
             qp.z[:] = 0.0
             qp.x[:] = qp.x0
@@ -616,18 +644,33 @@ class RtiCore:
         else:
             iterations = self.solver_settings.sqp_iterations
             linearised = True
-        relinearising = 0.0
-        kept_objective = math.nan
-        unadapted = False  # the step's final inputs were not accepted through _accept
         info.iterations = self._advanced_iterations
         info.qp_count = self._advanced_qps
         info.qp_time = self._advanced_qp_time
         info.fallback = False
         info.rescued = self._advanced_rescued
-        warm = self._warm_start
         extra = 0 if cold else self.solver_settings.extra_iterations
-        planned = iterations
-        it = 0
+        stall = 0 if cold else self._stall_iterations
+        return self._iterate(t_start, cost, 0, iterations, iterations, extra, stall, linearised,
+                             math.nan, 4, 5)
+
+    def _iterate(self, t_start: int, cost: Cost, it: int, iterations: int, planned: int,
+                 extra: int, stall: int, linearised: bool, kept_objective: float,
+                 fall_back_level: int, rescue_level: int) -> StepInfo:
+        """The SQP loop from its QP ``it`` until ``iterations`` are solved; the feedback's end.
+
+        ``planned``: the QPs the sample must solve (the ones after it are optional: a
+        failure there keeps the solution before it, whose objective is
+        ``kept_objective``); ``extra`` and ``stall``: the QPs it may still add where a
+        solution strays from the model or its plan stalls; ``linearised``: QP ``it``'s
+        linearisation is made. ``fall_back_level``, ``rescue_level``: the stack levels
+        of a fallback's and a rescue's warnings from here.
+        """
+        qp = self.qp
+        info = self.info
+        warm = self._warm_start
+        relinearising = 0.0
+        unadapted = False  # the step's final inputs were not accepted through _accept
         while it < iterations:
             if not linearised:
                 t_prep = time.perf_counter_ns()
@@ -641,14 +684,14 @@ class RtiCore:
             info.qp_count += 1
             info.iterations += self.backend.iterations
             last = it == iterations - 1
-            more = False
+            strays = stalls = False
             if status is _SOLVED:
-                accepted, more = self._take(last, extra)
+                accepted, strays, stalls = self._take(last, extra, stall)
                 if not accepted:
                     status = _SOLVED_INACCURATE
             info.status = status
             if status is not _SOLVED and self.rescue is not None:
-                status, more = self._rescue(status, last, extra)
+                status, strays, stalls = self._rescue(status, last, extra, stall, rescue_level)
             if status is not _SOLVED:
                 if it >= planned:
                     # an extra QP is optional: the sample keeps the solution it had, whose
@@ -659,12 +702,15 @@ class RtiCore:
                     self.backend.reset(cold=False)
                     unadapted = True
                     break
-                self._fall_back()
+                self._fall_back(fall_back_level)
                 unadapted = True
                 break
             info.consecutive_failures = 0
-            if more:
-                extra -= 1
+            if strays or stalls:
+                if strays:
+                    extra -= 1
+                else:
+                    stall -= 1
                 iterations += 1
                 kept_objective = info.objective
             it += 1
@@ -678,7 +724,8 @@ class RtiCore:
         return info
 
     def _feedback_made(self, t_start: int, offset: float, kernel_status: int, iterations: int,
-                       solve_time: float, objective: float, stacklevel: int) -> StepInfo:
+                       solve_time: float, objective: float, stacklevel: int, cost: Cost,
+                       stalled: bool) -> StepInfo:
         """The feedback's end, its pinning, solve and acceptance made by the caller's compiled code.
 
         For the controller's fused feedback (``rti_mpc/fused_feedback.py``), which makes
@@ -701,18 +748,24 @@ class RtiCore:
         stacklevel : int
             Where a rescue's or a fallback's warning points (``warnings.warn``'s, from
             the function that warns, one frame below :meth:`_conclude`).
+        cost : Cost
+            The layer's cost (for a stalled plan's extra QP).
+        stalled : bool
+            Whether the kernel found the solved plan stalled (and so accepted it
+            without adapting the damping): the sample solves one more QP.
         """
         self._prepared = False
         self.heading_offset = offset
         status, by_kernel = self.backend.conclude_kernel(kernel_status, iterations, solve_time,
                                                          self._warm_start)
         if status is not _SOLVED:
-            accepted = False
+            accepted = stalled = False
         elif by_kernel:
             accepted = self._accepted(objective)
         else:  # solved by the backend's fallback solver: accepted here, as by feedback
-            accepted = self._accept(self._adaptive)
-        return self._conclude(t_start, status, accepted, stacklevel)
+            stalled = self._stall_iterations > 0 and self._stalls()
+            accepted = self._accept(self._adaptive and not stalled)
+        return self._conclude(t_start, status, accepted, cost, stalled, stacklevel)
 
     def _gradient_refreshed(self, stage_cost: float, seconds: float) -> None:
         """:meth:`refresh_gradient`'s end, its kernels called by the fused feedback."""
@@ -720,11 +773,13 @@ class RtiCore:
         self._gradient_pending = False
         self.info.preparation_time += seconds
 
-    def _conclude(self, t_start: int, status: SolverStatus, accepted: bool,
-                  stacklevel: int | None = None) -> StepInfo:
+    def _conclude(self, t_start: int, status: SolverStatus, accepted: bool, cost: Cost,
+                  stalled: bool, stacklevel: int | None = None) -> StepInfo:
         """The one-QP feedback's end: the step information, a rescue or the fallback.
 
-        ``stacklevel``: where their warnings point (None: where the SQP loop's do).
+        ``stalled``: the accepted plan stalls, so the SQP loop solves one more QP (see
+        ``SolverSettings.stall_iterations``). ``stacklevel``: where the warnings point
+        (None: where the SQP loop's do).
         """
         backend = self.backend
         info = self.info
@@ -735,12 +790,19 @@ class RtiCore:
         info.iterations = self._advanced_iterations + backend.iterations
         if status is _SOLVED and not accepted:
             status = _SOLVED_INACCURATE
+            stalled = False
         info.status = status
         if status is not _SOLVED and self.rescue is not None:
             # the warning points where the SQP loop's does (one frame more here)
-            status, _ = self._rescue(status, True, 0, stacklevel=stacklevel or 5)
+            status, _, stalled = self._rescue(status, True, 0, self._stall_iterations,
+                                              stacklevel=stacklevel or 5)
         if status is _SOLVED:
             info.consecutive_failures = 0
+            if stalled:
+                # the loop's second QP, as if it had solved the first (one frame deeper)
+                return self._iterate(t_start, cost, 1, 2, 1, 0, self._stall_iterations - 1,
+                                     False, info.objective, (stacklevel or 4) + 1,
+                                     (stacklevel or 5) + 1)
         else:
             self._fall_back(stacklevel=stacklevel or 4)
             if self._adaptive:
@@ -798,16 +860,27 @@ class RtiCore:
                                    self._model_offset, self._x_next)
         return defect > self._defect_limit
 
-    def _take(self, last: bool, extra: int) -> tuple[bool, bool]:
-        """Accept a solved iterate (:meth:`_accept`); whether it was, and whether to solve once more.
+    def _stalls(self) -> bool:
+        """Whether the solution's plan stalls (``SolverSettings.stall_share``).
+
+        Only called with a stall budget, which a core without a stage reference never has.
+        """
+        return K.plan_stalls_bound(self._stall_addresses, self._stall_px, self._stall_py,
+                                   self._stage_way, self._stall_share)
+
+    def _take(self, last: bool, extra: int, stall: int) -> tuple[bool, bool, bool]:
+        """Accept a solved iterate (:meth:`_accept`); whether it was, and whether one more QP follows.
 
         One more QP follows the sample's last planned one where ``extra`` allows and the
-        solution strays from the model; the damping adapts only to the final solution.
+        solution strays from the model, or else where ``stall`` allows and its plan
+        stalls; the damping adapts only to the final solution. Returns (accepted,
+        strays, stalls).
         """
-        more = last and extra > 0 and self._strays()
-        if not self._accept(self._adaptive and last and not more):
-            return False, False
-        return True, more
+        strays = last and extra > 0 and self._strays()
+        stalls = last and not strays and stall > 0 and self._stalls()
+        if not self._accept(self._adaptive and last and not (strays or stalls)):
+            return False, False, False
+        return True, strays, stalls
 
     def _accept(self, adapt: bool) -> bool:
         """Take the solved iterate in ``qp.z`` if its inputs keep their bounds (see ``bound_tolerance``).
@@ -829,12 +902,13 @@ class RtiCore:
         self.info.objective = objective
         return True
 
-    def _rescue(self, failed: SolverStatus, last: bool, extra: int,
-                stacklevel: int = 4) -> tuple[SolverStatus, bool]:
+    def _rescue(self, failed: SolverStatus, last: bool, extra: int, stall: int,
+                stacklevel: int = 4) -> tuple[SolverStatus, bool, bool]:
         """Solve the same stage QP on the rescue backend and accept it as :meth:`_take` does.
 
         Returns the status (``SOLVED`` once accepted, else ``failed``) and whether one more
-        QP follows. Only an accepted rescue counts and warns as one.
+        QP follows (:meth:`_take`'s two reasons). Only an accepted rescue counts and warns
+        as one.
         """
         info = self.info
         rescue = self.rescue
@@ -843,10 +917,10 @@ class RtiCore:
         info.qp_time += rescue.solve_time
         info.iterations += rescue.iterations
         if status is not _SOLVED:
-            return failed, False
-        accepted, more = self._take(last, extra)
+            return failed, False, False
+        accepted, strays, stalls = self._take(last, extra, stall)
         if not accepted:
-            return failed, False
+            return failed, False, False
         info.rescued = True
         info.rescue_count += 1
         if not self._rescued_last:  # once per streak of rescued steps
@@ -858,7 +932,7 @@ class RtiCore:
         # the primary's duals and adapted rho belong to the failed solve
         self.backend.reset(cold=False)
         info.status = _SOLVED
-        return _SOLVED, more
+        return _SOLVED, strays, stalls
 
     def _fall_back(self, stacklevel: int = 3) -> None:
         """Keep the linearisation point's inputs, clipped to the bounds, rolled out from x0.

@@ -309,7 +309,8 @@ FORMAT_VERSION = 2
 
 _SOLVER = ("backend", "sqp_iterations", "first_step_iterations", "max_iter", "eps_abs", "eps_rel",
            "time_limit", "polishing", "warm_start", "rescue", "scaling", "unit_scaling",
-           "bound_tolerance", "extra_iterations", "linearisation_tolerance", "advanced_step")
+           "bound_tolerance", "extra_iterations", "linearisation_tolerance", "stall_iterations",
+           "stall_share", "advanced_step")
 
 # Where each optional key's default lives: the Python field it fills. A file that omits
 # the key gets that field's default, read from the dataclass itself, so file and Python
@@ -351,6 +352,8 @@ PAPER_PROFILE: dict[str, Any] = {
     "solver.eps_abs": 1e-6,
     "solver.eps_rel": 1e-6,
     "solver.max_iter": 10000,
+    # iterated to convergence, a stalled plan needs no QP more
+    "solver.stall_iterations": 0,
 }
 """The paper's literal values, taken by every key a ``profile = "paper"`` file leaves out."""
 
@@ -654,9 +657,9 @@ def _solver_keys(table: _Table | None) -> dict[str, Any]:
             values[name] = None if word == "none" else word
         elif name in ("sqp_iterations", "first_step_iterations", "max_iter"):
             values[name] = table.integer(name, 1)
-        elif name in ("scaling", "extra_iterations"):
+        elif name in ("scaling", "extra_iterations", "stall_iterations"):
             values[name] = table.integer(name, 0)
-        elif name in ("bound_tolerance", "linearisation_tolerance"):
+        elif name in ("bound_tolerance", "linearisation_tolerance", "stall_share"):
             values[name] = table.number(name, low=0, strict=True)
         elif name in ("eps_abs", "eps_rel"):
             values[name] = table.number(name, low=0)

@@ -206,7 +206,42 @@ class SolverSettings:
         but where the re-planner can never catch up (a reference faster than the
         bounds) the extra QPs come and go with rounding, so the closed loop depends on
         it (the x25 copy ended 2-6 % of the scene off instead of 0.2 %) and the yaw
-        rate flipped more (18 times against the converged loop's 9).
+        rate flipped more (18 times against the converged loop's 9). (Measured before
+        ``stall_iterations``, whose default now takes the hairpin to 1.18 times.)
+    stall_iterations : int
+        QPs a sample may add after its last planned one when that solution's plan
+        stalls (``stall_share``): the layer is linearised again at that solution and the
+        QP solved once more. A plan halted in front of an obstacle is a poor point to
+        linearise at: at low speed the model's positions barely depend on the heading,
+        so one Gauss-Newton step from there sees little of what turning buys at speed,
+        and the real-time plan creeps along a clearance row for many samples where the
+        converged one swings past. Measured on the stress scenes (``bench/stress``,
+        DAQP, 1 against 0): the hairpin's RMS error 1.52 -> 1.18 times the converged
+        loop's (0.573 -> 0.448 m; with the current 0.911 -> 0.770 m against 0.704 m),
+        with a second QP at 17 of its 320 samples; with its two obstacles moved by up to
+        5 cm (12 scenes) a median of 1.52 -> 1.22 times, none above 1.5 (before: 7); at
+        horizons of 16, 20 and 24 stages 3.31 -> 2.01, 1.62 -> 1.17 and 1.13 -> 1.04
+        times. The other stress scenes move by under 0.02 m, the built-ins' RMS errors
+        by under 1e-4 m. An extra QP that fails (on the
+        rescue backend too) is dropped: the sample keeps the solution it had. The
+        judgement comes with every sample's solution (one kernel call); where a second
+        QP is taken the sample's feedback costs a linearisation and a QP more (about
+        twice its latency; no time budget cuts it short). 0 solves exactly
+        ``sqp_iterations`` QPs every sample (as does the paper's profile, which
+        iterates to convergence anyway). Not :attr:`ControllerInfo.stalled
+        <rti_mpc.controller.ControllerInfo.stalled>`, which watches the vehicle's
+        progress, not the plan's.
+    stall_share : float
+        What counts as stalled, in (0, 1]: a stage of the plan whose reference moves
+        at least this share of the way at the speed bound (the layer's
+        ``length_scale`` over its horizon), and whose plan advances less than this
+        share of the reference's way, or of the way at the speed bound where that is
+        shorter. So a plan that trails a reference faster than the bounds near full
+        speed is not stalled, nor is one settling onto a reference that creeps or
+        stands. Default 0.4: on the hairpin (DAQP) 0.2 gives 1.51 times the converged
+        loop's RMS error, 0.3-0.7 1.18-1.19 times, 1.0 1.52 (its reference, at 2.4 m/s
+        against a 2.5 m/s bound, is never judged); under OSQP the hairpin's yaw-rate
+        sign flips read 2 at 0.3 and 0.5 and 1 at 0.4 and 0.7 (the converged loop's 1).
     advanced_step : bool
         The advanced-step real-time iteration (AS-RTI, as in acados): the preparation
         solves the prepared QP once at the predicted state, the shifted previous
@@ -222,7 +257,8 @@ class SolverSettings:
         stress set met; but on the hairpin with a 0.2 m/s current the loop settles 8-10
         cm further off the way back and its yaw rate weaves slowly about zero (4-5 sign
         flips against the converged loop's 2, |r| under 0.2 rad/s), so it is not the
-        default. The built-ins barely move
+        default (measured before ``stall_iterations``, whose default now takes the
+        hairpin to 1.18 times without this option). The built-ins barely move
         (DAQP: circle RMS 0.6017 -> 0.6021 m, polyline 0.344 -> 0.337 m; OSQP 0.6018 ->
         0.6022 and 0.340 -> 0.335 m); alternating closed loops: step 1.4-1.5x, feedback
         latency 0.84-1.05x.
@@ -268,6 +304,8 @@ class SolverSettings:
     bound_tolerance: float = 1e-3
     extra_iterations: int = 0
     linearisation_tolerance: float = 0.01
+    stall_iterations: int = 1
+    stall_share: float = 0.4
     advanced_step: bool = False
     relaxation: float = 1.5
 
@@ -283,6 +321,11 @@ class SolverSettings:
         count(f"{owner}.first_step_iterations", self.first_step_iterations, 1)
         count(f"{owner}.max_iter", self.max_iter, 1)
         count(f"{owner}.extra_iterations", self.extra_iterations, 0)
+        count(f"{owner}.stall_iterations", self.stall_iterations, 0)
+        share = positive(f"{owner}.stall_share", self.stall_share)
+        if share > 1.0:
+            raise ValueError(f"{owner}.stall_share: expected a share in (0, 1], got {share!r}")
+        object.__setattr__(self, "stall_share", share)
         flag(f"{owner}.advanced_step", self.advanced_step)
         object.__setattr__(self, "linearisation_tolerance", positive(
             f"{owner}.linearisation_tolerance", self.linearisation_tolerance))

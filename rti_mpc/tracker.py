@@ -121,6 +121,7 @@ class Tracker:
             model, settings.horizon, settings.control_horizon, settings.dt, settings.solver,
             settings.R_delta, 0, settings.rate_limits, settings.damping, settings.adaptive_damping,
             settings.length_scale, disturbance=self._gain > 0.0,
+            stage_reference=self.cost.reference,
         )
         # the disturbance estimate (TrackerSettings.disturbance_time_constant): updated at
         # each measurement, handed to the core at the next preparation, so a sample's QP,

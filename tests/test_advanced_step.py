@@ -33,7 +33,10 @@ _TOLERANCE = {"daqp": 0.0, "osqp": 1e-6}
 
 
 def _hairpin(backend: str = "daqp") -> rti_mpc.Scenario:
-    return rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(backend=backend)
+    # the advanced step alone: a stalled plan's QP (stall_iterations) would add a QP to
+    # some samples of one layer and not of the layer it is compared with
+    return rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(backend=backend,
+                                                                          stall_iterations=0)
 
 
 # (backend, OSQP's equilibration passes or None for the default, rescues expected): with 10
@@ -291,12 +294,14 @@ def _load_runner():
 
 
 def test_on_the_hairpin_the_advanced_step_meets_the_stress_rms_criterion():
-    """The default's one Gauss-Newton step per sample decides to back out of the U a
-    sample late (1.515 times the converged loop's RMS, a strict xfail in test_stress); one
-    more in the preparation decides in time. Measured: 1.20x."""
+    """One Gauss-Newton step per sample decides to back out of the U a sample late (1.515
+    times the converged loop's RMS before a stalled plan's QP, ``stall_iterations``, was
+    the default); one more in the preparation decides in time. Measured: 1.20x without
+    the stalled plan's QP."""
     run = _load_runner()
+    # the advanced step alone, without a stalled plan's QP (which passes the hairpin itself)
     row = run.evaluate("hairpin", SCENES / "hairpin.toml", "daqp", "euler", steps=320,
-                       advanced_step=True)
+                       advanced_step=True, solver=dict(stall_iterations=0))
     for criterion in run.CRITERIA:
         assert row["criteria"][criterion]["ok"] is not False, (criterion, row["criteria"][criterion])
     assert row["rt"]["rms_m"] <= 1.3 * row["conv"]["rms_m"]

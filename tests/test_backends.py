@@ -192,12 +192,14 @@ def test_daqp_closed_loop_holds_clearance_without_fallbacks(name):
 def _first_release(name):
     """The built-in with the first release's formulation: the defaults changed since (the
     memoryless side choice, no Levenberg-Marquardt damping, OSQP in SI units with its
-    10 equilibration passes and its own relaxation, 1.6) put back."""
+    10 equilibration passes and its own relaxation, 1.6, one QP a sample even where the
+    plan stalls) put back."""
     scenario = rti_mpc.load_scenario(name)
 
     def first(settings, **changes):
         solver = dataclasses.replace(settings.solver, unit_scaling=False, scaling=10,
-                                     bound_tolerance=math.inf, relaxation=1.6)
+                                     bound_tolerance=math.inf, relaxation=1.6,
+                                     stall_iterations=0)
         return dataclasses.replace(settings, damping=(0.0, 0.0, 0.0), solver=solver, **changes)
     return dataclasses.replace(scenario, replanner=first(scenario.replanner, side_hysteresis=False),
                                tracker=first(scenario.tracker))

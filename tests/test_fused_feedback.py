@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import rti_mpc
+from rti_mpc import _kernels as K
 from rti_mpc._kernels import fused as F
 from rti_mpc.fused_feedback import LAYERS, FusedFeedback, seconds_per_tick
 from rti_mpc.model import euler_step
@@ -52,7 +53,7 @@ def _controller(name, fused, **solver):
     return scenario, controller
 
 
-def _loop(name, fused, steps=None, split=False, tamper=None, **solver):
+def _loop(name, fused, steps=None, split=False, tamper=None, tamper_step=1, **solver):
     """Positions, inputs, untimed step information and warnings of a closed loop; the fused runs."""
     scenario, controller = _controller(name, fused, **solver)
     runs = []
@@ -69,7 +70,7 @@ def _loop(name, fused, steps=None, split=False, tamper=None, **solver):
     rows = []
     try:
         for k in range(steps or scenario.steps):
-            if k == 1 and tamper is not None:
+            if k == tamper_step and tamper is not None:
                 tamper(controller)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
@@ -108,8 +109,10 @@ def test_the_fused_feedback_is_the_layers_path_to_the_bit(name, steps, split):
     fused, runs, controller = _loop(name, True, steps=steps, split=split)
     layers, no_runs, reference = _loop(name, False, steps=steps, split=split)
     _same(fused, layers)
-    # every sample but the cold first one went through the compiled call, to its end
-    assert len(runs) == len(fused) - 1 and set(runs) == {F.DONE}
+    # every sample but the cold first one went through the compiled call, to its end or
+    # (where a plan stalls) to the layers' path for the second QP
+    assert len(runs) == len(fused) - 1 and F.DONE in runs
+    assert set(runs) <= {F.DONE, F.PLANNER_STALLED, F.TRACKER_STALLED}
     assert controller._fused is not None and reference._fused is None and not no_runs
     # compiled at the build for the very types of the calls: no compile in a latency
     assert len(F.controller_feedback.signatures) == 1
@@ -147,6 +150,50 @@ def test_a_stop_of_the_compiled_call_goes_on_as_the_layers_path(tamper, stop, sh
     # fallback's cold restart take the layers' path)
     made = [s for s in runs if s != LAYERS]
     assert len(made) >= 10 and sum(s == stop for s in made) >= share * len(made)
+
+
+def _stalling(layer):
+    # before the build: the layer judges its plan against a reference 1 km a stage ahead,
+    # as due 100 m a stage (its "speed bound"), all of it (a share of 1): every plan stalls
+    def tamper(controller):
+        core = getattr(controller, layer).core
+        racing = np.zeros(core.qp.x.shape)
+        racing[:, controller._px] = 1000.0 * np.arange(racing.shape[0])
+        core._stall_buffers = K.BufferTable(K.PLAN_STALL_BUFFERS, core.qp.x, racing)
+        core._stall_addresses = core._stall_buffers.addresses
+        core._stall_share = core._stall_check = 1.0
+        core._stage_way = 100.0
+    return tamper
+
+
+@pytest.mark.parametrize("layer, stop", [("replanner", F.PLANNER_STALLED),
+                                         ("tracker", F.TRACKER_STALLED)])
+def test_a_stalled_plan_leaves_the_compiled_call_for_its_second_qp(layer, stop):
+    fused, runs, controller = _loop("circle", True, steps=60, tamper=_stalling(layer),
+                                    tamper_step=0)
+    layers, _, _ = _loop("circle", False, steps=60, tamper=_stalling(layer), tamper_step=0)
+    _same(fused, layers)
+    made = [s for s in runs if s != LAYERS]
+    assert len(made) >= 50 and all(s == stop for s in made)
+    # each of those samples solved the second QP (its step information says two)
+    assert getattr(controller.info, layer).qp_count == 2
+    assert getattr(controller.info, "replanner" if layer == "tracker" else "tracker").qp_count == 1
+
+
+@pytest.mark.parametrize("changes, share", [(dict(stall_share=0.7), 0.7),
+                                            (dict(stall_iterations=0), 0.0)])
+def test_stall_settings_set_anew_reach_the_compiled_call(changes, share):
+    _, _, controller = _loop("circle", True, steps=3)
+    fused = controller._fused
+    default = rti_mpc.SolverSettings().stall_share
+    for slot in (F.P_PLANNER, F.P_TRACKER):
+        assert fused._params[slot + F.LAYER_STALL_SHARE] == default
+    core = controller.tracker.core
+    core.solver_settings = dataclasses.replace(core.solver_settings, **changes)
+    controller.prepare(3 * controller.tracker.settings.dt)
+    assert fused.ready()
+    assert fused._params[F.P_TRACKER + F.LAYER_STALL_SHARE] == share
+    assert fused._params[F.P_PLANNER + F.LAYER_STALL_SHARE] == default
 
 
 def test_the_unsolved_qps_went_to_daqp_and_the_refused_to_the_fallback():
@@ -207,6 +254,38 @@ def test_a_fallback_s_warning_points_at_the_controller_s_caller():
         if k == 2:
             assert controller.info.tracker.fallback
             assert [w.filename for w in caught] == [__file__], [str(w.message) for w in caught]
+
+
+def _rescue_warnings(layer, fused, stalls):
+    """Where the rescue warnings of a circle's sample 2 point: that sample's QPs in
+    ``layer`` fail on DAQP and OSQP rescues them; with ``stalls`` every plan stalls."""
+    scenario, controller = _controller("circle", fused, rescue="osqp")
+    if stalls:
+        _stalling(layer)(controller)
+    core = getattr(controller, layer).core
+    solve = core.backend.feedback
+    x = np.array(scenario.initial_state, float)
+    for k in range(3):
+        if k == 2:
+            core.backend.feedback = lambda warm: rti_mpc.SolverStatus.MAX_ITER_REACHED
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            x = euler_step(x, controller.step(x, k * scenario.dt), scenario.dt)
+        core.backend.feedback = solve
+    info = getattr(controller.info, layer)
+    assert info.qp_count == (2 if stalls else 1) and info.rescued and not info.fallback
+    assert (controller._fused is not None) is fused
+    return [(w.filename, w.lineno) for w in caught]
+
+
+@pytest.mark.parametrize("layer", ["replanner", "tracker"])
+def test_a_stalled_plan_s_rescued_second_qp_warns_where_any_rescue_does(layer):
+    """Through the compiled call the warning points at the controller's caller (here); on
+    the layers' path where that path's rescues point (one warning a streak, either way)."""
+    fused = _rescue_warnings(layer, True, stalls=True)
+    assert [name for name, _ in fused] == [__file__]
+    assert _rescue_warnings(layer, False, stalls=True) == _rescue_warnings(layer, False,
+                                                                           stalls=False)
 
 
 def test_the_fused_feedback_reports_the_layers_times():

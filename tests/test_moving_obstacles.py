@@ -104,9 +104,10 @@ def test_builtin_scenes_are_bit_identical_to_before_moving_obstacles():
     recorded = sorted({key.rsplit("_", 1)[0] for key in before.files})
     assert {"circle", "polyline"} <= set(recorded)
     for name in recorded:  # the built-ins that existed then (static obstacles only)
-        # recorded with OSQP in SI units, equilibrated (10 passes), at OSQP's own relaxation
-        result = simulate(rti_mpc.load_scenario(name).with_solver(unit_scaling=False, scaling=10,
-                                                                  relaxation=1.6))
+        # recorded with OSQP in SI units, equilibrated (10 passes), at OSQP's own relaxation,
+        # one QP a sample (no stalled plan's second)
+        result = simulate(rti_mpc.load_scenario(name).with_solver(
+            unit_scaling=False, scaling=10, relaxation=1.6, stall_iterations=0))
         for field in ("states", "inputs", "clearance"):
             np.testing.assert_array_equal(getattr(result, field), before[f"{name}_{field}"],
                                           err_msg=f"{name} {field}")

@@ -70,13 +70,15 @@ def test_every_sample_is_the_controller_before_this_feature(name):
 
     Recorded before the unit-free QP became the default: the SI-unit QP, equilibrated by
     OSQP (10 passes) with OSQP's own relaxation (1.6), without the bound check of "solved"
-    inputs, is put back. The circle (OSQP) is the recording to the bit; otter-circle (DAQP)
+    inputs, is put back, and so is one QP a sample where a plan stalls (the Otter's, from
+    rest). The circle (OSQP) is the recording to the bit; otter-circle (DAQP)
     to 1e-9 of each field's largest value, because the dense backend's condensing has summed in another order
     since (a backward recursion for the Hessian: 2e-13 m and 5e-11 N apart over the whole
     run when it came in).
     """
     scenario = load_scenario(name).with_solver(unit_scaling=False, scaling=10,
-                                                bound_tolerance=math.inf, relaxation=1.6)
+                                                bound_tolerance=math.inf, relaxation=1.6,
+                                                stall_iterations=0)
     if name in RECORDED_REPLANNER:  # the file has re-planned more slowly since
         scenario = dataclasses.replace(scenario, replanner=dataclasses.replace(
             scenario.replanner, **RECORDED_REPLANNER[name]))

@@ -281,6 +281,10 @@ def _cases():
                  [c for c in _POSITIVE_BAD if c[0] != "inf"] + [("None", None)]))
     # 0 extra QPs is valid (a fixed number of QPs per sample)
     spec.append(("SolverSettings", "extra_iterations", [c for c in _COUNT_BAD if c[0] != "zero"]))
+    spec.append(("SolverSettings", "stall_iterations", [c for c in _COUNT_BAD if c[0] != "zero"]))
+    # a share: above 1 would call a plan at the reference's own pace stalled
+    spec.append(("SolverSettings", "stall_share",
+                 _POSITIVE_BAD + [("None", None), ("above-one", 1.5)]))
     spec.append(("SolverSettings", "time_limit", _POSITIVE_BAD))  # None: no limit, valid
     for f in ("polishing", "warm_start", "advanced_step"):
         spec.append(("SolverSettings", f, _BOOL_BAD))
@@ -856,6 +860,7 @@ def test_the_rescue_backend_solves_what_osqp_fails_on(name):
     reference = Controller.from_scenario(dataclasses.replace(scenario, replanner=daqp_replanner))
     faulty.replanner.core.backend._solver.update_settings(**MAX_ITER_FAULT)
     eta = np.array(scenario.initial_state, dtype=float)
+    qps = []
     for n in range(120):
         t = n * scenario.dt
         nu = faulty.step(eta, t).copy()
@@ -863,10 +868,13 @@ def test_the_rescue_backend_solves_what_osqp_fails_on(name):
         info = faulty.info.replanner
         assert info.rescued and not info.fallback and info.status is SolverStatus.SOLVED
         np.testing.assert_allclose(faulty.plan, reference.plan, rtol=0, atol=1e-9)
+        qps.append(info.qp_count)
         eta = euler_step(eta, nu, scenario.dt)
-    # the first, cold step solves first_step_iterations QPs, every one rescued
+    # every QP rescued: the first, cold step's first_step_iterations, one a sample after
+    # it, two where a plan stalls
     first = scenario.replanner.solver.first_step_iterations
-    assert faulty.info.replanner.rescue_count == 120 + first - 1
+    assert qps[0] == first and set(qps[1:]) <= {1, 2}
+    assert faulty.info.replanner.rescue_count == sum(qps)
     assert faulty.info.replanner.fallback_count == 0
 
 

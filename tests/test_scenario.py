@@ -354,6 +354,10 @@ REFUSALS = [
            id=f"linearisation-tolerance-{v!r}") for v in (0.0, -0.01, INF)],
     *[case("replanner.solver.extra_iterations", ("replanner.solver", {"extra_iterations": v}),
            id=f"extra-iterations-{v!r}") for v in (-1, 1.5, "1")],
+    *[case("solver.stall_iterations", ("solver", {"stall_iterations": v}),
+           id=f"stall-iterations-{v!r}") for v in (-1, 1.5, "1")],
+    *[case("tracker.solver.stall_share", ("tracker.solver", {"stall_share": v}),
+           id=f"stall-share-{v!r}") for v in (0.0, -0.3, 1.5, INF, "0.3")],
     *[case("tracker.disturbance_time_constant", ("tracker.disturbance_time_constant", v),
            id=f"disturbance-time-constant-{v!r}") for v in (0.0, -2.0, "10")],
     # version 2 vehicle keys in the wrong places (dynamic vehicles: tests/test_fossen.py,
@@ -536,7 +540,7 @@ def test_file_defaults_are_the_dataclass_defaults():
 
 PAPER = {"obstacle_range": INF, "hard_clearance": False, "zeta": 0.01, "R_delta": (0.0, 0.0, 0.0)}
 PAPER_SOLVER = dict(sqp_iterations=20, first_step_iterations=20, eps_abs=1e-6, eps_rel=1e-6,
-                    max_iter=10000)
+                    max_iter=10000, stall_iterations=0)
 
 
 def test_paper_profile_fills_the_omitted_keys_with_the_papers_values(tmp_path):
@@ -790,6 +794,14 @@ def test_solver_unit_scaling_key_per_layer(tmp_path):
     data = mutate(VALID, [("tracker.solver", {"unit_scaling": False})])
     scenario = load_scenario(write(tmp_path, data, "unit.toml"))
     assert not scenario.tracker.solver.unit_scaling and scenario.replanner.solver.unit_scaling
+
+
+def test_solver_stall_keys_per_layer(tmp_path):
+    data = mutate(VALID, [("solver", {"stall_share": 0.5}),
+                          ("tracker.solver", {"stall_iterations": 0})])
+    scenario = load_scenario(write(tmp_path, data, "stall.toml"))
+    assert (scenario.replanner.solver.stall_iterations, scenario.tracker.solver.stall_iterations) == (1, 0)
+    assert scenario.replanner.solver.stall_share == scenario.tracker.solver.stall_share == 0.5
 
 
 def test_solver_check_and_extra_iteration_keys(tmp_path):

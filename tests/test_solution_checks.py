@@ -7,9 +7,12 @@
 - ``SolverSettings.extra_iterations``: where the solution's positions stray from the
   model by more than ``linearisation_tolerance`` of a sample's way, the sample solves a
   second QP, exactly as a layer with one more SQP iteration would.
+- ``SolverSettings.stall_iterations``: where the solution's plan stalls (a stage advancing
+  less than ``stall_share`` of its due), likewise.
 
 The references are computed here: the shifted, clipped previous inputs in numpy; the
-defect from :func:`rti_mpc.model.euler_step`; a layer that runs one more SQP iteration.
+defect from :func:`rti_mpc.model.euler_step`; the stall from the plan's and the
+reference's stage ways in numpy; a layer that runs one more SQP iteration.
 """
 
 from __future__ import annotations
@@ -21,10 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from closed_loop import replanner
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 import rti_mpc
 from rti_mpc import SolverSettings, Tracker, TrackerSettings
-from rti_mpc._kernels import position_defect
+from rti_mpc._kernels import plan_stalls, position_defect
 from rti_mpc._kernels.sparse import scale_iterate, unscale_iterate
 from rti_mpc.backends import SolverStatus
 from rti_mpc.backends.osqp_backend import OsqpBackend
@@ -179,9 +185,14 @@ def test_position_defect_against_the_model_step():
         np.hypot(0.02, 0.01), rel=1e-9)
 
 
-def _hairpin_measurements():
-    """The hairpin stress scene's closed loop: measured states and applied inputs."""
-    scenario = rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(backend="daqp")
+def _hairpin_measurements(**solver):
+    """The hairpin stress scene's closed loop: measured states and applied inputs.
+
+    Without a stalled plan's QP unless ``solver`` says otherwise: the extra iterations'
+    tests see theirs alone.
+    """
+    scenario = rti_mpc.load_scenario(str(SCENES / "hairpin.toml")).with_solver(
+        backend="daqp", **{"stall_iterations": 0, **solver})
     result = rti_mpc.simulate(scenario, steps=200)
     return scenario, result.states, result.inputs
 
@@ -212,23 +223,33 @@ def test_an_extra_iteration_is_one_more_sqp_iteration_where_the_model_strays(bac
     assert triggered is not None and triggered > 1  # the turn, not the cold start
 
 
-def test_a_failed_extra_qp_keeps_the_sample_s_solution():
-    """An extra QP that fails (no rescue) is no fallback: the sample keeps its first solution,
-    so the layer retraces one without extra QPs to the bit (DAQP keeps no duals to reset)."""
-    scenario, states, inputs = _hairpin_measurements()
-    extra = replanner(scenario, extra_iterations=1, rescue=None)
-    single = replanner(scenario, rescue=None)
+@pytest.mark.parametrize("trigger", ["extra", "stall"])
+def test_a_failed_extra_qp_keeps_the_sample_s_solution(trigger):
+    """An extra QP that fails (no rescue), where the model strays or where the plan stalls,
+    is no fallback: the sample keeps its first solution, so the layer retraces one without
+    extra QPs to the bit (DAQP keeps no duals to reset)."""
+    if trigger == "extra":
+        scenario, states, inputs = _hairpin_measurements()
+        extra = replanner(scenario, extra_iterations=1, rescue=None)
+        single = replanner(scenario, rescue=None)
+    else:
+        scenario, states, inputs = _hairpin_measurements(stall_iterations=1)
+        extra = replanner(scenario, rescue=None)
+        single = replanner(scenario, rescue=None, stall_iterations=0)
     solve, core = extra.core.backend.feedback, extra.core
+    solved = [0]  # QPs of this sample
 
     def failing_second(warm_start):
-        # after the cold first sample (its QPs are planned ones), every QP past the first fails
-        if core.info.steps >= 1 and core.info.qp_count >= 1:
+        solved[0] += 1
+        # after the cold first sample (its QPs are planned ones), a sample's second QP fails
+        if core.info.steps >= 1 and solved[0] >= 2:
             return SolverStatus.MAX_ITER_REACHED
         return solve(warm_start)
     core.backend.feedback = failing_second
     tried = 0
     for n in range(states.shape[0] - 1):
         t, u_prev = n * scenario.dt, inputs[n - 1] if n else np.zeros(3)
+        solved[0] = 0
         plan = extra.step(states[n], t, u_prev).copy()
         tried += n > 0 and extra.info.qp_count == 2
         assert np.array_equal(plan, single.step(states[n], t, u_prev))
@@ -268,6 +289,118 @@ def test_no_extra_iteration_with_zero_budget_and_a_few_in_the_hairpin():
     assert counts[0][2] == 0 and counts[0][1] == len(qps)
     # the turn only: measured 5 of 199 samples at the default tolerance
     assert 0 < counts[1][2] <= 0.1 * len(qps)
+
+
+# --------------------------------------------------------------------------- stalled plans
+
+
+def _stalls(plan, reference, stage_way, share):
+    """The stall rule in numpy: stages whose reference moves at least share * stage_way and
+    whose plan advances less than share of the shorter of the two ways."""
+    plan_way = np.hypot(*np.diff(plan[:, :2], axis=0).T)
+    reference_way = np.hypot(*np.diff(reference[:, :2], axis=0).T)
+    judged = reference_way >= share * stage_way
+    return bool(np.any(judged & (plan_way < share * np.minimum(reference_way, stage_way))))
+
+
+@st.composite
+def _plans(draw):
+    n = draw(st.integers(2, 12))
+    way = st.floats(0.0, 0.3, allow_nan=False)
+    angle = st.floats(-math.pi, math.pi, allow_nan=False)
+    rows = []
+    for _ in range(2):
+        steps = np.array([draw(way) for _ in range(n)])
+        headings = np.array([draw(angle) for _ in range(n)])
+        xy = np.vstack([[draw(st.floats(-50, 50)), draw(st.floats(-50, 50))],
+                        np.column_stack([steps * np.cos(headings), steps * np.sin(headings)])])
+        rows.append(np.column_stack([np.cumsum(xy, axis=0), np.zeros(n + 1)]))
+    return rows[0], rows[1], draw(st.floats(0.01, 0.3)), draw(st.floats(0.05, 1.0))
+
+
+@hypothesis_settings(max_examples=300, deadline=None)
+@given(_plans())
+def test_the_stall_kernel_is_the_rule(case):
+    plan, reference, stage_way, share = case
+    assert plan_stalls(plan, reference, 0, 1, stage_way, share) == _stalls(
+        plan, reference, stage_way, share)
+
+
+@pytest.mark.parametrize("plan_speed, reference_speed, stalled", [
+    (0.0, 2.4, True),     # halted, the reference at speed
+    (0.9, 2.4, False),    # 0.9 m/s against a due of 2.4: above 0.3 of it
+    (0.6, 2.4, True),
+    (2.0, 5.0, False),    # trailing a reference faster than the bound (2.5 m/s) near the bound
+    (0.6, 5.0, True),     # ... or far below it: the due is the bound's way
+    (0.0, 0.5, False),    # a reference creeping at a fifth of the bound is not judged
+    (0.0, 0.0, False),
+])
+def test_what_counts_as_a_stall(plan_speed, reference_speed, stalled):
+    dt, share, stage_way = 0.05, 0.3, 2.5 * 0.05
+    t = np.arange(13) * dt
+    plan = np.column_stack([plan_speed * t, np.zeros(13), np.zeros(13)])
+    reference = np.column_stack([reference_speed * t, np.ones(13), np.zeros(13)])
+    assert plan_stalls(plan, reference, 0, 1, stage_way, share) is stalled
+
+
+def test_a_stalled_plan_gets_one_more_sqp_iteration():
+    """Where the default's plan stalls (the hairpin's, in front of the obstacle inside the
+    U) its sample solves exactly what a layer with two SQP iterations there solves."""
+    scenario, states, inputs = _hairpin_measurements(stall_iterations=1)
+    stalling = replanner(scenario)
+    plain = replanner(scenario, stall_iterations=0)
+    assert stalling.core.solver_settings.stall_iterations == 1  # the default
+    seen = []
+    for n in range(states.shape[0] - 1):
+        t, u_prev = n * scenario.dt, inputs[n - 1] if n else np.zeros(3)
+        last = plain.core.solver_settings
+        probe = stalling.step(states[n], t, u_prev).copy()
+        if n and stalling.info.qp_count == 2:
+            seen.append(n)
+            plain.core.solver_settings = dataclasses.replace(last, sqp_iterations=2)
+        np.testing.assert_array_equal(probe, plain.step(states[n], t, u_prev))
+        plain.core.solver_settings = last
+    # the dance in front of the point obstacle, 5.7-6.9 s into the run, and nowhere else
+    times = np.array(seen) * scenario.dt
+    assert 3 <= len(seen) <= 0.1 * states.shape[0] and times.min() > 5.5 and times.max() < 7.0
+
+
+def test_a_stall_qp_follows_only_a_stalled_plan():
+    """Each sample's first solution is judged by the numpy rule on the very arrays the core
+    judges, and a second QP is solved exactly where the rule says stalled."""
+    scenario, states, inputs = _hairpin_measurements(stall_iterations=1)
+    layer = replanner(scenario)
+    core, share = layer.core, scenario.replanner.solver.stall_share
+    verdicts = []
+    judged = core._stalls
+
+    def spy():
+        verdict = judged()
+        assert verdict is _stalls(core.qp.x, layer.cost.reference, core._stage_way, share)
+        verdicts.append(verdict)
+        return verdict
+    core._stalls = spy
+    stalled = 0
+    for n in range(states.shape[0] - 1):
+        verdicts.clear()
+        layer.step(states[n], n * scenario.dt, inputs[n - 1] if n else np.zeros(3))
+        if n:  # the cold first sample solves first_step_iterations QPs and judges none
+            # one judgement a sample (its first QP's; a budget of 1 judges no more)
+            assert verdicts == [layer.info.qp_count == 2], n
+            stalled += verdicts[0]
+    assert stalled >= 3
+
+
+@pytest.mark.parametrize("budget", [0, 1, 2])
+def test_the_stall_budget_bounds_the_qps_of_a_sample(budget):
+    scenario, states, inputs = _hairpin_measurements(stall_iterations=1)
+    layer = replanner(scenario, stall_iterations=budget)
+    counts = []
+    for n in range(states.shape[0] - 1):
+        layer.step(states[n], n * scenario.dt, inputs[n - 1] if n else np.zeros(3))
+        counts.append(layer.info.qp_count)
+    # past the cold first sample: up to the budget's QPs more where the plan stalls
+    assert max(counts[1:]) == 1 + budget
 
 
 # --------------------------------------------------------------------------- scaled iterates

@@ -52,14 +52,11 @@ BACKENDS = ("osqp", "daqp")
 # (the x25 copy froze, 42 % of the scene size off); before the side hysteresis (fc966c7)
 # hairpin/daqp failed "yaw_flips" (21 against 1); before the adaptive damping, hairpin/osqp
 # (9 against 1) and fast_reference on both backends (59 in 60 steps against 0) failed
-# "yaw_flips": those cases now guard the fixes.
-KNOWN_FAILURES = {
-    ("hairpin", "daqp", "rms"):
-        "RMS 0.573 m against 0.378 m converged: 1.515x (limit 1.5x; marginal). One "
-        "Gauss-Newton step per sample decides a sample late to back out of the U: "
-        "SolverSettings(advanced_step=True) passes (1.20x, tests/test_advanced_step.py) but "
-        "makes the hairpin with a current weave its yaw rate (see its docstring)",
-}
+# "yaw_flips"; before the stalled plan's second QP (SolverSettings.stall_iterations)
+# hairpin/daqp failed "rms" (0.573 m against 0.378 m converged, 1.515x): those cases now
+# guard the fixes. Nothing fails today; a criterion that does goes here, with what was
+# measured.
+KNOWN_FAILURES: dict[tuple[str, str, str], str] = {}
 
 _ROWS: dict[tuple[str, str], dict] = {}
 

@@ -49,8 +49,9 @@ RTI = "rti_mpc"
 RTI_CONVERGED = "rti_mpc converged"
 RTI_DAQP = "rti_mpc, DAQP backend"
 RTI_QPSOLVERS = "rti_mpc, qpsolvers:clarabel backend"
+# exactly 10 SQP iterations: no stalled plan's 11th (stall_iterations)
 CONVERGED_SOLVER = rti_mpc.SolverSettings(sqp_iterations=10, eps_abs=1e-6, eps_rel=1e-6,
-                                          max_iter=20000)
+                                          max_iter=20000, stall_iterations=0)
 
 
 # --------------------------------------------------------------------------- runs

@@ -67,9 +67,11 @@ RMS_RATIO = 1.5            # RMS position error against the converged loop
 SCALED_TOLERANCE = 0.01    # largest position difference / scene size
 FLIP_DEADBAND = 0.05       # rad/s: smaller yaw rates are "straight", not a side
 
-# plain SQP: a preparation QP (advanced_step) would only be a 31st iteration at a guess
+# plain SQP: a preparation QP (advanced_step) would only be a 31st iteration at a guess, and
+# so would a stalled plan's QP (whose count's parity picks between the cycling plans of a
+# reference faster than the bounds: docs/performance-notes.md)
 CONVERGED = dict(sqp_iterations=30, first_step_iterations=30, eps_abs=1e-7, eps_rel=1e-7,
-                 max_iter=100000, advanced_step=False)
+                 max_iter=100000, advanced_step=False, stall_iterations=0)
 QUICK_FRACTION = 0.3       # --quick runs this share of each scene's steps (at least 60)
 CRITERIA = ("collisions", "fallbacks", "yaw_flips", "rms", "scaled")
 
@@ -298,14 +300,18 @@ def judge(rt: dict[str, Any], conv: dict[str, Any], scaled_dev: float) -> dict[s
 
 def evaluate(name: str, path: Path, backend: str, plant: str, quick: bool = False,
              steps: int | None = None, advanced_step: bool = False,
-             converged_backend: str | None = None) -> dict[str, Any]:
+             converged_backend: str | None = None,
+             solver: dict[str, Any] | None = None) -> dict[str, Any]:
     """Every run and criterion of one (scene, backend, plant).
 
     ``advanced_step`` gives the real-time (and scaled) loop's re-planner
-    ``SolverSettings.advanced_step``; the converged loop is plain SQP either way, on
+    ``SolverSettings.advanced_step``; ``solver``, other changes to both layers'
+    ``SolverSettings`` of those loops. The converged loop is plain SQP either way, on
     ``converged_backend`` (default: ``backend``).
     """
     base = with_solver(rti_mpc.load_scenario(str(path)), backend=backend)
+    if solver:
+        base = with_solver(base, **solver)
     if advanced_step:
         base = base.with_solver(("replanner",), advanced_step=True)
     if steps is None:

@@ -303,3 +303,27 @@ def position_defect(functions, x, w, h, position_x, position_y, offset, x_next):
         dy = x_next[position_y] + offset[position_y] - x[k + 1, position_y]
         worst = max(worst, math.sqrt(dx * dx + dy * dy))
     return worst
+
+
+@njit(cache=True)
+def plan_stalls(x, reference, position_x, position_y, stage_way, share):
+    """Whether some stage of the plan ``x`` (N+1, nx) advances less than ``share`` of its due.
+
+    A stage's due is the way of ``reference`` (N+1, nx) over it, or ``stage_way`` [m]
+    (the way at the speed bound in one sample) where that is shorter: a plan that
+    trails a reference faster than the bounds at full speed is not stalled. A stage
+    whose reference moves less than ``share`` of ``stage_way`` is not judged: a plan
+    settling onto a reference that creeps or stands is not stalled either.
+    """
+    least = share * stage_way
+    for k in range(x.shape[0] - 1):
+        rx = reference[k + 1, position_x] - reference[k, position_x]
+        ry = reference[k + 1, position_y] - reference[k, position_y]
+        way = math.sqrt(rx * rx + ry * ry)
+        if way < least:
+            continue
+        dx = x[k + 1, position_x] - x[k, position_x]
+        dy = x[k + 1, position_y] - x[k, position_y]
+        if math.sqrt(dx * dx + dy * dy) < share * min(way, stage_way):
+            return True
+    return False

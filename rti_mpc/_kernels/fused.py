@@ -9,9 +9,11 @@ makes the same calls, in the same order, on the same buffers, from compiled code
 its numbers are those of the calls made one by one to the bit; the Python around it
 (``rti_mpc/fused_feedback.py``) keeps the layers' bookkeeping.
 
-It stops at the first QP its kernel does not solve or whose solution is refused, and
-says where (:data:`DONE` .. :data:`TRACKER_REFUSED`): the rest of the phase is then
-the layers' own Python path (which hands a failed QP to DAQP), continued from there.
+It stops at the first QP its kernel does not solve, whose solution is refused or whose
+plan stalls (``SolverSettings.stall_iterations``), and says where (:data:`DONE` ..
+:data:`TRACKER_STALLED`): the rest of the phase is then the layers' own Python path
+(which hands a failed QP to DAQP, or solves the stalled plan's second QP), continued
+from there.
 
 The buffer tables of all the calls are rows of one int64 array (each table's rows
 start at ``params[P_TABLES + i]``), so the call unboxes three arrays. The clock is the
@@ -38,6 +40,7 @@ from .phases import (
     first_input_bound,
     pin_measurement,
     place_rows_bound,
+    plan_stalls_bound,
     publish_plan_bound,
     record_progress_bound,
 )
@@ -66,8 +69,8 @@ def renew_cache_if_stale(here: Path) -> None:
 renew_cache_if_stale(Path(__file__))
 
 __all__ = ["controller_feedback", "compile_controller_feedback", "ticks", "now", "PIN_BUFFERS",
-           "COPY_BUFFERS", "DONE", "PLANNER_FAILED", "PLANNER_REFUSED", "TRACKER_FAILED",
-           "TRACKER_REFUSED"]
+           "COPY_BUFFERS", "DONE", "PLANNER_FAILED", "PLANNER_REFUSED", "PLANNER_STALLED",
+           "TRACKER_FAILED", "TRACKER_REFUSED", "TRACKER_STALLED"]
 
 PIN_BUFFERS = "f1 f1 f1"
 """The buffers of a layer's pinning: the measurement, the QP's x0 and the predicted
@@ -81,22 +84,27 @@ _COPY_ID = layout_id(COPY_BUFFERS)
 DONE = 0
 PLANNER_FAILED = 1  # the re-planner's kernel did not solve its QP (nothing of it written)
 PLANNER_REFUSED = 2  # solved, but the acceptance refused the solution
-TRACKER_FAILED = 3  # the re-planner done; the tracker's gradient refreshed, its QP unsolved
-TRACKER_REFUSED = 4
+PLANNER_STALLED = 3  # solved and accepted (the damping not adapted), but its plan stalls
+TRACKER_FAILED = 4  # the re-planner done; the tracker's gradient refreshed, its QP unsolved
+TRACKER_REFUSED = 5
+TRACKER_STALLED = 6
 
-# the tables: each layer's pinning, solve and acceptance (a block each), then the rest
-LAYER_PIN, LAYER_SOLVE, LAYER_ACCEPT = range(3)
-T_PLANNER, T_TRACKER = 0, 3
+# the tables: each layer's pinning, solve, acceptance and stall check (a block each), then
+# the rest
+LAYER_PIN, LAYER_SOLVE, LAYER_ACCEPT, LAYER_STALL = range(4)
+T_PLANNER, T_TRACKER = 0, 4
 T_PUBLISH, T_PLACE, T_TRACKER_STAGE, T_TRACKER_GRADIENT, T_FIRST_INPUT, T_PROGRESS, T_COPY = (
-    range(6, 13))
-TABLES = 13
+    range(8, 15))
+TABLES = 15
 
 # params, the constants (the per-call values are the call's scalar arguments): each layer's
-# block (its KernelCall's numbers first), then the rest; indices as floats
+# block (its KernelCall's numbers first), then the rest; indices as floats; a stall share
+# of 0 checks no stall
 (LAYER_SOFT, LAYER_FIRST_POSITION_ROW, LAYER_FIRST_SOFT, LAYER_SLACK_QUADRATIC,
- LAYER_SLACK_LINEAR, LAYER_BUDGET, LAYER_WARM, LAYER_ADAPT, LAYER_HEADING) = range(9)
-P_PLANNER, P_TRACKER = 0, 9
-P_PREFERRED_SIDE, P_POSITION_X, P_POSITION_Y, P_TABLES = range(18, 22)
+ LAYER_SLACK_LINEAR, LAYER_BUDGET, LAYER_WARM, LAYER_ADAPT, LAYER_HEADING, LAYER_STALL_SHARE,
+ LAYER_STAGE_WAY) = range(11)
+P_PLANNER, P_TRACKER = 0, 11
+P_PREFERRED_SIDE, P_POSITION_X, P_POSITION_Y, P_TABLES = range(22, 26)
 P_COUNT = P_TABLES + TABLES + 1  # the table starts, and the end of the last
 
 # out: each layer's outcome (a block each: the cycle counter after its solve last), then
@@ -134,10 +142,12 @@ def _table(tables, params, i):  # pragma: no cover - compiled
 @njit(cache=True)
 def _layer(tables, p, first_table, first_param, out, first_out, offset,
            stage_cost):  # pragma: no cover - compiled
-    """A layer's core feedback: pin, solve, accept; its outcome into its block of ``out``.
+    """A layer's core feedback: pin, solve, check for a stall, accept; its outcome into ``out``.
 
-    Returns ``DONE`` if its solution was accepted, else which of the two failures
-    (``PLANNER_FAILED`` and ``PLANNER_REFUSED``, which the caller shifts for the tracker).
+    Returns ``DONE`` if its solution was accepted, else where it stopped
+    (``PLANNER_FAILED``, ``PLANNER_REFUSED`` or ``PLANNER_STALLED``, which the caller
+    shifts for the tracker). A stalled plan is accepted without adapting the damping:
+    the adaptation is left to the QP the layer's path solves next, as in its SQP loop.
     """
     pin = _table(tables, p, first_table + LAYER_PIN)
     check_layout(pin, _PIN_ID)
@@ -161,11 +171,17 @@ def _layer(tables, p, first_table, first_param, out, first_out, offset,
     out[first_out + LAYER_ITERATIONS] = iterations
     if status != SOLVED:
         return PLANNER_FAILED
+    share = p[first_param + LAYER_STALL_SHARE]
+    stalled = share > 0.0 and plan_stalls_bound(
+        _table(tables, p, first_table + LAYER_STALL), int(p[P_POSITION_X]),
+        int(p[P_POSITION_Y]), p[first_param + LAYER_STAGE_WAY], share)
     objective = accept_solution_bound(
         _table(tables, p, first_table + LAYER_ACCEPT), stage_cost, quadratic, linear,
-        p[first_param + LAYER_ADAPT] != 0.0)
+        p[first_param + LAYER_ADAPT] != 0.0 and not stalled)
     out[first_out + LAYER_OBJECTIVE] = objective
-    return PLANNER_REFUSED if math.isnan(objective) else DONE
+    if math.isnan(objective):
+        return PLANNER_REFUSED
+    return PLANNER_STALLED if stalled else DONE
 
 
 @njit(cache=True)

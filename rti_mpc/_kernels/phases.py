@@ -16,7 +16,7 @@ from numba import njit
 
 from .buffers import check_layout, flags1, floats1, floats2, floats3, integers1, layout_id
 from .costs import adapt_damping, gauss_newton_value
-from .dynamics import clip_inputs
+from .dynamics import clip_inputs, plan_stalls
 from .geometry import min_active_clearance
 
 _TWO_PI = 2.0 * math.pi
@@ -85,6 +85,19 @@ ACCEPT_SOLUTION_BUFFERS = "f2 f2 f2 f1 f2 f2 f3 f2 f1 f1 f1 f1 f1 f1 f1 f1 f1 f1
 stage_hessian, stage_gradient, r_delta, u_prev, lm_weight, last_input, last_change,
 threshold, damping, lm_base, u_lower, u_upper, rate_step, bound_slack."""
 _ACCEPT_SOLUTION_ID = layout_id(ACCEPT_SOLUTION_BUFFERS)
+
+
+PLAN_STALL_BUFFERS = "f2 f2"
+"""The buffers of :func:`plan_stalls_bound`: the plan x and the layer's reference."""
+_PLAN_STALL_ID = layout_id(PLAN_STALL_BUFFERS)
+
+
+@njit(cache=True)
+def plan_stalls_bound(buffers, position_x, position_y, stage_way, share):
+    """:func:`~rti_mpc._kernels.dynamics.plan_stalls` on the buffers of a ``BufferTable``."""
+    check_layout(buffers, _PLAN_STALL_ID)
+    return plan_stalls(floats2(buffers, 0), floats2(buffers, 1), position_x, position_y,
+                       stage_way, share)
 
 
 @njit(cache=True)
