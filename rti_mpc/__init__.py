@@ -9,7 +9,8 @@ within the vehicle's limits (eqs. 6-10), for the kinematic model or any
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import metrics
+# first: numba's cache renewed before the package compiles anything (_jit_cache.py)
+from . import _jit_cache, metrics  # noqa: F401
 from .backstepping import Backstepping
 from .controller import Controller, ControllerInfo
 from .errors import RtiMpcError, RtiMpcWarning, ScenarioError

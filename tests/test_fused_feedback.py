@@ -10,7 +10,6 @@ here by an iteration budget of 0 and by a negative bound tolerance.
 
 import dataclasses
 import math
-import os
 import platform
 import time
 import warnings
@@ -311,19 +310,3 @@ def test_the_cycle_counter_is_calibrated_against_the_clock():
         pass
     t1, c1 = time.perf_counter_ns(), F.now()
     assert (c1 - c0) * period == pytest.approx((t1 - t0) * 1e-9, rel=0.02)
-
-
-def test_a_newer_kernel_module_renews_the_compiled_call_s_cache(tmp_path):
-    # numba checks a cached function against its own file: the call's file must be newer
-    # than the kernels' it holds copies of, or it would run the old ones
-    here, other = tmp_path / "fused.py", tmp_path / "box_qp.py"
-    here.write_text("")
-    other.write_text("")
-    os.utime(here, (1000.0, 1000.0))
-    os.utime(other, (2000.0, 2000.0))
-    F.renew_cache_if_stale(here)
-    assert here.stat().st_mtime > 2000.0
-    os.utime(here, (3000.0, 3000.0))
-    F.renew_cache_if_stale(here)  # already the newest: left as it is
-    assert here.stat().st_mtime == 3000.0
-    F.renew_cache_if_stale(tmp_path / "missing" / "fused.py")  # nothing to stamp: no error

@@ -24,8 +24,6 @@ numba has no other clock in compiled code.
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 from llvmlite import ir
 from numba import njit, typeof, types
@@ -45,28 +43,6 @@ from .phases import (
     record_progress_bound,
 )
 from .soft_qp import soft_feedback_bound
-
-
-def renew_cache_if_stale(here: Path) -> None:
-    """Touch ``here`` (this file) if another module beside it is newer: numba's cache must not serve it.
-
-    Numba checks a cached function against its own source file only, but the compiled
-    call holds copies of the kernels it calls, from every other module here: after a
-    change to one of them (a checkout, an edit) it would go on running the old ones while
-    the layers' path ran the new. A newer stamp on this file makes numba compile it anew
-    (before the decorators below read the stamp). A read-only installation is left as it
-    is: it changes as a whole, with new stamps.
-    """
-    try:
-        newest = max((p.stat().st_mtime for p in here.parent.glob("*.py") if p != here),
-                     default=0.0)
-        if newest > here.stat().st_mtime:
-            os.utime(here)
-    except OSError:
-        pass
-
-
-renew_cache_if_stale(Path(__file__))
 
 __all__ = ["controller_feedback", "compile_controller_feedback", "ticks", "now", "PIN_BUFFERS",
            "COPY_BUFFERS", "DONE", "PLANNER_FAILED", "PLANNER_REFUSED", "PLANNER_STALLED",
