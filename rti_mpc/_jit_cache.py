@@ -68,11 +68,13 @@ def cache_folders(root: Path) -> list[Path]:
 
 
 def renew_stale_caches(folders: Iterable[Path] | None = None, root: Path | None = None) -> list[Path]:
-    """Empty each existing cache folder whose stamp is not the sources' digest; the folders emptied.
+    """Empty each cache folder whose stamp is not the sources' digest; the folders emptied.
 
     ``root``: the package whose sources count (default: this rti_mpc); ``folders``: the
-    cache folders (default: :func:`cache_folders`). A folder that cannot be read or
-    written (a read-only installation) is left as it is: numba then caches elsewhere.
+    cache folders (default: :func:`cache_folders`). A missing folder inside ``root`` is
+    made, stamped (it holds nothing old); one elsewhere is left to numba, and emptied
+    once numba has made it. A folder that cannot be read or written (a read-only
+    installation) is left as it is: numba then caches elsewhere.
     """
     root = _package_root() if root is None else root
     try:
@@ -83,7 +85,11 @@ def renew_stale_caches(folders: Iterable[Path] | None = None, root: Path | None 
     for folder in cache_folders(root) if folders is None else folders:
         stamp = folder / STAMP
         try:
-            if not folder.is_dir() or (stamp.is_file() and stamp.read_text() == digest):
+            if not folder.is_dir():
+                if root not in folder.parents:
+                    continue
+                folder.mkdir()
+            elif stamp.is_file() and stamp.read_text() == digest:
                 continue
             for path in folder.iterdir():
                 if path.suffix in _CACHE_SUFFIXES:

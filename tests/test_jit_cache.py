@@ -68,9 +68,15 @@ def test_a_change_in_either_package_renews_both(tmp_path, changed):
     assert all("b.g-9.py311.nbi" not in names for names in _cached(root).values())
 
 
-def test_a_missing_folder_or_package_is_no_error(tmp_path):
-    assert J.renew_stale_caches([tmp_path / "nowhere"], tmp_path) == []
-    assert J.sources_digest(tmp_path) == J.sources_digest(tmp_path / "empty")
+def test_a_missing_folder_inside_the_package_is_made_stamped_one_elsewhere_left(tmp_path):
+    root = tmp_path / "pkg"
+    (root / "_kernels").mkdir(parents=True)
+    inside, elsewhere = root / "_kernels" / "__pycache__", tmp_path / "user-cache" / "_kernels"
+    # inside: numba's first caches there must not be taken for old ones at the next import
+    assert J.renew_stale_caches([inside, elsewhere], root) == [inside]
+    assert (inside / J.STAMP).read_text() == J.sources_digest(root)
+    assert not elsewhere.exists()
+    assert J.sources_digest(tmp_path / "none") == J.sources_digest(tmp_path / "empty")
 
 
 def test_the_folders_are_numba_s(monkeypatch, tmp_path):
