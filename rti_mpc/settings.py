@@ -222,11 +222,11 @@ class SolverSettings:
         5 cm (12 scenes) a median of 1.52 -> 1.22 times, none above 1.5 (before: 7); at
         horizons of 16, 20 and 24 stages 3.31 -> 2.01, 1.62 -> 1.17 and 1.13 -> 1.04
         times. The other stress scenes move by under 0.02 m, the built-ins' RMS errors
-        by under 1e-4 m. An extra QP that fails (on the
-        rescue backend too) is dropped: the sample keeps the solution it had. The
-        judgement comes with every sample's solution (one kernel call); where a second
-        QP is taken the sample's feedback costs a linearisation and a QP more (about
-        twice its latency; no time budget cuts it short). 0 solves exactly
+        by under 1e-4 m. An extra QP that fails (on the rescue backend too) is dropped:
+        the sample keeps the solution it had. The judgement comes with every sample's
+        solution (one kernel call); where a second QP is taken the sample's feedback
+        costs a linearisation and a QP more (about twice its latency; no time budget
+        cuts it short). 0 solves exactly
         ``sqp_iterations`` QPs every sample (as does the paper's profile, which
         iterates to convergence anyway). Not :attr:`ControllerInfo.stalled
         <rti_mpc.controller.ControllerInfo.stalled>`, which watches the vehicle's
