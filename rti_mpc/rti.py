@@ -232,10 +232,10 @@ class RtiCore:
         span = qp.u_upper - qp.u_lower
         # an alternation counts once the input swings by a tenth of its range
         self._chatter_threshold = 0.1 * np.where(span < 1e29, span, 10.0)
-        # the length scale is the horizon's way at the speed bound: a share of one sample's
-        self._defect_limit = (solver.linearisation_tolerance * float(length_scale)
-                              / max(self.horizon, 1))
+        # the length scale is the horizon's way at the speed bound: one sample's, and a
+        # share of it
         self._stage_way = float(length_scale) / max(self.horizon, 1)
+        self._defect_limit = solver.linearisation_tolerance * self._stage_way
         # a "solved" input may miss its box or rate band by this much, in its own unit: a
         # share of its bound (of 1 where it has no finite, non-zero one)
         # (input_scales are positive, so an infinite tolerance gives no check, never NaN)
